@@ -1,0 +1,446 @@
+"""Reading and writing volumes: NIfTI (nibabel), NRRD, MetaImage and DICOM series (SimpleITK).
+
+Whatever the format, a loaded :class:`~mri_anatomy.volume.Volume` carries the file's own grid: its
+affine maps voxel indices to RAS mm exactly as the file says (for NIfTI, as nibabel chooses between
+sform and qform), and nothing is reoriented or resampled. ITK's LPS frame is converted to RAS at
+this edge and nowhere else.
+"""
+
+from __future__ import annotations
+
+import gzip
+import json
+import os
+import zlib
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..affines import LPS_TO_RAS, check_affine, voxel_sizes
+from ..errors import InputError, MissingInputError
+from ..volume import LabelVolume, Volume
+from ._atomic import atomic_files, atomic_path, suffix_of, write_json
+
+__all__ = [
+    "VOLUME_SUFFIXES",
+    "load_labels",
+    "load_volume",
+    "read_dicom_series",
+    "save_dicom_series",
+    "save_labels",
+    "save_volume",
+]
+
+_NIFTI = (".nii", ".nii.gz")
+_ITK = (".nrrd", ".nhdr", ".mha", ".mhd")
+VOLUME_SUFFIXES = _NIFTI + _ITK
+_MULTIFILE = (".mhd", ".nhdr")  # header + separate data file
+
+
+# --------------------------------------------------------------------------------------------
+# loading
+# --------------------------------------------------------------------------------------------
+def load_volume(path: str | os.PathLike, *, volume: int | None = None,
+                series_uid: str | None = None) -> Volume:
+    """Load a scan as a :class:`Volume` on the file's own grid.
+
+    Parameters
+    ----------
+    path : str or path-like
+        A NIfTI (``.nii``, ``.nii.gz``), NRRD (``.nrrd``, ``.nhdr``) or MetaImage (``.mha``,
+        ``.mhd``) file, or a folder holding a DICOM series (or one file of that series).
+    volume : int, optional
+        For a 4-D file (a time series or several echoes), the index of the volume to take.
+    series_uid : str, optional
+        For a DICOM folder with several series, the SeriesInstanceUID to read.
+
+    Raises
+    ------
+    MissingInputError
+        When ``path`` does not exist.
+    InputError
+        When the file is not a readable image, is truncated, is not 3-D, holds NaN/inf voxels or
+        has an invalid affine. The message names the file and the problem.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise MissingInputError(path)
+    suffix = suffix_of(path)
+    if suffix in _NIFTI:
+        data, affine, vector = _read_nifti(path)
+    elif suffix in _ITK:
+        data, affine, vector = _read_itk(path)
+    elif path.is_dir() or suffix in (".dcm", ".ima") or _looks_like_dicom(path):
+        data, affine, vector = _read_dicom(path, series_uid)
+    else:
+        raise InputError(path, f"unknown volume format {suffix_of(path)!r}; expected one of "
+                               f"{', '.join(VOLUME_SUFFIXES)} or a DICOM folder")
+    data = data if vector else _pick_volume(path, data, volume)
+    return _build(path, Volume, data, affine)
+
+
+def load_labels(path: str | os.PathLike, *, names: Mapping[int, str] | str | os.PathLike |
+                None = None) -> LabelVolume:
+    """Load an integer label map as a :class:`LabelVolume`.
+
+    Parameters
+    ----------
+    path : str or path-like
+        Any format :func:`load_volume` reads.
+    names : mapping, or path of a JSON file ``{id: name}``, optional
+        Names of the label ids. When not given, a sidecar JSON written by :func:`save_labels`
+        (``<stem>.labels.json``) is used if present; unnamed ids are called ``label_<id>``.
+    """
+    path = Path(path)
+    vol = load_volume(path)
+    data = vol.data
+    if data.dtype.kind == "f":
+        rounded = np.rint(data)
+        if not np.array_equal(rounded, data):
+            raise InputError(path, "label map holds non-integer values; is it an intensity image?")
+        data = rounded.astype(np.int32)
+    elif data.dtype.kind == "b":
+        data = data.astype(np.uint8)
+    if vol.data.ndim != 3:
+        raise InputError(path, f"label map must be 3-D, got shape {vol.data.shape}")
+    table = _label_names(path, names)
+    for i in np.unique(data):
+        table.setdefault(int(i), "background" if i == 0 else f"label_{int(i)}")
+    try:
+        return LabelVolume(data, vol.affine, table)
+    except ValueError as exc:
+        raise InputError(path, str(exc)) from None
+
+
+def _label_names(path: Path, names) -> dict[int, str]:
+    if names is None:
+        sidecar = labels_sidecar(path)
+        if not sidecar.exists():
+            return {}
+        names = sidecar
+    if isinstance(names, (str, os.PathLike)):
+        src = Path(names)
+        if not src.exists():
+            raise MissingInputError(src)
+        try:
+            raw = json.loads(src.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise InputError(src, f"not a JSON label table ({exc})") from None
+        names = raw.get("labels", raw) if isinstance(raw, dict) else raw
+        if not isinstance(names, dict):
+            raise InputError(src, "label table must be a JSON object {id: name}")
+    try:
+        return {int(k): str(v) for k, v in dict(names).items()}
+    except (TypeError, ValueError):
+        raise InputError(path, "label names must map integer ids to names") from None
+
+
+def labels_sidecar(path: str | os.PathLike) -> Path:
+    """Where :func:`save_labels` writes the id-to-name table for a label file."""
+    path = Path(path)
+    return path.with_name(path.name[: -len(suffix_of(path))] + ".labels.json")
+
+
+def _build(path: Path, cls, data, affine, **extra):
+    try:
+        affine = check_affine(affine)
+    except ValueError as exc:
+        raise InputError(path, f"invalid voxel-to-world affine: {exc}") from None
+    try:
+        return cls(data, affine, **extra)
+    except ValueError as exc:
+        raise InputError(path, str(exc)) from None
+
+
+def _pick_volume(path: Path, data: NDArray, volume: int | None) -> NDArray:
+    """The 3-D volume of a scalar image, or an error saying how to choose one."""
+    if data.ndim == 2:
+        raise InputError(path, f"image is 2-D {data.shape}; a volume needs three spatial axes")
+    if data.ndim < 2 or 0 in data.shape:
+        raise InputError(path, f"image is empty (shape {data.shape})")
+    if data.ndim == 3:
+        if volume not in (None, 0):
+            raise InputError(path, f"image is 3-D; there is no volume {volume}")
+        return data
+    if data.ndim == 4:
+        n = data.shape[3]
+        if n == 1:
+            return data[..., 0]
+        if volume is None:
+            raise InputError(path, f"image is 4-D {data.shape} ({n} volumes); pick one with "
+                                   f"volume=N (0..{n - 1}), or --volume N on the command line")
+        if not 0 <= volume < n:
+            raise InputError(path, f"volume={volume} is out of range 0..{n - 1}")
+        return np.ascontiguousarray(data[..., volume])
+    raise InputError(path, f"image is {data.ndim}-D {data.shape}; expected 3-D")
+
+
+def _read_nifti(path: Path) -> tuple[NDArray, NDArray, bool]:
+    import nibabel as nib
+    from nibabel.filebasedimages import ImageFileError
+
+    try:
+        img = nib.load(path)
+    except ImageFileError as exc:
+        raise InputError(path, f"not a NIfTI image ({exc})") from None
+    except (OSError, EOFError, zlib.error, gzip.BadGzipFile, ValueError) as exc:
+        raise InputError(path, f"cannot read the header; the file is corrupt or not NIfTI "
+                               f"({type(exc).__name__}: {exc})") from None
+    if not isinstance(img, (nib.Nifti1Image, nib.Nifti2Image)):
+        raise InputError(path, f"not a NIfTI image (nibabel read it as {type(img).__name__})")
+    try:
+        data = np.asanyarray(img.dataobj)
+    except (OSError, EOFError, zlib.error, gzip.BadGzipFile, ValueError) as exc:
+        raise InputError(path, f"the voxel data cannot be read; the file is truncated or corrupt "
+                               f"({type(exc).__name__}: {exc})") from None
+    if isinstance(data, np.memmap):
+        data = np.array(data)  # never keep a file mapped: the input stays untouched
+    affine = np.asarray(img.affine, dtype=np.float64)
+    if data.ndim == 5 and data.shape[3] == 1:  # NIfTI's vector layout (I, J, K, 1, C)
+        return data[:, :, :, 0, :], affine, True
+    return data, affine, False
+
+
+def _sitk():
+    try:
+        import SimpleITK as sitk
+    except ImportError as exc:  # pragma: no cover - a hard dependency
+        raise ImportError("reading this format needs SimpleITK: pip install SimpleITK") from exc
+    return sitk
+
+
+def _image_to_array(img) -> tuple[NDArray, NDArray, bool]:
+    """SimpleITK image to an ``(i, j, k[, c])`` array, a RAS affine, and whether it is a vector
+    image."""
+    sitk = _sitk()
+    dim = img.GetDimension()
+    arr = sitk.GetArrayFromImage(img)  # (k, j, i[, c]) for 3-D
+    n_comp = img.GetNumberOfComponentsPerPixel()
+    spatial = arr.ndim - (1 if n_comp > 1 else 0)
+    order = tuple(range(spatial))[::-1] + ((spatial,) if n_comp > 1 else ())
+    arr = np.ascontiguousarray(np.transpose(arr, order))
+    if dim != 3:
+        return arr, np.eye(4), False
+    direction = np.asarray(img.GetDirection(), dtype=np.float64).reshape(3, 3)
+    lps = np.eye(4)
+    lps[:3, :3] = direction * np.asarray(img.GetSpacing(), dtype=np.float64)
+    lps[:3, 3] = img.GetOrigin()
+    return arr, LPS_TO_RAS @ lps, n_comp > 1
+
+
+def _read_itk(path: Path) -> tuple[NDArray, NDArray, bool]:
+    sitk = _sitk()
+    try:
+        img = sitk.ReadImage(str(path))
+    except RuntimeError as exc:
+        raise InputError(path, f"cannot read this image; not a valid "
+                               f"{suffix_of(path)} file or truncated ({_itk_reason(exc)})") from None
+    return _image_to_array(img)
+
+
+def _itk_reason(exc: Exception) -> str:
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    return lines[-1] if lines else type(exc).__name__
+
+
+def _looks_like_dicom(path: Path) -> bool:
+    try:
+        with open(path, "rb") as f:
+            f.seek(128)
+            return f.read(4) == b"DICM"
+    except OSError:
+        return False
+
+
+def read_dicom_series(folder: str | os.PathLike, *, series_uid: str | None = None) -> Volume:
+    """Read a DICOM series (a folder, or any one file of the series) as a RAS :class:`Volume`."""
+    folder = Path(folder)
+    if not folder.exists():
+        raise MissingInputError(folder)
+    data, affine, _ = _read_dicom(folder, series_uid)
+    return _build(folder, Volume, _pick_volume(folder, data, None), affine)
+
+
+def _read_dicom(path: Path, series_uid: str | None) -> tuple[NDArray, NDArray, bool]:
+    sitk = _sitk()
+    folder = path if path.is_dir() else path.parent
+    reader = sitk.ImageSeriesReader()
+    ids = list(reader.GetGDCMSeriesIDs(str(folder)))
+    if not ids:
+        raise InputError(folder, "no DICOM series found in this folder")
+    if series_uid is None:
+        if not path.is_dir():
+            series_uid = _dicom_tag(sitk, path, "0020|000e")
+        elif len(ids) > 1:
+            raise InputError(folder, f"holds {len(ids)} DICOM series; pick one with series_uid="
+                                     f"one of {ids}")
+        else:
+            series_uid = ids[0]
+    if series_uid not in ids:
+        raise InputError(folder, f"no series {series_uid!r}; found {ids}")
+    files = reader.GetGDCMSeriesFileNames(str(folder), series_uid)
+    if len(files) < 2:
+        raise InputError(folder, f"series {series_uid} has {len(files)} slice; a volume needs "
+                                 f"at least two slices")
+    reader.SetFileNames(files)
+    try:
+        img = reader.Execute()
+    except RuntimeError as exc:
+        raise InputError(folder, f"cannot read the DICOM series ({_itk_reason(exc)})") from None
+    return _image_to_array(img)
+
+
+def _dicom_tag(sitk, path: Path, tag: str) -> str | None:
+    r = sitk.ImageFileReader()
+    r.SetFileName(str(path))
+    try:
+        r.ReadImageInformation()
+    except RuntimeError as exc:
+        raise InputError(path, f"not a readable DICOM file ({_itk_reason(exc)})") from None
+    return r.GetMetaData(tag).strip() if r.HasMetaDataKey(tag) else None
+
+
+# --------------------------------------------------------------------------------------------
+# saving
+# --------------------------------------------------------------------------------------------
+def save_volume(vol: Volume, path: str | os.PathLike) -> Path:
+    """Write a volume on its own grid; the format follows the suffix. Atomic.
+
+    NIfTI keeps any affine (including shear). NRRD and MetaImage store an orthonormal direction
+    and spacing, so an affine with shear is refused there. Vector volumes are written as NIfTI
+    vectors ``(I, J, K, 1, C)`` or ITK vector images.
+    """
+    path = Path(path)
+    suffix = suffix_of(path)
+    if suffix in _NIFTI:
+        with atomic_path(path) as tmp:
+            _nifti_image(vol).to_filename(tmp)
+    elif suffix in _ITK:
+        img = _itk_image(vol, path)
+        sitk = _sitk()
+        if suffix in _MULTIFILE:
+            with atomic_files(path.parent, last=(path.name,)) as tmp:
+                sitk.WriteImage(img, str(tmp / path.name), True)
+        else:
+            with atomic_path(path) as tmp:
+                sitk.WriteImage(img, str(tmp), True)
+    else:
+        raise ValueError(f"{path}: cannot write format {suffix!r}; use one of "
+                         f"{', '.join(VOLUME_SUFFIXES)} (or save_dicom_series)")
+    return path
+
+
+def save_labels(labels: LabelVolume, path: str | os.PathLike) -> Path:
+    """Write a label map and its id-to-name table (``<stem>.labels.json`` beside it)."""
+    path = Path(path)
+    data = labels.data
+    if data.dtype.kind == "b" or data.dtype.itemsize > 4 or data.dtype == np.uint32:
+        data = data.astype(np.int32 if data.max(initial=0) > 32767 else np.int16)
+    save_volume(Volume(data, labels.affine), path)
+    write_json(labels_sidecar(path), {str(k): v for k, v in labels.names.items()})
+    return path
+
+
+def _nifti_image(vol: Volume):
+    import nibabel as nib
+
+    data = vol.data
+    if data.dtype == np.bool_:
+        data = data.astype(np.uint8)
+    elif data.dtype == np.float16:
+        data = data.astype(np.float32)
+    if vol.n_components > 1:
+        data = data[:, :, :, None, :]
+    img = nib.Nifti1Image(np.asarray(data), vol.affine)
+    img.header.set_xyzt_units("mm")
+    img.set_sform(vol.affine, code="scanner")
+    img.set_qform(vol.affine, code="scanner")
+    if vol.n_components > 1:
+        img.header.set_intent("vector")
+    return img
+
+
+def _itk_image(vol: Volume, path: Path):
+    sitk = _sitk()
+    lps = LPS_TO_RAS @ vol.affine
+    spacing = voxel_sizes(lps)
+    direction = lps[:3, :3] / spacing
+    if not np.allclose(direction.T @ direction, np.eye(3), atol=1e-5):
+        raise ValueError(f"{path}: the affine has shear, which {suffix_of(path)} cannot store; "
+                         f"save as NIfTI instead")
+    data = vol.data
+    if data.dtype == np.bool_:
+        data = data.astype(np.uint8)
+    order = (2, 1, 0, 3) if vol.n_components > 1 else (2, 1, 0)
+    img = sitk.GetImageFromArray(np.ascontiguousarray(np.transpose(data, order)),
+                                 isVector=vol.n_components > 1)
+    img.SetSpacing(spacing.tolist())
+    img.SetDirection(direction.ravel().tolist())
+    img.SetOrigin(lps[:3, 3].tolist())
+    return img
+
+
+def save_dicom_series(vol: Volume, folder: str | os.PathLike, *, modality: str = "MR",
+                      series_description: str = "mri_anatomy") -> Path:
+    """Write a scalar volume as a DICOM series, one file per k-slice, in a new folder. Atomic.
+
+    Integer data that fit 16 bits are written as they are; other data are scaled to int16 with
+    RescaleSlope/RescaleIntercept, which readers apply. The geometry (ImagePositionPatient,
+    ImageOrientationPatient, PixelSpacing, slice spacing) reproduces the volume's affine; an affine
+    whose k axis is not perpendicular to the slices cannot be stored in DICOM and is refused.
+    """
+    import time
+    import uuid
+
+    sitk = _sitk()
+    folder = Path(folder)
+    if vol.n_components != 1:
+        raise ValueError(f"{folder}: DICOM stores scalar images only")
+    lps = LPS_TO_RAS @ vol.affine
+    spacing = voxel_sizes(lps)
+    direction = lps[:3, :3] / spacing
+    if not np.allclose(direction.T @ direction, np.eye(3), atol=1e-5):
+        raise ValueError(f"{folder}: DICOM needs slices perpendicular to the k axis (no shear)")
+    data = np.asarray(vol.data)
+    pixel_tags = {}
+    if data.dtype.kind in "biu" and data.min() >= -32768 and data.max() <= 32767:
+        pixels = data.astype(np.int16)
+    else:  # GDCM stores float pixels as int16 through an integer intercept and a slope
+        lo, hi = float(data.min()), float(data.max())
+        intercept = float(np.round((lo + hi) / 2))
+        half_range = max(hi - intercept, intercept - lo)
+        slope = half_range / 32000.0 if half_range > 0 else 1.0
+        pixels = data.astype(np.float64)
+        pixel_tags = {"0028|1053": f"{slope:.10g}", "0028|1052": f"{intercept:.0f}",
+                      "0028|0100": "16", "0028|0101": "16", "0028|0102": "15",
+                      "0028|0103": "1"}
+    uid_root = "2.25."
+    study = uid_root + str(uuid.uuid4().int)
+    series = uid_root + str(uuid.uuid4().int)
+    frame = uid_root + str(uuid.uuid4().int)
+    now = time.strftime("%Y%m%d"), time.strftime("%H%M%S")
+    orientation = "\\".join(f"{v:.10g}" for v in (*direction[:, 0], *direction[:, 1]))
+    with atomic_files(folder) as tmp:
+        writer = sitk.ImageFileWriter()
+        writer.KeepOriginalImageUIDOn()
+        for k in range(vol.shape[2]):
+            img = sitk.GetImageFromArray(np.ascontiguousarray(pixels[:, :, k].T))
+            img.SetSpacing(spacing[:2].tolist())
+            origin = lps[:3, :3] @ np.array([0.0, 0.0, k]) + lps[:3, 3]
+            tags = {
+                "0008|0060": modality, "0008|0020": now[0], "0008|0030": now[1],
+                "0008|103e": series_description, "0020|000d": study, "0020|000e": series,
+                "0020|0052": frame, "0008|0018": f"{series}.{k + 1}",
+                "0020|0013": str(k + 1), "0020|0037": orientation,
+                "0020|0032": "\\".join(f"{v:.10g}" for v in origin),
+                "0018|0050": f"{spacing[2]:.10g}", "0018|0088": f"{spacing[2]:.10g}",
+                "0028|0030": f"{spacing[1]:.10g}\\{spacing[0]:.10g}",
+                "0010|0010": "ANONYMOUS", "0010|0020": "0", **pixel_tags,
+            }
+            for tag, value in tags.items():
+                img.SetMetaData(tag, value)
+            writer.SetFileName(str(tmp / f"slice_{k:04d}.dcm"))
+            writer.Execute(img)
+    return folder
