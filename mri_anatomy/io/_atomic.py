@@ -15,6 +15,13 @@ __all__ = ["atomic_path", "atomic_files", "write_json", "write_text", "suffix_of
 _DOUBLE_SUFFIXES = (".nii.gz", ".tar.gz", ".vtk.gz")
 
 
+def _file_mode() -> int:
+    """Permissions a plain ``open()`` would give a new file (mkstemp gives 0600)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def suffix_of(path: str | os.PathLike) -> str:
     """The file's format suffix, lower case, keeping double suffixes like ``.nii.gz``."""
     name = Path(path).name.lower()
@@ -38,6 +45,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        os.chmod(tmp_path, _file_mode())
         os.replace(tmp_path, final)
     finally:
         if tmp_path.exists():

@@ -1,0 +1,135 @@
+"""The ``mri-anatomy`` command: parses arguments and calls the library, nothing more."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from . import __version__
+from .errors import InputError
+
+__all__ = ["main"]
+
+
+def _triple(kind):
+    def parse(text):
+        parts = text.replace(",", " ").replace("x", " ").split()
+        if len(parts) == 1:
+            parts = parts * 3
+        if len(parts) != 3:
+            raise argparse.ArgumentTypeError(f"expected three numbers like 1,1,3, got {text!r}")
+        try:
+            return tuple(kind(p) for p in parts)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected numbers, got {text!r}") from None
+    return parse
+
+
+def _key_value(text):
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    key, value = text.split("=", 1)
+    import yaml
+
+    return key.strip(), yaml.safe_load(value)
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="mri-anatomy",
+        description="Anatomy Transfer from MRI: fat maps, reference-anatomy transfer, "
+                    "validation on slices.")
+    parser.add_argument("--version", action="version", version=f"mri-anatomy {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    demo = sub.add_parser("demo", help="run the built-in demo on the phantom (no data needed)")
+    demo.add_argument("--out", required=True, help="output folder")
+    demo.add_argument("--preset", default="android", help="phantom preset (default: android)")
+    demo.add_argument("--contrast", default="t1", choices=["t1", "dixon", "ct"])
+    demo.add_argument("--shape", type=_triple(int), default=(192, 128, 160),
+                      help="grid size I,J,K (default: 192,128,160)")
+    demo.add_argument("--seed", type=int, default=0)
+
+    ph = sub.add_parser("phantom", help="generate a phantom subject: scan, labels, truth, meshes")
+    ph.add_argument("--out", required=True, help="output folder")
+    ph.add_argument("--preset", default="lean",
+                    help="subject preset: lean (the reference), android, gynoid, athletic, "
+                         "obese, child (default: lean)")
+    ph.add_argument("--set", dest="overrides", type=_key_value, action="append", default=[],
+                    metavar="KEY=VALUE",
+                    help="override a phantom parameter, e.g. --set fat_mm=12 --set "
+                         "asymmetry=0.05 (repeatable)")
+    ph.add_argument("--random", type=int, metavar="SEED",
+                    help="draw a random adult subject with this seed instead of a preset")
+    ph.add_argument("--seed", type=int, default=0, help="noise and bias-field seed")
+    ph.add_argument("--contrast", default="t1", choices=["t1", "dixon", "ct"])
+    ph.add_argument("--shape", type=_triple(int), default=(128, 128, 160),
+                    help="grid size I,J,K (default: 128,128,160)")
+    ph.add_argument("--spacing", type=_triple(float), default=None,
+                    help="voxel size in mm, e.g. 1,1,3 (default: fit the region to the shape)")
+    ph.add_argument("--region", default="trunk",
+                    help="field of view: whole, trunk, thorax, abdomen, pelvis, lumbar, head")
+    ph.add_argument("--axcodes", default="RAS", help="voxel axis directions (default: RAS)")
+    ph.add_argument("--noise", type=float, default=0.02, help="noise level (default: 0.02)")
+    ph.add_argument("--bias", type=float, default=0.2, help="MRI bias field amplitude")
+    ph.add_argument("--no-meshes", dest="meshes", action="store_false",
+                    help="skip the meshes and the reference manifest (faster)")
+    ph.add_argument("--mesh-step", type=float, default=2.0,
+                    help="grid step of the structure meshes in mm (default: 2)")
+    return parser
+
+
+def _phantom(args, argv) -> int:
+    import numpy as np
+
+    from .phantom import PhantomParams, ScanParams, make_subject
+    from .phantom._write import write_subject
+
+    overrides = dict(args.overrides)
+    if args.random is not None:
+        params = PhantomParams.random(np.random.default_rng(args.random), **overrides)
+    else:
+        params = PhantomParams.preset(args.preset, **overrides)
+    scan = ScanParams(contrast=args.contrast, shape=args.shape, spacing_mm=args.spacing,
+                      region=args.region, axcodes=args.axcodes, noise=args.noise,
+                      bias=args.bias, seed=args.seed)
+    t0 = time.perf_counter()
+    subject = make_subject(params, scan)
+    print(f"{subject} in {time.perf_counter() - t0:.1f} s")
+    out = write_subject(subject, args.out, meshes=args.meshes, mesh_step_mm=args.mesh_step,
+                        command=["mri-anatomy", *argv])
+    print(f"wrote {out}")
+    return 0
+
+
+def _demo(args, argv) -> int:
+    from .demo import DemoParams, run_demo
+
+    params = DemoParams(preset=args.preset, contrast=args.contrast, shape=args.shape,
+                        seed=args.seed)
+    t0 = time.perf_counter()
+    files = run_demo(args.out, params, command=["mri-anatomy", *argv])
+    print(f"demo done in {time.perf_counter() - t0:.1f} s; look at {files['figure']}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the exit status (0 ok, 2 bad input or arguments)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    commands = {"demo": _demo, "phantom": _phantom}
+    try:
+        return commands[args.command](args, argv)
+    except InputError as exc:
+        print(f"mri-anatomy {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:
+        # parameter errors from the library name the parameter; no traceback for users
+        print(f"mri-anatomy {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,209 @@
+"""Axial, coronal and sagittal views of a volume with label contours, in world coordinates.
+
+Every view is sampled on a plane of the RAS world (not on the voxel grid), so flipped, permuted,
+oblique and anisotropic grids are all displayed the right way up with the right aspect. The image
+axes are in mm and carry orientation letters. ``convention="radiological"`` puts the patient's
+right on the viewer's left (as radiologists read); ``"neurological"`` the other way round.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from ..tissue_classes import CLASS_COLORS, tissue_class_of
+from ..volume import LabelVolume, Volume
+
+__all__ = ["VIEWS", "SlicePlane", "make_plane", "plot_orthogonal", "plot_slice", "plot_views",
+           "sample_plane"]
+
+VIEWS = ("axial", "coronal", "sagittal")
+
+
+@dataclass(frozen=True)
+class SlicePlane:
+    """A world-aligned plane: which RAS axis is fixed, where, and the pixel grid on it."""
+
+    view: str
+    position_mm: float
+    u_axis: int          # world axis along image columns
+    v_axis: int          # world axis along image rows (top to bottom)
+    u_mm: np.ndarray     # world coordinate of each column
+    v_mm: np.ndarray     # world coordinate of each row
+
+    def points_ras(self) -> np.ndarray:
+        """RAS mm of every pixel centre, shape (rows, cols, 3)."""
+        fixed = {"axial": 2, "coronal": 1, "sagittal": 0}[self.view]
+        pts = np.zeros((len(self.v_mm), len(self.u_mm), 3))
+        pts[..., fixed] = self.position_mm
+        pts[..., self.u_axis] = self.u_mm[None, :]
+        pts[..., self.v_axis] = self.v_mm[:, None]
+        return pts
+
+    @property
+    def extent(self):
+        """For ``imshow``: left, right, bottom, top in the plane's mm."""
+        du = (self.u_mm[1] - self.u_mm[0]) / 2 if len(self.u_mm) > 1 else 0.5
+        dv = (self.v_mm[1] - self.v_mm[0]) / 2 if len(self.v_mm) > 1 else 0.5
+        return (self.u_mm[0] - du, self.u_mm[-1] + du, self.v_mm[-1] + dv, self.v_mm[0] - dv)
+
+    def letters(self) -> dict[str, str]:
+        """Orientation letters at the image's left, right, top and bottom."""
+        pos = {0: "R", 1: "A", 2: "S"}
+        neg = {0: "L", 1: "P", 2: "I"}
+        u_inc = self.u_mm[-1] > self.u_mm[0]
+        return {"left": (neg if u_inc else pos)[self.u_axis],
+                "right": (pos if u_inc else neg)[self.u_axis],
+                "top": pos[self.v_axis], "bottom": neg[self.v_axis]}
+
+
+def make_plane(volume: Volume, view: str, *, position_mm: float | None = None,
+               convention: str = "radiological", pixel_mm: float | None = None) -> SlicePlane:
+    """The plane of ``view`` through ``position_mm`` (default: the volume's centre)."""
+    if view not in VIEWS:
+        raise ValueError(f"view must be one of {VIEWS}, got {view!r}")
+    if convention not in ("radiological", "neurological"):
+        raise ValueError(f"convention must be 'radiological' or 'neurological', got "
+                         f"{convention!r}")
+    corners = volume.corners_ras()
+    lo, hi = corners.min(0), corners.max(0)
+    pixel = pixel_mm or min(volume.spacing)
+    fixed = {"axial": 2, "coronal": 1, "sagittal": 0}[view]
+    u_axis, v_axis = {"axial": (0, 1), "coronal": (0, 2), "sagittal": (1, 2)}[view]
+    position = 0.5 * (lo[fixed] + hi[fixed]) if position_mm is None else float(position_mm)
+
+    def axis(a, descending):
+        n = max(int(np.ceil((hi[a] - lo[a]) / pixel)), 2)
+        values = lo[a] + pixel * (np.arange(n) + 0.5)
+        return values[::-1] if descending else values
+
+    if u_axis == 0:  # x: radiological shows the patient's right (+x) on the viewer's left
+        u = axis(0, descending=(convention == "radiological"))
+    else:            # y in sagittal views: anterior on the left
+        u = axis(1, descending=True)
+    v = axis(v_axis, descending=True)  # anterior or superior at the top
+    return SlicePlane(view, position, u_axis, v_axis, u, v)
+
+
+def sample_plane(volume: Volume, plane: SlicePlane, *, order: int = 1,
+                 cval: float = np.nan) -> np.ndarray:
+    """Values of ``volume`` on the plane's pixels (``order=0`` for labels); ``cval`` outside."""
+    ijk = volume.ras_to_ijk(plane.points_ras())
+    coords = np.moveaxis(ijk, -1, 0)
+    data = volume.data
+    if data.dtype.kind in "biu" and order == 0:
+        out = ndimage.map_coordinates(data.astype(np.int32), coords, order=0, mode="constant",
+                                      cval=0)
+        return out
+    return ndimage.map_coordinates(data.astype(np.float32), coords, order=order,
+                                   mode="constant", cval=cval)
+
+
+def _label_colors(labels: LabelVolume, classes: dict[str, str] | None):
+    out = {}
+    for i, name in labels.names.items():
+        if i == 0:
+            continue
+        cls = (classes or {}).get(name) or tissue_class_of(name)
+        out[i] = (cls, CLASS_COLORS.get(cls, CLASS_COLORS["other"]))
+    return out
+
+
+def plot_slice(ax, volume: Volume, view: str, *, labels: LabelVolume | None = None,
+               position_mm: float | None = None, convention: str = "radiological",
+               classes: dict[str, str] | None = None, window: tuple[float, float] | None = None,
+               label_ids=None, linewidth: float = 0.9, title: str | None = None):
+    """Draw one view on a Matplotlib axis; returns the tissue classes drawn."""
+    from skimage.measure import find_contours
+
+    plane = make_plane(volume, view, position_mm=position_mm, convention=convention)
+    img = sample_plane(volume, plane, order=1)
+    finite = img[np.isfinite(img)]
+    if window is None:
+        window = (float(np.percentile(finite, 0.5)), float(np.percentile(finite, 99.5))) \
+            if finite.size else (0.0, 1.0)
+    ax.set_facecolor("black")
+    ax.imshow(np.nan_to_num(img, nan=window[0]), cmap="gray", vmin=window[0], vmax=window[1],
+              extent=plane.extent, interpolation="bilinear")
+    drawn = set()
+    if labels is not None:
+        lab = sample_plane(labels, plane, order=0)
+        colors = _label_colors(labels, classes)
+        ids = np.unique(lab)
+        if label_ids is not None:
+            ids = [i for i in ids if i in set(label_ids)]
+        u, v = plane.u_mm, plane.v_mm
+        for i in ids:
+            if i == 0 or i not in colors:
+                continue
+            cls, color = colors[i]
+            mask = np.pad(lab == i, 1)
+            for c in find_contours(mask.astype(np.float32), 0.5):
+                rows, cols = c[:, 0] - 1, c[:, 1] - 1
+                ax.plot(np.interp(cols, np.arange(len(u)), u), np.interp(rows, np.arange(len(v)), v),
+                        color=color, lw=linewidth)
+            drawn.add(cls)
+    letters = plane.letters()
+    style = dict(color="yellow", fontsize=11, fontweight="bold", ha="center", va="center",
+                 transform=ax.transAxes)
+    ax.text(0.03, 0.5, letters["left"], **style)
+    ax.text(0.97, 0.5, letters["right"], **style)
+    ax.text(0.5, 0.97, letters["top"], **style)
+    ax.text(0.5, 0.03, letters["bottom"], **style)
+    ax.set_xlim(plane.extent[0], plane.extent[1])
+    ax.set_ylim(plane.extent[2], plane.extent[3])
+    names = {0: "x", 1: "y", 2: "z"}
+    ax.set_xlabel(f"{names[plane.u_axis]} (mm, RAS)")
+    ax.set_ylabel(f"{names[plane.v_axis]} (mm, RAS)")
+    fixed = {"axial": "z", "coronal": "y", "sagittal": "x"}[view]
+    ax.set_title(title or f"{view}, {fixed} = {plane.position_mm:.1f} mm")
+    return drawn
+
+
+def plot_views(volume: Volume, views, *, labels: LabelVolume | None = None,
+               convention: str = "radiological", classes: dict[str, str] | None = None,
+               title: str | None = None, window=None, ncols: int = 3, panel_size=(5.2, 5.2),
+               label_ids=None):
+    """A figure of several views, ``views`` being ``(view, position_mm)`` pairs (position
+    ``None``: the volume's centre), with a legend of the tissue classes drawn."""
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+
+    views = list(views)
+    nrows = int(np.ceil(len(views) / ncols))
+    fig, axes = plt.subplots(nrows, ncols, figsize=(panel_size[0] * ncols + 1.8,
+                                                    panel_size[1] * nrows),
+                             constrained_layout=True, squeeze=False)
+    if window is None:
+        finite = np.asarray(volume.data, dtype=np.float32)[::2, ::2, ::2]
+        window = (float(np.percentile(finite, 0.5)), float(np.percentile(finite, 99.5)))
+    drawn = set()
+    for ax, (view, pos) in zip(axes.ravel(), views):
+        drawn |= plot_slice(ax, volume, view, labels=labels, position_mm=pos,
+                            convention=convention, classes=classes, window=window,
+                            label_ids=label_ids)
+    for ax in axes.ravel()[len(views):]:
+        ax.set_visible(False)
+    if drawn:
+        handles = [Line2D([], [], color=CLASS_COLORS[c], lw=2.5, label=c)
+                   for c in CLASS_COLORS if c in drawn]
+        fig.legend(handles=handles, loc="outside right center", title="contours",
+                   facecolor="#222222", labelcolor="white", title_fontproperties={"size": 10})
+    side = "patient's right on the left" if convention == "radiological" else \
+        "patient's right on the right"
+    fig.suptitle(f"{title + ' - ' if title else ''}{convention} convention ({side})")
+    return fig
+
+
+def plot_orthogonal(volume: Volume, *, labels: LabelVolume | None = None,
+                    center_ras=None, convention: str = "radiological",
+                    classes: dict[str, str] | None = None, title: str | None = None,
+                    window=None):
+    """Axial, coronal and sagittal views through ``center_ras`` (default: the centre)."""
+    center = volume.ijk_to_ras((np.asarray(volume.shape) - 1) / 2.0) if center_ras is None \
+        else np.asarray(center_ras, dtype=float)
+    views = [(v, center[{"axial": 2, "coronal": 1, "sagittal": 0}[v]]) for v in VIEWS]
+    return plot_views(volume, views, labels=labels, convention=convention, classes=classes,
+                      title=title, window=window)

@@ -1,0 +1,75 @@
+"""The command line: thin, calls the library, writes complete outputs or none."""
+
+import json
+
+import nibabel as nib
+import numpy as np
+import pytest
+
+from mri_anatomy.cli import main
+from mri_anatomy.io import load_labels, load_volume
+
+
+def test_phantom_command_writes_scan_labels_truth_and_provenance(tmp_path, capsys):
+    out = tmp_path / "subj"
+    rc = main(["phantom", "--out", str(out), "--no-meshes", "--shape", "40,32,24",
+               "--region", "abdomen", "--contrast", "dixon", "--set", "fat_mm=9",
+               "--axcodes", "LPS", "--seed", "3"])
+    assert rc == 0
+    record = json.loads((out / "phantom.json").read_text())
+    assert record["phantom"]["fat_mm"] == 9
+    assert record["scan"]["contrast"] == "dixon"
+    assert record["provenance"]["versions"]["nibabel"] == nib.__version__
+    assert record["provenance"]["command"][:2] == ["mri-anatomy", "phantom"]
+    fat = load_volume(out / "fat.nii.gz")
+    labels = load_labels(out / "labels.nii.gz")
+    thickness = load_volume(out / "thickness_mm.nii.gz")
+    assert fat.axcodes == ("L", "P", "S") and fat.shape == (40, 32, 24)
+    np.testing.assert_allclose(labels.affine, fat.affine, atol=1e-5)
+    assert labels.names[1] == "skin"
+    skin = labels.data == 1
+    assert skin.any() and np.all(thickness.data[skin] > 0)
+    assert record["truth"]["fat_thickness_at_skin_mm"]["median"] == pytest.approx(
+        float(np.median(thickness.data[skin])), rel=1e-5)
+
+
+def test_phantom_command_with_meshes_writes_a_reference_manifest(tmp_path):
+    import yaml
+
+    out = tmp_path / "ref"
+    assert main(["phantom", "--out", str(out), "--shape", "24,16,24", "--mesh-step", "4"]) == 0
+    manifest = yaml.safe_load((out / "reference.yaml").read_text())
+    names = {s["name"]: s for s in manifest["structures"]}
+    assert manifest["units"] == "mm" and manifest["frame"] == "RAS"
+    for s in manifest["structures"]:
+        assert (out / s["file"]).exists(), s["file"]
+        if s["mirror"]:
+            assert names[s["mirror"]]["mirror"] == s["name"]
+            assert {s["side"], names[s["mirror"]]["side"]} == {"left", "right"}
+    assert names["sacrum"]["axial"] and names["vertebrae_L3"]["axial"]
+    assert not names["femur_left"]["axial"]
+    assert (out / "meshes" / "skin.vtp").exists()
+
+
+def test_bad_arguments_exit_2_with_a_message_naming_the_parameter(tmp_path, capsys):
+    assert main(["phantom", "--out", str(tmp_path / "x"), "--set", "fat_mm=-3"]) == 2
+    assert "fat_mm" in capsys.readouterr().err
+    assert main(["phantom", "--out", str(tmp_path / "x"), "--region", "knee"]) == 2
+    assert "region" in capsys.readouterr().err
+    assert not (tmp_path / "x" / "phantom.json").exists()
+    with pytest.raises(SystemExit):
+        main(["phantom", "--out", str(tmp_path / "x"), "--shape", "1,2"])
+
+
+def test_demo_writes_a_figure_and_its_record(tmp_path):
+    from PIL import Image
+
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--shape", "72,48,60"]) == 0
+    img = np.asarray(Image.open(out / "demo_slices.png").convert("RGB"))
+    assert img.shape[0] > 400 and img.shape[1] > 800
+    # not blank: the scan shows grey levels and the contours bright colours
+    assert img.std() > 20
+    record = json.loads((out / "demo.json").read_text())
+    assert record["provenance"]["step"] == "demo"
+    assert load_labels(out / "labels.nii.gz").shape == (72, 48, 60)
