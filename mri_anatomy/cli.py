@@ -53,26 +53,26 @@ def _parser() -> argparse.ArgumentParser:
 
     ph = sub.add_parser("phantom", help="generate a phantom subject: scan, labels, truth, meshes")
     ph.add_argument("--out", required=True, help="output folder")
-    ph.add_argument("--preset", default="lean",
-                    help="subject preset: lean (the reference), android, gynoid, athletic, "
-                         "obese, child (default: lean)")
+    ph.add_argument("--config", help="YAML with 'phantom:' and 'scan:' sections "
+                                     "(see sample_configs/phantom_*.yaml); flags override it")
+    ph.add_argument("--preset", help="subject preset: lean (the reference, default), android, "
+                                     "gynoid, athletic, obese, child")
     ph.add_argument("--set", dest="overrides", type=_key_value, action="append", default=[],
                     metavar="KEY=VALUE",
                     help="override a phantom parameter, e.g. --set fat_mm=12 --set "
                          "asymmetry=0.05 (repeatable)")
     ph.add_argument("--random", type=int, metavar="SEED",
                     help="draw a random adult subject with this seed instead of a preset")
-    ph.add_argument("--seed", type=int, default=0, help="noise and bias-field seed")
-    ph.add_argument("--contrast", default="t1", choices=["t1", "dixon", "ct"])
-    ph.add_argument("--shape", type=_triple(int), default=(128, 128, 160),
-                    help="grid size I,J,K (default: 128,128,160)")
-    ph.add_argument("--spacing", type=_triple(float), default=None,
+    ph.add_argument("--seed", type=int, help="noise and bias-field seed (default 0)")
+    ph.add_argument("--contrast", choices=["t1", "dixon", "ct"], help="default t1")
+    ph.add_argument("--shape", type=_triple(int), help="grid size I,J,K (default 128,128,160)")
+    ph.add_argument("--spacing", type=_triple(float),
                     help="voxel size in mm, e.g. 1,1,3 (default: fit the region to the shape)")
-    ph.add_argument("--region", default="trunk",
-                    help="field of view: whole, trunk, thorax, abdomen, pelvis, lumbar, head")
-    ph.add_argument("--axcodes", default="RAS", help="voxel axis directions (default: RAS)")
-    ph.add_argument("--noise", type=float, default=0.02, help="noise level (default: 0.02)")
-    ph.add_argument("--bias", type=float, default=0.2, help="MRI bias field amplitude")
+    ph.add_argument("--region", help="field of view: whole, trunk (default), thorax, abdomen, "
+                                     "pelvis, lumbar, head")
+    ph.add_argument("--axcodes", help="voxel axis directions (default RAS)")
+    ph.add_argument("--noise", type=float, help="noise level (default 0.02)")
+    ph.add_argument("--bias", type=float, help="MRI bias field amplitude (default 0.2)")
     ph.add_argument("--no-meshes", dest="meshes", action="store_false",
                     help="skip the meshes and the reference manifest (faster)")
     ph.add_argument("--mesh-step", type=float, default=2.0,
@@ -83,17 +83,24 @@ def _parser() -> argparse.ArgumentParser:
 def _phantom(args, argv) -> int:
     import numpy as np
 
-    from .phantom import PhantomParams, ScanParams, make_subject
+    from .phantom import PhantomParams, ScanParams, load_phantom_config, make_subject
+    from .phantom._config import phantom_from_section
     from .phantom._write import write_subject
 
+    params, scan = (load_phantom_config(args.config) if args.config
+                    else (PhantomParams(), ScanParams()))
     overrides = dict(args.overrides)
     if args.random is not None:
         params = PhantomParams.random(np.random.default_rng(args.random), **overrides)
-    else:
+    elif args.preset is not None:
         params = PhantomParams.preset(args.preset, **overrides)
-    scan = ScanParams(contrast=args.contrast, shape=args.shape, spacing_mm=args.spacing,
-                      region=args.region, axcodes=args.axcodes, noise=args.noise,
-                      bias=args.bias, seed=args.seed)
+    elif overrides:
+        params = phantom_from_section({**params.to_dict(), **overrides}, source="--set")
+    flags = {"contrast": args.contrast, "shape": args.shape, "spacing_mm": args.spacing,
+             "region": args.region, "axcodes": args.axcodes, "noise": args.noise,
+             "bias": args.bias, "seed": args.seed}
+    scan = ScanParams.from_dict({**scan.to_dict(),
+                                 **{k: v for k, v in flags.items() if v is not None}})
     t0 = time.perf_counter()
     subject = make_subject(params, scan)
     print(f"{subject} in {time.perf_counter() - t0:.1f} s")

@@ -73,3 +73,47 @@ def test_demo_writes_a_figure_and_its_record(tmp_path):
     record = json.loads((out / "demo.json").read_text())
     assert record["provenance"]["step"] == "demo"
     assert load_labels(out / "labels.nii.gz").shape == (72, 48, 60)
+
+
+def test_sample_configs_load_and_round_trip(tmp_path):
+    """Every sample config loads into the parameter dataclasses and survives a round trip."""
+    from pathlib import Path
+
+    from mri_anatomy.config import dump_config
+    from mri_anatomy.phantom import load_phantom_config
+
+    configs = sorted((Path(__file__).parents[1] / "sample_configs").glob("phantom_*.yaml"))
+    assert len(configs) >= 3
+    for path in configs:
+        params, scan = load_phantom_config(path)
+        again = tmp_path / path.name
+        again.write_text(dump_config({"phantom": params, "scan": scan}))
+        assert load_phantom_config(again) == (params, scan), path.name
+
+
+@pytest.mark.parametrize("text, message", [
+    ("phantom: {fat_mm: thick}", "fat_mm must be a number"),
+    ("phantom: {fatness: 3}", "unknown keys"),
+    ("scan: {shape: [0, 2, 2]}", "shape"),
+    ("phantom: {preset: lean}\nsegment: {}", "unknown section"),
+    ("- a\n- b", "mapping of sections"),
+    ("phantom: [1, 2", "not valid YAML"),
+])
+def test_bad_configs_name_the_file_and_the_key(tmp_path, text, message, capsys):
+    path = tmp_path / "bad.yaml"
+    path.write_text(text)
+    assert main(["phantom", "--out", str(tmp_path / "o"), "--config", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "bad.yaml" in err and message in err
+
+
+def test_config_with_flag_overrides(tmp_path):
+    from pathlib import Path
+
+    config = Path(__file__).parents[1] / "sample_configs" / "phantom_gynoid_dixon.yaml"
+    out = tmp_path / "g"
+    assert main(["phantom", "--out", str(out), "--config", str(config), "--no-meshes",
+                 "--shape", "24,20,12", "--set", "fat_mm=4"]) == 0
+    record = json.loads((out / "phantom.json").read_text())
+    assert record["phantom"]["fat_pattern"] == "gynoid" and record["phantom"]["fat_mm"] == 4
+    assert record["scan"]["shape"] == [24, 20, 12] and record["scan"]["contrast"] == "dixon"

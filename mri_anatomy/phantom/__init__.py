@@ -11,6 +11,7 @@ map, the true fat thickness under every skin point and a mesh of every structure
 """
 
 from ._body import FILLER_NAMES, TISSUES, PhantomBody
+from ._config import load_phantom_config
 from ._meshes import SKIN_SURFACES, all_meshes, skin_meshes, structure_mesh
 from ._params import CONTRASTS, FAT_PATTERNS, REGIONS, PhantomParams, ScanParams
 from ._subject import TISSUE_CLASS_NAMES, PhantomSubject, make_subject, scan_affine
@@ -28,6 +29,7 @@ __all__ = [
     "PhantomSubject",
     "ScanParams",
     "all_meshes",
+    "load_phantom_config",
     "make_subject",
     "scan_affine",
     "skin_meshes",

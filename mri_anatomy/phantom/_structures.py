@@ -60,7 +60,8 @@ def abdominal_cavity(r, depth):
     floor, in front of the spine and deeper than the abdominal wall (reference frame)."""
     x, y, z = r.T
     a, yc, b = trunk_ref(z)
-    return np.maximum.reduce([875.0 - z, z - diaphragm_z(x, y), spine_y(z) - 22.0 - y,
+    back = spine_y(z) - 22.0 + 0.004 * x ** 2  # the retroperitoneum curves forward laterally
+    return np.maximum.reduce([875.0 - z, z - diaphragm_z(x, y), back - y,
                               depth + 15.0, np.abs(x) - (a - 14.0)])
 
 
