@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import re
 
-__all__ = ["CLASS_COLORS", "CLASS_ORDER", "tissue_class_of"]
+__all__ = ["CLASS_COLORS", "CLASS_ORDER", "TISSUE_LABELS", "tissue_class_of"]
 
 #: display colour of each tissue class (RGB hex)
 CLASS_COLORS = {
@@ -55,3 +55,9 @@ def tissue_class_of(name: str) -> str:
         if re.search(pattern, lower):
             return cls
     return "other"
+
+
+#: the label ids that tissue segmentation produces (and the phantom's ``tissue_labels``)
+TISSUE_LABELS = {0: "background", 1: "skin", 2: "subcutaneous_fat", 3: "inner_body",
+                 4: "muscle"}
+BACKGROUND, SKIN, SUBCUTANEOUS_FAT, INNER_BODY, MUSCLE = range(5)

@@ -8,6 +8,7 @@ from types import MappingProxyType
 
 import numpy as np
 
+from ..tissue_classes import TISSUE_LABELS
 from ..volume import LabelVolume, Volume
 from ._body import SKIN, SUBCUTANEOUS_FAT, PhantomBody
 from ._params import REGIONS, PhantomParams, ScanParams
@@ -15,9 +16,8 @@ from ._scan import add_table, synthesize
 
 __all__ = ["PhantomSubject", "TISSUE_CLASS_NAMES", "make_subject", "scan_affine"]
 
-#: the coarse classes that segmentation produces (issue: skin/fat segmentation)
-TISSUE_CLASS_NAMES = {0: "background", 1: "skin", 2: "subcutaneous_fat", 3: "inner_body",
-                      4: "muscle"}
+#: the coarse classes that segmentation produces
+TISSUE_CLASS_NAMES = TISSUE_LABELS
 
 _AXES = {"R": (0, 1.0), "L": (0, -1.0), "A": (1, 1.0), "P": (1, -1.0), "S": (2, 1.0),
          "I": (2, -1.0)}

@@ -1,0 +1,517 @@
+"""Skin and subcutaneous fat segmentation from T1-weighted MRI, Dixon fat/water, or CT.
+
+The output is a :class:`~mri_anatomy.volume.LabelVolume` on the scan's grid with the ids of
+:data:`~mri_anatomy.tissue_classes.TISSUE_LABELS`: background, skin, subcutaneous fat, inner body,
+and muscle where it can be told apart.
+
+Steps, for every contrast:
+
+1. **Body mask**: a robust threshold (on the bias-corrected T1 signal, on the Dixon fat + water
+   signal, or at -250 HU), an opening that cuts thin bridges (a scanner table, a blanket, an arm
+   resting on the trunk through a seam of skin is *kept*: arms are body), the connected parts
+   larger than ``min_part_ml``, holes filled slice by slice and in 3-D (lungs, bowel gas).
+2. **Skin**: the outer shell of the body, ``skin_mm`` thick, measured with the real spacing. Faces
+   where the body is cut by the field of view are not skin: beyond the image the body is assumed
+   to go on.
+3. **Fat**: fat-bright voxels (T1 above the fat/soft-tissue threshold of a three-class Otsu; Dixon
+   fat fraction above ``fat_fraction``; CT in the adipose window). **Subcutaneous** fat is the fat
+   reached from the skin through fat, within ``max_fat_depth_mm`` of it, so visceral fat (behind
+   the abdominal wall) and marrow (behind bone and muscle) stay apart.
+4. **Muscle**: inner-body voxels of soft-tissue signal (T1 middle class; Dixon fat fraction below
+   ``muscle_fraction``; CT -29..150 HU) within ``muscle_depth_mm`` of the subcutaneous fat: the
+   superficial muscles that wrap the body. Deeper soft tissue (organs) is inner body.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from .affines import voxel_sizes
+from .thickness import ForestParams, fat_forest
+from .tissue_classes import INNER_BODY, MUSCLE, SKIN, SUBCUTANEOUS_FAT, TISSUE_LABELS
+from .volume import LabelVolume, Volume
+
+__all__ = ["SegmentParams", "body_mask", "segment", "skin_shell"]
+
+CONTRASTS = ("t1", "dixon", "ct", "fat")
+
+
+@dataclass(frozen=True)
+class SegmentParams:
+    """Parameters of skin and fat segmentation.
+
+    Parameters
+    ----------
+    contrast : {"t1", "dixon", "ct", "fat"}
+        ``fat`` is a fat-only image (a Dixon fat image on its own, a fat-selective sequence):
+        muscle and skin read almost as dark as air there, so the skin is the dark tissue
+        between the body's edge and the fat, up to ``dermis_mm`` deep.
+    bias_correction : bool
+        N4 bias-field correction (SimpleITK) before thresholding MRI signals.
+    skin_mm : float
+        Thickness of the skin shell.
+    min_part_ml : float
+        Body parts (connected components) smaller than this are noise and are dropped.
+    opening_mm : float
+        Radius of the opening that cuts thin bridges to non-body objects (a table).
+    max_fat_depth_mm : float
+        Subcutaneous fat is no farther than this from the skin (along paths through fat).
+    muscle_depth_mm : float
+        Muscle is soft tissue within this distance of the subcutaneous fat or skin.
+    wall_gap_mm : float
+        Gaps in the muscle wall up to this wide are closed before the fat inside the wall is
+        told from the fat outside it (0 turns this off).
+    fat_threshold : float or None
+        Override the automatic fat threshold (T1 signal units).
+    fat_fraction, muscle_fraction : float
+        Dixon fat-fraction limits for fat and for muscle.
+    ct_body_hu, ct_fat_hu, ct_muscle_hu
+        CT thresholds (Hounsfield units).
+    """
+
+    contrast: str = "t1"
+    bias_correction: bool = True
+    skin_mm: float = 2.0
+    min_part_ml: float = 15.0
+    opening_mm: float = 3.0
+    max_fat_depth_mm: float = 90.0
+    muscle_depth_mm: float = 30.0
+    wall_gap_mm: float = 20.0
+    dermis_mm: float = 10.0
+    fat_threshold: float | None = None
+    fat_fraction: float = 0.5
+    muscle_fraction: float = 0.3
+    ct_body_hu: float = -250.0
+    ct_fat_hu: tuple[float, float] = (-190.0, -30.0)
+    ct_muscle_hu: tuple[float, float] = (-29.0, 150.0)
+
+    def __post_init__(self):
+        if self.contrast not in CONTRASTS:
+            raise ValueError(f"contrast must be one of {CONTRASTS}, got {self.contrast!r}")
+        for name in ("skin_mm", "max_fat_depth_mm", "muscle_depth_mm", "dermis_mm"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be positive, got {value!r}")
+        for name in ("min_part_ml", "opening_mm", "wall_gap_mm"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be >= 0, got {value!r}")
+        for name in ("fat_fraction", "muscle_fraction"):
+            if not 0 < getattr(self, name) < 1:
+                raise ValueError(f"{name} must be in (0, 1), got {getattr(self, name)!r}")
+        for name in ("ct_fat_hu", "ct_muscle_hu"):
+            lo, hi = (float(v) for v in getattr(self, name))
+            if not lo < hi:
+                raise ValueError(f"{name} must be (low, high) with low < high")
+            object.__setattr__(self, name, (lo, hi))
+
+
+# --------------------------------------------------------------------------------------------
+# building blocks
+# --------------------------------------------------------------------------------------------
+def _slice_axis(affine) -> int:
+    """The voxel axis closest to the world's superior-inferior axis."""
+    a = np.asarray(affine)[:3, :3]
+    return int(np.argmax(np.abs(a[2]) / np.linalg.norm(a, axis=0)))
+
+
+def _ball(radius_mm: float, spacing) -> np.ndarray:
+    r = np.maximum(np.floor(radius_mm / np.asarray(spacing)), 0).astype(int)
+    grids = np.ogrid[tuple(slice(-n, n + 1) for n in r)]
+    dist2 = sum((g * s) ** 2 for g, s in zip(grids, spacing))
+    return dist2 <= radius_mm ** 2 + 1e-9
+
+
+def _fill_holes(mask: np.ndarray, axis: int, *, frame: np.ndarray | None = None
+                ) -> np.ndarray:
+    """Holes filled in every slice across ``axis`` and then in 3-D.
+
+    ``frame`` marks the image border where the body is cut by the field of view: there the
+    slice is taken to continue as body, so a dark region closed off by tissue and a cut edge
+    (a muscle at the side of a partial field of view) is a hole, while one open to air at the
+    border is not.
+    """
+    out = mask.copy()
+    moved = np.moveaxis(out, axis, 0)
+    framed = None if frame is None else np.moveaxis(frame, axis, 0)
+    for k in range(moved.shape[0]):
+        sl = moved[k]
+        if framed is None:
+            moved[k] = ndimage.binary_fill_holes(sl)
+            continue
+        fr = framed[k]
+        padded = np.pad(sl, 1)
+        padded[0, 1:-1], padded[-1, 1:-1] = fr[0], fr[-1]
+        padded[1:-1, 0], padded[1:-1, -1] = fr[:, 0], fr[:, -1]
+        padded[[0, 0, -1, -1], [0, -1, 0, -1]] = fr[[0, 0, -1, -1], [0, -1, 0, -1]]
+        moved[k] = ndimage.binary_fill_holes(padded)[1:-1, 1:-1] | sl
+    return ndimage.binary_fill_holes(out)
+
+
+def _border(shape) -> np.ndarray:
+    b = np.zeros(shape, dtype=bool)
+    b[[0, -1]] = True
+    b[:, [0, -1]] = True
+    b[:, :, [0, -1]] = True
+    return b
+
+
+def body_mask(candidate: np.ndarray, affine, *, opening_mm: float = 3.0,
+              min_part_ml: float = 15.0, frame: np.ndarray | None = None) -> np.ndarray:
+    """Body from a thresholded mask: opened, parts of at least ``min_part_ml`` kept (all of
+    them: arms are body), holes filled (``frame``: see :func:`_fill_holes`)."""
+    spacing = voxel_sizes(affine)
+    mask = np.asarray(candidate, dtype=bool)
+    if opening_mm > 0 and opening_mm >= spacing.min():
+        mask = _open(mask, opening_mm, spacing)
+    labels, n = ndimage.label(mask)
+    if n == 0:
+        return mask
+    sizes = np.bincount(labels.ravel())[1:] * float(np.prod(spacing)) / 1000.0
+    keep = np.flatnonzero(sizes >= min(min_part_ml, sizes.max())) + 1
+    mask = np.isin(labels, keep)
+    return _fill_holes(mask, _slice_axis(affine), frame=frame)
+
+
+def _open(mask: np.ndarray, radius_mm: float, sampling) -> np.ndarray:
+    """Morphological opening by a ball of ``radius_mm`` (exact, through distance maps)."""
+    eroded = ndimage.distance_transform_edt(mask, sampling=sampling) > radius_mm
+    return ndimage.distance_transform_edt(~eroded, sampling=sampling) <= radius_mm
+
+
+def _close(mask: np.ndarray, radius_mm: float, sampling) -> np.ndarray:
+    """Morphological closing by a ball of ``radius_mm`` (exact, through distance maps); the
+    image border does not erode."""
+    pad = int(np.ceil(radius_mm / np.min(sampling))) + 1
+    padded = np.pad(mask, pad)
+    dilated = ndimage.distance_transform_edt(~padded, sampling=sampling) <= radius_mm
+    closed = ndimage.distance_transform_edt(dilated, sampling=sampling) > radius_mm
+    return closed[tuple(slice(pad, -pad) for _ in range(mask.ndim))]
+
+
+def _cavity(soft: np.ndarray, affine, radius_mm: float) -> np.ndarray:
+    """Inside the muscle wall: soft tissue closed over gaps up to ``2 x radius_mm`` in each
+    axial slice, holes filled. Fat in here is not subcutaneous (visceral, intermuscular)."""
+    if radius_mm <= 0 or not soft.any():
+        return np.zeros(soft.shape, dtype=bool)
+    axis = _slice_axis(affine)
+    # a huge spacing across the slices makes the distance maps work slice by slice
+    sampling = voxel_sizes(affine).copy()
+    sampling[axis] = 1e6
+    return _fill_slices(_close(soft, radius_mm, sampling), axis)
+
+
+def _fill_slices(mask: np.ndarray, axis: int) -> np.ndarray:
+    out = mask.copy()
+    moved = np.moveaxis(out, axis, 0)
+    for k in range(moved.shape[0]):
+        if moved[k].any():
+            moved[k] = ndimage.binary_fill_holes(moved[k])
+    return out
+
+
+def refine_edge(body: np.ndarray, signal: np.ndarray, *, band_voxels: int = 2) -> np.ndarray:
+    """Move the body's outer edge to where the signal is halfway between the air outside and
+    the tissue just inside (the partial-volume midpoint), within ``band_voxels`` of the first
+    guess.
+
+    A threshold chosen to find the body robustly (low, to keep dark tissue) is not the one that
+    puts its edge in the right place. The tissue level is first read a few voxels inside the
+    guess, then, once more, on the outermost layer of the refined body (the skin).
+    """
+    if body.all() or not body.any():
+        return body
+    air_values = signal[~ndimage.binary_dilation(body, iterations=band_voxels + 1)]
+    if not air_values.size:
+        return body
+    air = float(np.median(air_values[::7]))
+    grown = ndimage.binary_dilation(body, iterations=band_voxels)
+    core = ndimage.binary_erosion(body, iterations=band_voxels, border_value=1)
+    band = grown & ~core
+    inner = ndimage.binary_erosion(body, iterations=1, border_value=1)
+    ring = inner & ~ndimage.binary_erosion(body, iterations=3, border_value=1)
+    refined = body
+    for tissue_voxels in (ring, None):
+        if tissue_voxels is None:
+            tissue_voxels = refined & ~ndimage.binary_erosion(refined, iterations=1,
+                                                              border_value=1)
+            tissue = float(np.percentile(signal[tissue_voxels], 75)) if tissue_voxels.any() \
+                else tissue
+        else:
+            tissue = float(np.median(signal[tissue_voxels])) if tissue_voxels.any() else 0.0
+        level = 0.5 * (tissue + air)
+        refined = core | (band & (signal > level))
+    return refined
+
+
+def beyond_view(body: np.ndarray, *, margin_voxels: int = 3) -> np.ndarray:
+    """Background that is only a thin strip along the image border (at most ``margin_voxels``
+    wide and not next to wider air): zeros a scanner pads a field of view with beside a body
+    that it cuts. Treated as more body, not as air, so that no skin is drawn there."""
+    band = np.ones(body.shape, dtype=bool)
+    band[tuple(slice(margin_voxels, -margin_voxels) for _ in range(3))] = False
+    background = ~body
+    air = background & ~band
+    if not (background & band).any():
+        return np.zeros(body.shape, dtype=bool)
+    near_air = ndimage.binary_dilation(air, iterations=margin_voxels, mask=background)
+    return background & band & ~near_air
+
+
+def skin_shell(body: np.ndarray, affine, skin_mm: float,
+               beyond: np.ndarray | None = None) -> np.ndarray:
+    """The outer ``skin_mm`` of the body. Where the body reaches the edge of the image (or a
+    strip ``beyond`` the view) it is taken to continue, so cut faces get no skin."""
+    spacing = voxel_sizes(affine)
+    padded = np.pad(body if beyond is None else body | beyond, 1, mode="edge")
+    depth = ndimage.distance_transform_edt(padded, sampling=spacing)[1:-1, 1:-1, 1:-1]
+    # the body's edge lies half a voxel outside the outermost voxel centres
+    shell = body & (depth - 0.5 * spacing.min() <= skin_mm)
+    outermost = body & ~ndimage.binary_erosion(padded, iterations=1)[1:-1, 1:-1, 1:-1]
+    return shell | outermost
+
+
+def _skin(body, affine, params):
+    return skin_shell(body, affine, params.skin_mm, beyond_view(body))
+
+
+def _n4(vol: Volume, mask: np.ndarray, *, shrink: int = 6) -> np.ndarray:
+    """N4 bias-field corrected copy of a scalar volume (SimpleITK).
+
+    The field is fitted on a grid ``shrink`` times coarser (it is smooth) and interpolated back,
+    which keeps the correction to a few seconds for a whole-body scan.
+    """
+    import SimpleITK as sitk
+
+    from .io._volumes import _itk_image
+
+    data = np.asarray(vol.data, np.float32)
+    factor = [max(1, min(shrink, n // 16)) for n in data.shape]
+    small = data[::factor[0], ::factor[1], ::factor[2]]
+    small_mask = mask[::factor[0], ::factor[1], ::factor[2]]
+    affine = vol.affine.copy()
+    affine[:3, :3] = affine[:3, :3] * np.asarray(factor, dtype=float)
+    image = sitk.Cast(_itk_image(Volume(np.ascontiguousarray(small), affine), "n4.nii"),
+                      sitk.sitkFloat32)
+    mask_img = _itk_image(Volume(np.ascontiguousarray(small_mask).astype(np.uint8), affine),
+                          "mask.nii")
+    mask_img.CopyInformation(image)
+    n4 = sitk.N4BiasFieldCorrectionImageFilter()
+    n4.SetMaximumNumberOfIterations([30, 20, 10])
+    n4.Execute(image, mask_img)
+    log_field = sitk.GetArrayFromImage(n4.GetLogBiasFieldAsImage(image)).transpose(2, 1, 0)
+    coords = np.meshgrid(*[np.arange(n) / f for n, f in zip(data.shape, factor)],
+                         indexing="ij", sparse=True)
+    full = ndimage.map_coordinates(log_field.astype(np.float32),
+                                   np.broadcast_arrays(*coords), order=1, mode="nearest")
+    return data / np.exp(full).astype(np.float32)
+
+
+def _mr_levels(signal: np.ndarray) -> tuple[float, float]:
+    """Body threshold and air level of a magnitude MR image.
+
+    On a log-intensity histogram, air (noise, or zeros where the scanner masks it) is the
+    lowest mode; the threshold is the deepest valley between it and the next mode of tissue.
+    This holds when soft tissue is dark (fat-weighted sequences) and when the field of view
+    holds little air. Without a separate air mode, Otsu's threshold on log intensity is used.
+    """
+    from skimage.filters import threshold_otsu
+
+    sample = np.maximum(signal[::2, ::2, ::2].ravel(), 0)
+    logs = np.log1p(sample)
+    hist, edges = np.histogram(logs, bins=160)
+    hist = np.pad(ndimage.gaussian_filter1d(hist.astype(float), 2.0, mode="constant"), 1)
+    centers = np.pad(0.5 * (edges[1:] + edges[:-1]), 1, mode="edge")
+    tall = hist.max() * 0.01
+    peaks = [i for i in range(1, len(hist) - 1)
+             if hist[i] >= hist[i - 1] and hist[i] > hist[i + 1] and hist[i] > tall]
+    t = None
+    if len(peaks) >= 2:
+        first = peaks[0]
+        second = max(peaks[1:], key=lambda i: hist[i])  # the main tissue mode
+        valley = first + int(np.argmin(hist[first:second + 1]))
+        if hist[valley] < 0.5 * min(hist[first], hist[second]):
+            t = float(np.expm1(centers[valley]))
+    if t is None:
+        t = float(np.expm1(threshold_otsu(logs)))
+    return t, t
+
+
+def _subcutaneous(skin: np.ndarray, fat: np.ndarray, affine, max_depth_mm: float) -> np.ndarray:
+    forest = fat_forest(skin, fat, affine, params=ForestParams(max_depth_mm=max_depth_mm))
+    out = np.zeros(skin.shape, dtype=bool)
+    out.flat[forest.fat_index] = True
+    return out
+
+
+def _assemble(body, skin, fat, soft, affine, params) -> np.ndarray:
+    from skimage.morphology import remove_small_holes
+
+    voxel_ml = float(np.prod(voxel_sizes(affine))) / 1000.0
+    # specks of noise inside the fat are fat (holes under 0.5 ml)
+    fat = remove_small_holes(fat & body, max(int(0.5 / voxel_ml), 1))
+    # the wall is soft tissue away from the skin: partial-volume voxels under the skin must not
+    # let the closing bridge the subcutaneous fat itself
+    under_skin = ndimage.binary_dilation(skin, iterations=2) & ~skin
+    cavity = _cavity(soft & body & ~skin & ~under_skin & ~fat, affine, params.wall_gap_mm / 2)
+    subq = _subcutaneous(skin, fat & ~skin & ~cavity, affine, params.max_fat_depth_mm)
+    labels = np.zeros(body.shape, np.uint8)
+    labels[body] = INNER_BODY
+    labels[subq] = SUBCUTANEOUS_FAT
+    labels[skin] = SKIN
+    inner = labels == INNER_BODY
+    if inner.any():
+        spacing = voxel_sizes(affine)
+        padded = np.pad(inner, 1, mode="edge")
+        depth = ndimage.distance_transform_edt(padded, sampling=spacing)[1:-1, 1:-1, 1:-1]
+        labels[inner & soft & (depth <= params.muscle_depth_mm)] = MUSCLE
+    return labels
+
+
+# --------------------------------------------------------------------------------------------
+# the three contrasts
+# --------------------------------------------------------------------------------------------
+def _mr_body(signal: np.ndarray, raw: np.ndarray, affine, params) -> np.ndarray:
+    t_body, t_air = _mr_levels(signal)
+    frame = signal > t_air  # the image border where tissue, not air, is cut off
+    body = body_mask(signal > t_body, affine, opening_mm=params.opening_mm,
+                     min_part_ml=params.min_part_ml, frame=frame)
+    return _fill_holes(refine_edge(body, raw), _slice_axis(affine), frame=frame)
+
+
+def _fat_threshold(values: np.ndarray) -> float:
+    """Halfway between the muscle and the fat peaks of the body's T1 histogram, where a voxel
+    half muscle and half fat (one on the fascia) falls. The fat peak is the mode of the upper
+    class of a three-class Otsu split; the muscle peak is the mode between 0.15 and 0.6 of it
+    (muscle reads about a third of fat on T1)."""
+    from skimage.filters import threshold_multiotsu
+
+    def mode(chosen):
+        hist, edges = np.histogram(chosen, bins=64)
+        i = int(np.argmax(ndimage.gaussian_filter1d(hist.astype(float), 1.5)))
+        return 0.5 * (edges[i] + edges[i + 1])
+
+    t_high = threshold_multiotsu(values, classes=3)[1]
+    bright = values[values > t_high]
+    if bright.size < 10:
+        return float(t_high)
+    fat = mode(bright)
+    soft = values[(values > 0.15 * fat) & (values < 0.6 * fat)]
+    if soft.size < 10:
+        return float(t_high)
+    return float(0.5 * (mode(soft) + fat))
+
+
+def _segment_t1(vol: Volume, params: SegmentParams) -> np.ndarray:
+    from skimage.filters import threshold_multiotsu
+
+    raw = np.asarray(vol.data, np.float32)
+    signal = ndimage.gaussian_filter(raw, 0.6)
+    body = _mr_body(signal, raw, vol.affine, params)
+    if params.bias_correction:
+        raw = _n4(vol, body)
+        signal = ndimage.gaussian_filter(raw, 0.6)
+        # the body is found; its edge is placed again on the corrected signal
+        body = _fill_holes(refine_edge(body, raw), _slice_axis(vol.affine),
+                           frame=signal > _mr_levels(signal)[1])
+    values = signal[body]
+    if params.fat_threshold is not None:
+        t_fat = float(params.fat_threshold)
+    else:
+        t_fat = _fat_threshold(values[:: max(1, values.size // 400000)])
+    skin = _skin(body, vol.affine, params)
+    # soft tissue (muscle, organs) reads 0.12 to ~0.6 of fat on T1; darker is bone, air, fluid
+    fat_level = float(np.median(values[values > t_fat])) if (values > t_fat).any() else t_fat
+    soft = (signal > 0.12 * fat_level) & (signal <= t_fat)
+    return _assemble(body, skin, signal > t_fat, soft, vol.affine, params)
+
+
+def _segment_fat_image(vol: Volume, params: SegmentParams) -> np.ndarray:
+    from skimage.filters import threshold_otsu
+
+    raw = np.asarray(vol.data, np.float32)
+    signal = ndimage.gaussian_filter(raw, 0.6)
+    body = _mr_body(signal, raw, vol.affine, params)
+    if params.bias_correction:
+        raw = _n4(vol, body)
+        signal = ndimage.gaussian_filter(raw, 0.6)
+    values = signal[body]
+    t_fat = float(params.fat_threshold) if params.fat_threshold is not None else \
+        float(threshold_otsu(values[:: max(1, values.size // 400000)]))
+    fat = body & (signal > t_fat)
+    # the skin: the outer shell, and the dark tissue from the edge to the fat beneath it
+    beyond = beyond_view(body)
+    shell = skin_shell(body, vol.affine, params.skin_mm, beyond)
+    edge = body & ~ndimage.binary_erosion(np.pad(body | beyond, 1, mode="edge"))[1:-1, 1:-1,
+                                                                              1:-1]
+    dermis = fat_forest(edge, body & ~fat, vol.affine,
+                        params=ForestParams(max_depth_mm=params.dermis_mm))
+    skin = shell.copy()
+    skin.flat[dermis.fat_index] = True
+    skin &= ~fat
+    return _assemble(body, skin, fat, body & ~fat, vol.affine, params)
+
+
+def _segment_dixon(fat_img: Volume, water_img: Volume, params: SegmentParams) -> np.ndarray:
+    if not fat_img.same_grid(water_img):
+        raise ValueError("Dixon fat and water images must be on the same grid")
+    f = ndimage.gaussian_filter(np.asarray(fat_img.data, np.float32), 0.6)
+    w = ndimage.gaussian_filter(np.asarray(water_img.data, np.float32), 0.6)
+    signal = f + w
+    raw = np.asarray(fat_img.data, np.float32) + np.asarray(water_img.data, np.float32)
+    body = _mr_body(signal, raw, fat_img.affine, params)
+    fraction = f / np.maximum(signal, 1e-6)  # the bias field cancels in the ratio
+    tissue = signal > _mr_levels(signal)[0]
+    skin = _skin(body, fat_img.affine, params)
+    fat = tissue & (fraction > params.fat_fraction)
+    soft = tissue & (fraction < params.muscle_fraction)
+    return _assemble(body, skin, fat, soft, fat_img.affine, params)
+
+
+def _segment_ct(ct: Volume, params: SegmentParams) -> np.ndarray:
+    raw = np.asarray(ct.data, np.float32)
+    hu = ndimage.gaussian_filter(raw, 0.7)
+    frame = hu > -500.0
+    body = body_mask(hu > params.ct_body_hu, ct.affine, opening_mm=params.opening_mm,
+                     min_part_ml=params.min_part_ml, frame=frame)
+    body = _fill_holes(refine_edge(body, raw), _slice_axis(ct.affine), frame=frame)
+    skin = _skin(body, ct.affine, params)
+    lo, hi = params.ct_fat_hu
+    fat = (hu >= lo) & (hu <= hi)
+    m_lo, m_hi = params.ct_muscle_hu
+    soft = (hu >= m_lo) & (hu <= m_hi)
+    return _assemble(body, skin, fat, soft, ct.affine, params)
+
+
+def segment(image: Volume | Mapping[str, Volume], *,
+            params: SegmentParams = SegmentParams()) -> LabelVolume:
+    """Tissue labels (background, skin, subcutaneous fat, inner body, muscle) of a scan.
+
+    Parameters
+    ----------
+    image : Volume, or mapping with ``"fat"`` and ``"water"`` Volumes for Dixon
+    params : SegmentParams
+        ``params.contrast`` says what the image is.
+
+    Returns
+    -------
+    LabelVolume
+        On the image's grid, ids and names of :data:`TISSUE_LABELS`.
+    """
+    if params.contrast == "dixon":
+        if not isinstance(image, Mapping) or not {"fat", "water"} <= set(image):
+            raise ValueError("Dixon segmentation needs a mapping with 'fat' and 'water' images")
+        ref = image["fat"]
+        data = _segment_dixon(image["fat"], image["water"], params)
+    else:
+        ref = image[params.contrast] if isinstance(image, Mapping) else image
+        if ref.n_components != 1:
+            raise ValueError(f"segmentation needs a scalar image, got {ref.n_components} "
+                             f"components")
+        data = {"t1": _segment_t1, "ct": _segment_ct, "fat": _segment_fat_image}[
+            params.contrast](ref, params)
+    return LabelVolume(data, ref.affine, TISSUE_LABELS)

@@ -1,0 +1,424 @@
+"""Fat thickness under the skin: the paper's forest of shortest paths (section 5).
+
+Every skin voxel is the root of a tree. Shortest paths run from the skin through subcutaneous fat
+voxels only, over the 26-neighbour grid with edge lengths in mm from the scan's affine (so
+anisotropic and oblique voxels are measured as they are). Each fat voxel joins the tree of its
+nearest root; a root's fat thickness is the largest distance to a voxel of its tree.
+
+The forest is computed by Dijkstra's algorithm with a bucket queue whose bucket width is the
+shortest edge length: every voxel in the current bucket is final (no path through an unsettled
+voxel can be shorter), so whole buckets are relaxed at once with array operations. The result is
+the exact Dijkstra forest, without building a graph.
+
+Two distances are kept per fat voxel: the path length along the tree (the sum of its edge
+lengths) and the straight distance to its root. A 26-neighbour path overestimates the straight
+distance by up to 8 % between the lattice directions; ``thickness_from="euclidean"`` (the default)
+measures each tree by the straight distance from its root to its farthest voxel, which is the
+thickness of a fat layer whose trees run along its normal; ``"path"`` uses the path length, as a
+literal reading of the paper.
+
+A skin voxel that roots no fat because another skin voxel lies between it and the fat (a skin
+more than one voxel thick) takes the thickness of the nearest skin voxel that does, within the
+skin layer: its fat is the same fat. A skin voxel with no fat under it gets 0.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from .volume import LabelVolume, Volume
+
+__all__ = ["ForestParams", "ThicknessForest", "fat_forest", "thickness_forest"]
+
+
+@dataclass(frozen=True)
+class ForestParams:
+    """Parameters of the shortest-path forest.
+
+    Parameters
+    ----------
+    thickness_from : {"euclidean", "path"}
+        How a tree's size is measured (see the module notes).
+    max_depth_mm : float or None
+        Fat farther than this from every root (along the paths) is left out of the forest.
+    inherit_mm : float or None
+        How far into the skin layer a skin voxel without a tree looks for one that has a tree
+        (default: 2.5 x the largest voxel spacing).
+    """
+
+    thickness_from: str = "fascia"
+    max_depth_mm: float | None = None
+    inherit_mm: float | None = None
+
+    def __post_init__(self):
+        if self.thickness_from not in ("euclidean", "path", "fascia"):
+            raise ValueError(f"thickness_from must be 'euclidean', 'path' or 'fascia', got "
+                             f"{self.thickness_from!r}")
+        for name in ("max_depth_mm", "inherit_mm"):
+            value = getattr(self, name)
+            if value is not None and not (np.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be positive, got {value!r}")
+
+
+@dataclass(frozen=True, eq=False, repr=False)
+class ThicknessForest:
+    """The forest of shortest paths from the skin through the fat, on a scan's grid.
+
+    All voxel references are flat indices into the grid (``np.ravel_multi_index`` of ``ijk``,
+    C order).
+
+    Attributes
+    ----------
+    shape, affine : the grid
+    fat_index : (F,) int64, the fat voxels reached from the skin (sorted)
+    root : (F,) int64, each fat voxel's root skin voxel
+    predecessor : (F,) int64, the previous voxel on its path (a fat voxel, or the root)
+    path_mm : (F,) float64, path length from the root along the tree
+    straight_mm : (F,) float64, straight distance to the root
+    skin_index : (K,) int64, every skin voxel (sorted)
+    thickness_mm : (K,) float64, fat thickness under each skin voxel (0 where there is none)
+    rooted : (K,) bool, whether the skin voxel roots a tree of its own
+    params : ForestParams
+    """
+
+    shape: tuple[int, int, int]
+    affine: NDArray[np.float64]
+    fat_index: NDArray[np.int64]
+    root: NDArray[np.int64]
+    predecessor: NDArray[np.int64]
+    path_mm: NDArray[np.float64]
+    straight_mm: NDArray[np.float64]
+    skin_index: NDArray[np.int64]
+    thickness_mm: NDArray[np.float64]
+    rooted: NDArray[np.bool_]
+    params: ForestParams = field(default_factory=ForestParams)
+
+    def __post_init__(self):
+        for name in ("fat_index", "root", "predecessor", "path_mm", "straight_mm", "skin_index",
+                     "thickness_mm", "rooted"):
+            arr = np.asarray(getattr(self, name)).view()
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+
+    @property
+    def n_fat(self) -> int:
+        return len(self.fat_index)
+
+    @property
+    def n_skin(self) -> int:
+        return len(self.skin_index)
+
+    def skin_ijk(self) -> NDArray[np.int64]:
+        return np.column_stack(np.unravel_index(self.skin_index, self.shape))
+
+    def skin_points_ras(self) -> NDArray[np.float64]:
+        """RAS mm of every skin voxel centre, shape (K, 3)."""
+        ijk = self.skin_ijk().astype(float)
+        return ijk @ self.affine[:3, :3].T + self.affine[:3, 3]
+
+    def thickness_volume(self) -> Volume:
+        """Fat thickness (mm) at every skin voxel, 0 elsewhere, on the scan's grid."""
+        data = np.zeros(int(np.prod(self.shape)), np.float32)
+        data[self.skin_index] = self.thickness_mm
+        return Volume(data.reshape(self.shape), self.affine)
+
+    def depth_volume(self, *, kind: str = "path") -> Volume:
+        """Distance from the skin (mm) at every fat voxel of the forest, 0 elsewhere."""
+        values = {"path": self.path_mm, "straight": self.straight_mm}[kind]
+        data = np.zeros(int(np.prod(self.shape)), np.float32)
+        data[self.fat_index] = values
+        return Volume(data.reshape(self.shape), self.affine)
+
+    def root_volume(self) -> Volume:
+        """Each forest voxel's root (flat skin index), -1 elsewhere: the trees, for display."""
+        data = np.full(int(np.prod(self.shape)), -1, np.int64)
+        data[self.fat_index] = self.root
+        data[self.skin_index] = self.skin_index
+        return Volume(data.reshape(self.shape), self.affine)
+
+    def tree(self, skin_voxel: int) -> NDArray[np.int64]:
+        """Flat indices of the fat voxels in the tree of a skin voxel."""
+        return self.fat_index[self.root == skin_voxel]
+
+    def path(self, fat_voxel: int) -> list[int]:
+        """The voxels from a fat voxel back to its root (flat indices, root last)."""
+        out = [int(fat_voxel)]
+        where = np.searchsorted(self.fat_index, fat_voxel)
+        if where >= self.n_fat or self.fat_index[where] != fat_voxel:
+            raise KeyError(f"voxel {fat_voxel} is not in the forest")
+        while True:
+            prev = int(self.predecessor[where])
+            out.append(prev)
+            where = np.searchsorted(self.fat_index, prev)
+            if where >= self.n_fat or self.fat_index[where] != prev:
+                return out  # reached the root
+
+    def __repr__(self) -> str:
+        t = self.thickness_mm[self.thickness_mm > 0]
+        stats = (f"median {np.median(t):.1f} mm, max {t.max():.1f} mm" if t.size else "no fat")
+        return (f"ThicknessForest({self.n_skin} skin voxels, {self.n_fat} fat voxels, "
+                f"{int(self.rooted.sum())} trees; thickness {stats})")
+
+
+def _offsets(affine: NDArray) -> tuple[NDArray, NDArray]:
+    steps = np.array([d for d in itertools.product((-1, 0, 1), repeat=3) if any(d)])
+    lengths = np.linalg.norm(steps @ np.asarray(affine)[:3, :3].T, axis=1)
+    return steps, lengths
+
+
+def fat_forest(skin: NDArray[np.bool_], fat: NDArray[np.bool_], affine, *,
+               params: ForestParams = ForestParams()) -> ThicknessForest:  # noqa: C901
+    """The shortest-path forest from ``skin`` voxels through ``fat`` voxels.
+
+    Parameters
+    ----------
+    skin, fat : (I, J, K) bool arrays
+        Roots and the voxels paths may cross. A voxel in both counts as skin.
+    affine : (4, 4) array
+        The grid's voxel-to-RAS affine: edge lengths are ``|A @ step|`` in mm.
+    params : ForestParams
+
+    Returns
+    -------
+    ThicknessForest
+    """
+    skin = np.asarray(skin, dtype=bool)
+    fat = np.asarray(fat, dtype=bool) & ~skin
+    if skin.shape != fat.shape or skin.ndim != 3:
+        raise ValueError(f"skin and fat must be 3-D masks of one shape, got {skin.shape} and "
+                         f"{fat.shape}")
+    affine = np.asarray(affine, dtype=np.float64)
+    shape = skin.shape
+    skin_index = np.flatnonzero(skin)
+    fat_all = np.flatnonzero(fat)
+    n_roots, n_fat = len(skin_index), len(fat_all)
+    steps, lengths = _offsets(affine)
+    delta = float(lengths.min())
+    limit = np.inf if params.max_depth_mm is None else float(params.max_depth_mm)
+
+    # padded grid: a one-voxel margin means no neighbour ever wraps around an edge
+    padded = tuple(n + 2 for n in shape)
+    strides = np.array([padded[1] * padded[2], padded[2], 1], dtype=np.int64)
+
+    def to_padded(flat):
+        ijk = np.unravel_index(flat, shape)
+        return (ijk[0] + 1) * strides[0] + (ijk[1] + 1) * strides[1] + (ijk[2] + 1)
+
+    node_pos = np.concatenate([to_padded(skin_index), to_padded(fat_all)])
+    lookup = np.full(int(np.prod(padded)), -1, dtype=np.int32 if n_roots + n_fat < 2**31
+                     else np.int64)
+    lookup[node_pos[n_roots:]] = np.arange(n_roots, n_roots + n_fat)  # only fat is entered
+    offsets = steps @ strides
+
+    dist = np.full(n_roots + n_fat, np.inf)
+    dist[:n_roots] = 0.0
+    root = np.full(n_roots + n_fat, -1, dtype=np.int64)
+    root[:n_roots] = np.arange(n_roots)
+    pred = np.full(n_roots + n_fat, -1, dtype=np.int64)
+    is_open = np.zeros(n_roots + n_fat, dtype=bool)
+    is_open[:n_roots] = True
+    open_nodes = np.arange(n_roots)
+    bucket_end = delta * (1 - 1e-9)
+
+    while open_nodes.size:
+        d_open = dist[open_nodes]
+        in_band = d_open < bucket_end
+        if not in_band.any():
+            bucket_end = float(d_open.min()) + delta * (1 - 1e-9)
+            continue
+        band = open_nodes[in_band]
+        open_nodes = open_nodes[~in_band]
+        is_open[band] = False
+        pos = node_pos[band]
+        d_band = dist[band]
+        updated = []
+        for off, w in zip(offsets, lengths):
+            nb = lookup[pos + off]
+            ok = nb >= 0
+            if not ok.any():
+                continue
+            tgt = nb[ok]
+            cand = d_band[ok] + w
+            better = (cand < dist[tgt]) & (cand <= limit)
+            if not better.any():
+                continue
+            tgt = tgt[better]
+            src = band[ok][better]
+            dist[tgt] = cand[better]
+            root[tgt] = root[src]
+            pred[tgt] = src
+            updated.append(tgt)
+        if updated:
+            new = np.unique(np.concatenate(updated))
+            new = new[~is_open[new]]
+            is_open[new] = True
+            open_nodes = np.concatenate([open_nodes, new])
+        bucket_end += delta
+
+    reached = np.flatnonzero(np.isfinite(dist[n_roots:])) + n_roots
+    fat_index = fat_all[reached - n_roots]
+    root_local = root[reached]
+    pred_local = pred[reached]
+    all_flat = np.concatenate([skin_index, fat_all])
+    pred_flat = all_flat[pred_local]
+    root_flat = skin_index[root_local]
+    path_mm = dist[reached]
+    ijk_fat = np.column_stack(np.unravel_index(fat_index, shape))
+    ijk_root = np.column_stack(np.unravel_index(root_flat, shape))
+    straight = np.linalg.norm((ijk_fat - ijk_root) @ affine[:3, :3].T, axis=1)
+
+    rooted = np.zeros(n_roots, dtype=bool)
+    rooted[root_local] = True
+    # a tree is complete when it reaches the fascia: one of its voxels touches inner tissue
+    interface = _fascia_interface(fat_index, skin, fat, shape, affine)
+    complete = np.zeros(n_roots, dtype=bool)
+    complete[root_local[interface[0]]] = True
+    thickness = np.zeros(n_roots)
+    if params.thickness_from == "fascia":
+        thickness, complete = _to_fascia(root_local, straight, interface, rooted, fat_index,
+                                         skin_index, shape, affine)
+    elif len(root_local):
+        np.maximum.at(thickness, root_local,
+                      straight if params.thickness_from == "euclidean" else path_mm)
+    thickness = _from_complete_trees(thickness, rooted, complete, skin_index, shape, affine,
+                                     params)
+    return ThicknessForest(shape, affine, fat_index, root_flat, pred_flat, path_mm, straight,
+                           skin_index, thickness, rooted, params)
+
+
+#: a fascia voxel lies at least this share of its tree's depth below the root
+_DEEP_SHARE = 0.6
+#: fascia interface points averaged per root
+_K_NEAREST = 24
+
+
+def _to_fascia(root_local, straight, fascia, rooted, fat_index, skin_index, shape, affine):
+    """Distance from each root to the fascia.
+
+    The fascia is where fat meets the tissue under it: the midpoints between fascia voxels and
+    their inner face neighbours. A root's thickness is the mean distance to the nearest of
+    these points that belong to its own tree or to trees rooted close by (under a curved skin
+    the perpendicular foot often falls in a neighbour's tree), less half a voxel on the skin's
+    side (the root's centre lies that far above the skin-fat interface, on average). Points high
+    in their tree are specks of non-fat inside the layer, not the fascia, and are ignored.
+
+    Returns the thickness per skin voxel and which roots were measured so; the others keep the
+    depth of their own tree, to be filled in from their neighbours.
+    """
+    from scipy.spatial import cKDTree
+
+    fascia_voxel, mid_ijk = fascia
+    n_roots = len(skin_index)
+    out = np.zeros(n_roots)
+    deepest = np.zeros(n_roots)
+    np.maximum.at(deepest, root_local, straight)
+    out[rooted] = deepest[rooted]
+    measured = np.zeros(n_roots, dtype=bool)
+    keep = straight[fascia_voxel] >= _DEEP_SHARE * deepest[root_local[fascia_voxel]]
+    fascia_voxel, mid_ijk = fascia_voxel[keep], mid_ijk[keep]
+    if not len(fascia_voxel):
+        return out, measured
+    m = affine[:3, :3]
+    spacing = np.linalg.norm(m, axis=0)
+    points = mid_ijk @ m.T
+    point_root = root_local[fascia_voxel]
+    skin_xyz = np.column_stack(np.unravel_index(skin_index, shape)).astype(float) @ m.T
+    roots = np.flatnonzero(rooted)
+    k = min(_K_NEAREST, len(points))
+    dist, idx = cKDTree(points).query(skin_xyz[roots], k=k)
+    if k == 1:
+        dist, idx = dist[:, None], idx[:, None]
+    lateral = np.linalg.norm(skin_xyz[point_root[idx]] - skin_xyz[roots][:, None, :], axis=2)
+    ok = (lateral <= np.maximum(4.0 * spacing.max(), 0.5 * dist)) & \
+        (dist >= _DEEP_SHARE * deepest[roots][:, None])
+    count = ok.sum(axis=1)
+    found = count > 0
+    mean = np.where(found, (dist * ok).sum(axis=1) / np.maximum(count, 1), 0.0)
+    # half a voxel along the direction to the fascia, on the skin's side
+    nearest = points[idx[:, 0]] - skin_xyz[roots]
+    unit = nearest / np.maximum(np.linalg.norm(nearest, axis=1, keepdims=True), 1e-12)
+    unit_ijk = unit @ np.linalg.inv(m).T * spacing
+    unit_ijk /= np.maximum(np.linalg.norm(unit_ijk, axis=1, keepdims=True), 1e-12)
+    half = 0.5 * (unit_ijk ** 2 @ spacing)
+    out[roots[found]] = np.maximum(mean[found] - half[found], 0.0)
+    measured[roots[found]] = True
+    return out, measured
+
+
+def _fascia_interface(fat_index, skin, fat, shape, affine, min_ml: float = 2.0):
+    """The fat voxels that touch the tissue under the fascia, and the interface midpoints.
+
+    Returns ``(voxel, midpoint_ijk)``: for every face where a fat voxel meets a voxel that is
+    neither fat nor skin and lies in a large region of such voxels (the tissue under the fascia,
+    not a speck of noise enclosed by the fat), the fat voxel's position in ``fat_index`` and
+    the face centre in (fractional) voxel indices.
+    """
+    from scipy import ndimage
+
+    inner = ~(skin | fat)
+    labels, n = ndimage.label(inner)
+    if n > 1:
+        voxel_ml = 1e-3 * abs(np.linalg.det(np.asarray(affine)[:3, :3]))
+        sizes = np.bincount(labels.ravel()) * voxel_ml
+        big = sizes >= min_ml
+        big[0] = False
+        inner = big[labels]
+    ijk = np.unravel_index(fat_index, shape)
+    voxels, mids = [], []
+    for axis in range(3):
+        for step in (-1, 1):
+            nb = list(ijk)
+            nb[axis] = nb[axis] + step
+            inside = np.flatnonzero((nb[axis] >= 0) & (nb[axis] < shape[axis]))
+            hit = inside[inner[tuple(c[inside] for c in nb)]]
+            mid = np.column_stack([c[hit] for c in ijk]).astype(float)
+            mid[:, axis] += 0.5 * step
+            voxels.append(hit)
+            mids.append(mid)
+    return np.concatenate(voxels), np.vstack(mids)
+
+
+def _from_complete_trees(thickness, rooted, complete, skin_index, shape, affine, params):
+    """Fill in the skin voxels that have no complete tree of their own.
+
+    A root whose tree does not reach the fascia (its fat column was shared out among the trees
+    of its neighbours, as happens under a convex skin, where columns converge) takes the
+    thickness of the nearest complete tree's root within ``4 x`` the largest spacing; then a skin
+    voxel that roots no tree (deeper skin voxels stand between it and the fat) takes the value
+    of the nearest rooted skin voxel within ``inherit_mm``, the skin layer. Skin voxels with no
+    fat under them keep 0.
+    """
+    from scipy.spatial import cKDTree
+
+    spacing = np.linalg.norm(affine[:3, :3], axis=0)
+    reach = params.inherit_mm if params.inherit_mm is not None else 2.5 * spacing.max()
+    ijk = np.column_stack(np.unravel_index(skin_index, shape)).astype(float)
+    xyz = ijk @ affine[:3, :3].T
+    out = thickness.copy()
+
+    def take(takers, donors, bound):
+        if not takers.size or not donors.size:
+            return
+        dist, idx = cKDTree(xyz[donors]).query(xyz[takers], k=1, distance_upper_bound=bound)
+        ok = np.isfinite(dist)
+        out[takers[ok]] = out[donors[idx[ok]]]
+
+    pending = np.flatnonzero(rooted & ~complete)
+    donors = np.flatnonzero(complete)
+    for radius in (2.0, 4.0, 8.0, 16.0):  # nearest complete tree, looking farther each time
+        if not pending.size:
+            break
+        before = out[pending].copy()
+        take(pending, donors, radius * spacing.max())
+        pending = pending[out[pending] == before]
+    take(np.flatnonzero(~rooted), np.flatnonzero(rooted), reach)
+    return out
+
+
+def thickness_forest(labels: LabelVolume, *, skin: str = "skin", fat: str = "subcutaneous_fat",
+                     params: ForestParams = ForestParams()) -> ThicknessForest:
+    """The forest from a tissue label map (e.g. the output of :func:`mri_anatomy.segment`)."""
+    return fat_forest(labels.mask(skin), labels.mask(fat), labels.affine, params=params)
