@@ -268,9 +268,18 @@ def skin_shell(body: np.ndarray, affine, skin_mm: float,
     strip ``beyond`` the view) it is taken to continue, so cut faces get no skin."""
     spacing = voxel_sizes(affine)
     padded = np.pad(body if beyond is None else body | beyond, 1, mode="edge")
-    depth = ndimage.distance_transform_edt(padded, sampling=spacing)[1:-1, 1:-1, 1:-1]
-    # the body's edge lies half a voxel outside the outermost voxel centres
-    shell = body & (depth - 0.5 * spacing.min() <= skin_mm)
+    distance = ndimage.distance_transform_edt(padded, sampling=spacing)
+    depth = distance[1:-1, 1:-1, 1:-1]
+    near = body & (depth <= skin_mm + spacing.max())
+    # the body's edge lies between the outermost voxel centres and the air's: on average half
+    # a lattice step outside them, the step being the largest projection of a voxel edge on the
+    # surface's normal (a voxel edge for an axis-aligned surface, less for an oblique one)
+    grad = np.stack(np.gradient(distance, *spacing))[:, 1:-1, 1:-1, 1:-1][:, near]
+    unit = grad / np.maximum(np.linalg.norm(grad, axis=0), 1e-9)
+    axes = np.asarray(affine, dtype=float)[:3, :3] / spacing
+    step = np.max(np.abs(unit.T @ axes) * spacing, axis=1)
+    shell = np.zeros(body.shape, dtype=bool)
+    shell[near] = depth[near] - 0.5 * step <= skin_mm
     outermost = body & ~ndimage.binary_erosion(padded, iterations=1)[1:-1, 1:-1, 1:-1]
     return shell | outermost
 
@@ -353,7 +362,7 @@ def _assemble(body, skin, fat, soft, affine, params) -> np.ndarray:
 
     voxel_ml = float(np.prod(voxel_sizes(affine))) / 1000.0
     # specks of noise inside the fat are fat (holes under 0.5 ml)
-    fat = remove_small_holes(fat & body, max(int(0.5 / voxel_ml), 1))
+    fat = remove_small_holes(fat & body, max_size=max(int(0.5 / voxel_ml), 1))
     # the wall is soft tissue away from the skin: partial-volume voxels under the skin must not
     # let the closing bridge the subcutaneous fat itself
     under_skin = ndimage.binary_dilation(skin, iterations=2) & ~skin

@@ -310,7 +310,7 @@ def _to_fascia(root_local, straight, fascia, rooted, fat_index, skin_index, shap
     """
     from scipy.spatial import cKDTree
 
-    fascia_voxel, mid_ijk = fascia
+    fascia_voxel, mid_ijk, face_ijk = fascia
     n_roots = len(skin_index)
     out = np.zeros(n_roots)
     deepest = np.zeros(n_roots)
@@ -318,12 +318,14 @@ def _to_fascia(root_local, straight, fascia, rooted, fat_index, skin_index, shap
     out[rooted] = deepest[rooted]
     measured = np.zeros(n_roots, dtype=bool)
     keep = straight[fascia_voxel] >= _DEEP_SHARE * deepest[root_local[fascia_voxel]]
-    fascia_voxel, mid_ijk = fascia_voxel[keep], mid_ijk[keep]
+    fascia_voxel, mid_ijk, face_ijk = fascia_voxel[keep], mid_ijk[keep], face_ijk[keep]
     if not len(fascia_voxel):
         return out, measured
     m = affine[:3, :3]
     spacing = np.linalg.norm(m, axis=0)
     points = mid_ijk @ m.T
+    faces = face_ijk @ m.T
+    faces /= np.linalg.norm(faces, axis=1, keepdims=True)
     point_root = root_local[fascia_voxel]
     skin_xyz = np.column_stack(np.unravel_index(skin_index, shape)).astype(float) @ m.T
     roots = np.flatnonzero(rooted)
@@ -332,17 +334,30 @@ def _to_fascia(root_local, straight, fascia, rooted, fat_index, skin_index, shap
     if k == 1:
         dist, idx = dist[:, None], idx[:, None]
     lateral = np.linalg.norm(skin_xyz[point_root[idx]] - skin_xyz[roots][:, None, :], axis=2)
-    ok = (lateral <= np.maximum(4.0 * spacing.max(), 0.5 * dist)) & \
+    # faces seen from the root: the floor of the layer, not a side wall where the fat ends
+    rel = points[idx] - skin_xyz[roots][:, None, :]
+    facing = np.einsum("nkc,nkc->nk", rel, faces[idx]) > 0.3 * dist
+    ok = (lateral <= np.maximum(4.0 * spacing.max(), 0.5 * dist)) & facing & \
         (dist >= _DEEP_SHARE * deepest[roots][:, None])
     count = ok.sum(axis=1)
     found = count > 0
     mean = np.where(found, (dist * ok).sum(axis=1) / np.maximum(count, 1), 0.0)
+    # the fascia near each root as a plane fitted to its points: the distance to that plane
+    weight = ok / np.maximum(count, 1)[:, None]
+    centre = np.einsum("nk,nkc->nc", weight, rel)
+    dev = (rel - centre[:, None, :]) * np.sqrt(weight)[:, :, None]
+    _, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", dev, dev))
+    normal = vectors[:, :, 0]
+    planar = count >= 6
+    to_plane = np.abs(np.einsum("nc,nc->n", centre, normal))
+    mean = np.where(planar, to_plane, mean)
     # half a voxel along the direction to the fascia, on the skin's side
-    nearest = points[idx[:, 0]] - skin_xyz[roots]
+    nearest = np.where(planar[:, None], normal, points[idx[:, 0]] - skin_xyz[roots])
     unit = nearest / np.maximum(np.linalg.norm(nearest, axis=1, keepdims=True), 1e-12)
-    unit_ijk = unit @ np.linalg.inv(m).T * spacing
-    unit_ijk /= np.maximum(np.linalg.norm(unit_ijk, axis=1, keepdims=True), 1e-12)
-    half = 0.5 * (unit_ijk ** 2 @ spacing)
+    # voxel centres step through the layer by the largest projection of a voxel edge on its
+    # normal; a root's centre lies on average half such a step above the skin-fat interface
+    axes = m / spacing  # unit voxel axes in world coordinates
+    half = 0.5 * np.max(np.abs(unit @ axes) * spacing, axis=1)
     out[roots[found]] = np.maximum(mean[found] - half[found], 0.0)
     measured[roots[found]] = True
     return out, measured
@@ -351,10 +366,11 @@ def _to_fascia(root_local, straight, fascia, rooted, fat_index, skin_index, shap
 def _fascia_interface(fat_index, skin, fat, shape, affine, min_ml: float = 2.0):
     """The fat voxels that touch the tissue under the fascia, and the interface midpoints.
 
-    Returns ``(voxel, midpoint_ijk)``: for every face where a fat voxel meets a voxel that is
-    neither fat nor skin and lies in a large region of such voxels (the tissue under the fascia,
-    not a speck of noise enclosed by the fat), the fat voxel's position in ``fat_index`` and
-    the face centre in (fractional) voxel indices.
+    Returns ``(voxel, midpoint_ijk, face_ijk)``: for every face where a fat voxel meets a voxel
+    that is neither fat nor skin and lies in a large region of such voxels (the tissue under
+    the fascia, not a speck of noise enclosed by the fat), the fat voxel's position in
+    ``fat_index``, the face centre in (fractional) voxel indices, and the step from the fat
+    voxel through that face.
     """
     from scipy import ndimage
 
@@ -367,7 +383,7 @@ def _fascia_interface(fat_index, skin, fat, shape, affine, min_ml: float = 2.0):
         big[0] = False
         inner = big[labels]
     ijk = np.unravel_index(fat_index, shape)
-    voxels, mids = [], []
+    voxels, mids, faces = [], [], []
     for axis in range(3):
         for step in (-1, 1):
             nb = list(ijk)
@@ -376,9 +392,12 @@ def _fascia_interface(fat_index, skin, fat, shape, affine, min_ml: float = 2.0):
             hit = inside[inner[tuple(c[inside] for c in nb)]]
             mid = np.column_stack([c[hit] for c in ijk]).astype(float)
             mid[:, axis] += 0.5 * step
+            face = np.zeros((len(hit), 3))
+            face[:, axis] = step
             voxels.append(hit)
             mids.append(mid)
-    return np.concatenate(voxels), np.vstack(mids)
+            faces.append(face)
+    return np.concatenate(voxels), np.vstack(mids), np.vstack(faces)
 
 
 def _from_complete_trees(thickness, rooted, complete, skin_index, shape, affine, params):

@@ -1,0 +1,145 @@
+"""Skin and fat segmentation and fat thickness, measured against truth.
+
+Phantom subjects (T1 with noise and a bias field, Dixon, CT) at 1 mm isotropic and 1 x 1 x 3 mm;
+real scans from ../shared/data when present.
+"""
+
+import numpy as np
+import pytest
+
+import mri_anatomy as ma
+from mri_anatomy.phantom import PhantomParams, ScanParams, make_subject
+from mri_anatomy.segment import SegmentParams, segment
+from mri_anatomy.thickness import thickness_forest
+from tests.conftest import data_path
+
+GRIDS = {"1mm": ((1.0, 1.0, 1.0), (440, 320, 20)), "1x1x3mm": ((1.0, 1.0, 3.0), (440, 320, 10))}
+
+
+def dice(a, b):
+    return 2.0 * np.logical_and(a, b).sum() / (a.sum() + b.sum())
+
+
+def image_of(subject, contrast):
+    return subject.images if contrast == "dixon" else subject.image
+
+
+@pytest.fixture(scope="module")
+def subjects():
+    """Phantom scans, made once: the whole trunk cross-section is in the field of view."""
+    cache = {}
+
+    def get(preset, contrast, grid, region):
+        key = (preset, contrast, grid, region)
+        if key not in cache:
+            spacing, shape = GRIDS[grid]
+            cache[key] = make_subject(
+                PhantomParams.preset(preset, arms=False),
+                ScanParams(contrast=contrast, shape=shape, spacing_mm=spacing, region=region,
+                           noise=0.02, bias=0.2 if contrast != "ct" else 0.0, seed=5))
+        return cache[key]
+
+    return get
+
+
+CASES = [("android", "abdomen", c, g) for c in ("t1", "dixon", "ct") for g in GRIDS] + \
+    [("gynoid", "pelvis", "t1", g) for g in GRIDS]
+
+
+@pytest.mark.parametrize("preset, region, contrast, grid", CASES)
+def test_segmentation_and_thickness_against_the_phantoms_truth(subjects, preset, region,
+                                                               contrast, grid):
+    subject = subjects(preset, contrast, grid, region)
+    labels = segment(image_of(subject, contrast), params=SegmentParams(contrast=contrast))
+    truth = subject.tissue_labels().data
+    assert labels.same_grid(subject.labels)
+    assert dice(labels.data > 0, truth > 0) >= 0.95
+    assert dice(labels.data == 2, truth == 2) >= 0.95
+    forest = thickness_forest(labels)
+    true_t = subject.thickness.data.ravel()[forest.skin_index]
+    with_fat = true_t > 0  # skin points with fat under them
+    assert with_fat.mean() > 0.8
+    error = np.abs(forest.thickness_mm[with_fat] - true_t[with_fat])
+    h = max(subject.labels.spacing)
+    assert np.median(error) <= 0.5 * h, np.median(error)
+    assert np.percentile(error, 90) <= 1.5 * h, np.percentile(error, 90)
+
+
+def test_cut_faces_get_no_skin():
+    """A field of view narrower than the body: its sides and its top and bottom are cut."""
+    subject = make_subject(PhantomParams.preset("android", arms=False),
+                           ScanParams(contrast="t1", shape=(300, 300, 16),
+                                      spacing_mm=(1.0, 1.0, 2.0), region="abdomen"))
+    truth = subject.labels.data
+    assert (truth[0] > 0).any() and (truth[-1] > 0).any()  # the body touches both sides
+    labels = segment(subject.image)
+    from scipy import ndimage
+
+    skin = labels.data == 1
+    near_true_skin = ndimage.binary_dilation(truth == 1, iterations=2)
+    faces = np.zeros(skin.shape, bool)
+    faces[:2] = faces[-2:] = faces[:, :, :1] = faces[:, :, -1:] = True
+    on_faces = skin & faces
+    assert on_faces.sum() > 0  # the real skin reaches the cut faces...
+    assert (on_faces & ~near_true_skin).sum() <= 0.02 * on_faces.sum()  # ...nothing else
+    assert dice(labels.data == 2, truth == 2) >= 0.95
+
+
+def test_ct_table_is_not_body(subjects):
+    subject = subjects("android", "ct", "1x1x3mm", "abdomen")
+    ct = subject.image
+    table = (ct.data > -600) & (subject.labels.data == 0)
+    assert table.sum() > 1000, "the phantom's CT has a table"
+    labels = segment(ct, params=SegmentParams(contrast="ct"))
+    assert (labels.data[table] > 0).mean() < 0.01
+
+
+def test_segmentation_reads_the_input_and_returns_named_labels(subjects):
+    subject = subjects("android", "dixon", "1x1x3mm", "abdomen")
+    before = {k: v.data.copy() for k, v in subject.images.items()}
+    labels = segment(subject.images, params=SegmentParams(contrast="dixon"))
+    for k, v in subject.images.items():
+        np.testing.assert_array_equal(v.data, before[k])
+    assert dict(labels.names) == {0: "background", 1: "skin", 2: "subcutaneous_fat",
+                                  3: "inner_body", 4: "muscle"}
+    with pytest.raises(ValueError, match="fat.*water"):
+        segment(subject.images["fat"], params=SegmentParams(contrast="dixon"))
+    with pytest.raises(ValueError, match="contrast"):
+        SegmentParams(contrast="pet")
+    with pytest.raises(ValueError, match="skin_mm"):
+        SegmentParams(skin_mm=0)
+
+
+def test_real_ct_subcutaneous_fat_agrees_with_totalsegmentator():
+    folder = data_path("scans", "ct_abdomen_small")
+    ct = ma.load_volume(folder / "ct.nii.gz")
+    reference = ma.load_volume(folder / "tissue_subcutaneous_fat.nii.gz").data > 0
+    labels = segment(ct, params=SegmentParams(contrast="ct"))
+    assert dice(labels.data == 2, reference) >= 0.85
+    forest = thickness_forest(labels)
+    t = forest.thickness_mm[forest.thickness_mm > 0]
+    assert 3.0 < np.median(t) < 40.0
+
+
+def test_real_lumbar_mri_with_a_partial_field_of_view():
+    """A fat-weighted lumbar MRI (muscle reads almost as dark as air, so contrast='fat') whose
+    body touches the image's sides: subcutaneous fat found at the back, no skin on the cut
+    sides, thickness in a physiological range."""
+    mr = ma.load_volume(data_path("scans", "mr_lumbar_partial_fov", "mr.nii.gz"))
+    labels = segment(mr, params=SegmentParams(contrast="fat"))
+    skin = labels.data == 1
+    fat = labels.data == 2
+    # this scan is LPS: j grows towards the back
+    assert mr.axcodes[1] == "P"
+    j_skin = np.argwhere(skin)[:, 1]
+    j_fat = np.argwhere(fat)[:, 1]
+    # the skin is at the back: the cut faces (front, sides) get none, but where zero padding
+    # wider than a few voxels separates the body from the image's side
+    assert np.mean(j_skin > 0.75 * mr.shape[1]) > 0.85, "skin is at the back"
+    assert skin[:, :10].sum() <= 0.005 * skin.sum(), "no skin on the anterior cut face"
+    assert np.mean(j_fat > 0.5 * mr.shape[1]) > 0.8, "the back's subcutaneous fat"
+    assert fat.sum() * np.prod(mr.spacing) / 1000 > 100  # ml
+    forest = thickness_forest(labels)
+    t = forest.thickness_mm[forest.thickness_mm > 0]
+    assert np.percentile(t, 10) >= 2.0 and np.percentile(t, 99) <= 60.0
+    assert 10.0 < np.median(t) < 50.0
