@@ -77,7 +77,55 @@ def _parser() -> argparse.ArgumentParser:
                     help="skip the meshes and the reference manifest (faster)")
     ph.add_argument("--mesh-step", type=float, default=2.0,
                     help="grid step of the structure meshes in mm (default: 2)")
+    fm = sub.add_parser("fatmap", help="segment skin and fat in a scan and measure the fat "
+                                       "thickness under every skin voxel")
+    fm.add_argument("scan", help="NIfTI, NRRD, MetaImage or DICOM folder (for Dixon: the fat "
+                                 "image)")
+    fm.add_argument("--out", required=True, help="output folder")
+    fm.add_argument("--contrast", default="t1", choices=["t1", "dixon", "ct", "fat"],
+                    help="t1 (fat-bright MRI, default), dixon (with --water), ct, or fat "
+                         "(a fat-only image)")
+    fm.add_argument("--water", help="the Dixon water image")
+    fm.add_argument("--volume", type=int, help="for a 4-D scan, the volume to use")
+    fm.add_argument("--skin-mm", type=float, default=2.0, help="skin thickness (default 2)")
+    fm.add_argument("--no-bias-correction", dest="bias_correction", action="store_false",
+                    help="skip N4 bias-field correction (MRI)")
     return parser
+
+
+def _fatmap(args, argv) -> int:
+    from .io import load_volume
+    from .pipeline import FatmapParams, fatmap, write_fatmap
+    from .segment import SegmentParams
+
+    params = FatmapParams(segment=SegmentParams(contrast=args.contrast, skin_mm=args.skin_mm,
+                                                bias_correction=args.bias_correction))
+    image = load_volume(args.scan, volume=args.volume)
+    inputs = [args.scan]
+    if args.contrast == "dixon":
+        if not args.water:
+            raise ValueError("--contrast dixon needs --water WATER_IMAGE (the scan is the fat "
+                             "image)")
+        water = load_volume(args.water, volume=args.volume)
+        if not water.same_grid(image):
+            raise ValueError(f"{args.water}: the water image is not on the fat image's grid")
+        source = {"fat": image, "water": water}
+        inputs.append(args.water)
+    else:
+        source = image
+    result = fatmap(source, params=params)
+    files = write_fatmap(result, args.out, image=image, inputs=inputs,
+                         command=["mri-anatomy", *argv], title=f"fat thickness, {args.scan}")
+    overall = result.summary["overall"]
+    if overall.get("n"):
+        print(f"{overall['n']} skin voxels with fat: median {overall['median_mm']:.1f} mm, "
+              f"90th percentile {overall['p90_mm']:.1f} mm "
+              f"(segment {result.timings['segment_s']:.1f} s, forest "
+              f"{result.timings['forest_s']:.1f} s)")
+    else:
+        print("no subcutaneous fat found")
+    print(f"wrote {files['fatmap.json'].parent}")
+    return 0
 
 
 def _phantom(args, argv) -> int:
@@ -126,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = _parser()
     args = parser.parse_args(argv)
-    commands = {"demo": _demo, "phantom": _phantom}
+    commands = {"demo": _demo, "phantom": _phantom, "fatmap": _fatmap}
     try:
         return commands[args.command](args, argv)
     except InputError as exc:

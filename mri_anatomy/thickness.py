@@ -25,6 +25,8 @@ skin layer: its fat is the same fat. A skin voxel with no fat under it gets 0.
 from __future__ import annotations
 
 import itertools
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -207,11 +209,12 @@ def fat_forest(skin: NDArray[np.bool_], fat: NDArray[np.bool_], affine, *,
         ijk = np.unravel_index(flat, shape)
         return (ijk[0] + 1) * strides[0] + (ijk[1] + 1) * strides[1] + (ijk[2] + 1)
 
-    node_pos = np.concatenate([to_padded(skin_index), to_padded(fat_all)])
-    lookup = np.full(int(np.prod(padded)), -1, dtype=np.int32 if n_roots + n_fat < 2**31
-                     else np.int64)
+    small = int(np.prod(padded)) < 2**31 - 1 and n_roots + n_fat < 2**31 - 1
+    index_type = np.int32 if small else np.int64  # halves the memory traffic of the gathers
+    node_pos = np.concatenate([to_padded(skin_index), to_padded(fat_all)]).astype(index_type)
+    lookup = np.full(int(np.prod(padded)), -1, dtype=index_type)
     lookup[node_pos[n_roots:]] = np.arange(n_roots, n_roots + n_fat)  # only fat is entered
-    offsets = steps @ strides
+    offsets = (steps @ strides).astype(index_type)
 
     dist = np.full(n_roots + n_fat, np.inf)
     dist[:n_roots] = 0.0
@@ -223,40 +226,64 @@ def fat_forest(skin: NDArray[np.bool_], fat: NDArray[np.bool_], affine, *,
     open_nodes = np.arange(n_roots)
     bucket_end = delta * (1 - 1e-9)
 
-    while open_nodes.size:
-        d_open = dist[open_nodes]
-        in_band = d_open < bucket_end
-        if not in_band.any():
-            bucket_end = float(d_open.min()) + delta * (1 - 1e-9)
-            continue
-        band = open_nodes[in_band]
-        open_nodes = open_nodes[~in_band]
-        is_open[band] = False
-        pos = node_pos[band]
-        d_band = dist[band]
-        updated = []
-        for off, w in zip(offsets, lengths):
+    def candidates(pos, d_band, band, chunk):
+        """Relaxations of one bucket along some offsets, against the bucket's start state."""
+        out = []
+        for off, w in chunk:
             nb = lookup[pos + off]
             ok = nb >= 0
             if not ok.any():
+                out.append(None)
                 continue
             tgt = nb[ok]
             cand = d_band[ok] + w
             better = (cand < dist[tgt]) & (cand <= limit)
-            if not better.any():
+            out.append((tgt[better], cand[better], band[ok][better]) if better.any() else None)
+        return out
+
+    workers = min(2, os.cpu_count() or 1)
+    pairs = list(zip(offsets, lengths))
+    chunks = [pairs[i::workers] for i in range(workers)]
+    order = [i for c in range(workers) for i in range(c, len(pairs), workers)]
+    pool = ThreadPoolExecutor(max_workers=workers) if workers > 1 else None
+    try:
+        while open_nodes.size:
+            d_open = dist[open_nodes]
+            in_band = d_open < bucket_end
+            if not in_band.any():
+                bucket_end = float(d_open.min()) + delta * (1 - 1e-9)
                 continue
-            tgt = tgt[better]
-            src = band[ok][better]
-            dist[tgt] = cand[better]
-            root[tgt] = root[src]
-            pred[tgt] = src
-            updated.append(tgt)
-        if updated:
-            new = np.unique(np.concatenate(updated))
-            new = new[~is_open[new]]
-            is_open[new] = True
-            open_nodes = np.concatenate([open_nodes, new])
-        bucket_end += delta
+            band = open_nodes[in_band]
+            open_nodes = open_nodes[~in_band]
+            is_open[band] = False
+            pos = node_pos[band]
+            d_band = dist[band]
+            if pool is not None and len(band) > 4096:
+                parts = list(pool.map(lambda c: candidates(pos, d_band, band, c), chunks))
+            else:
+                parts = [candidates(pos, d_band, band, c) for c in chunks]
+            found = [None] * len(pairs)
+            for slot, result in zip(order, (r for part in parts for r in part)):
+                found[slot] = result
+            updated = []
+            for result in found:  # applied in offset order: the same forest as one at a time
+                if result is None:
+                    continue
+                tgt, cand, src = result
+                better = cand < dist[tgt]  # an earlier offset may have come closer since
+                tgt, cand, src = tgt[better], cand[better], src[better]
+                dist[tgt] = cand
+                root[tgt] = root[src]
+                pred[tgt] = src
+                fresh = tgt[~is_open[tgt]]  # one offset never reaches a voxel twice
+                is_open[fresh] = True
+                updated.append(fresh)
+            if updated:
+                open_nodes = np.concatenate([open_nodes, *updated])
+            bucket_end += delta
+    finally:
+        if pool is not None:
+            pool.shutdown()
 
     reached = np.flatnonzero(np.isfinite(dist[n_roots:])) + n_roots
     fat_index = fat_all[reached - n_roots]
@@ -330,7 +357,7 @@ def _to_fascia(root_local, straight, fascia, rooted, fat_index, skin_index, shap
     skin_xyz = np.column_stack(np.unravel_index(skin_index, shape)).astype(float) @ m.T
     roots = np.flatnonzero(rooted)
     k = min(_K_NEAREST, len(points))
-    dist, idx = cKDTree(points).query(skin_xyz[roots], k=k)
+    dist, idx = cKDTree(points).query(skin_xyz[roots], k=k, workers=-1)
     if k == 1:
         dist, idx = dist[:, None], idx[:, None]
     lateral = np.linalg.norm(skin_xyz[point_root[idx]] - skin_xyz[roots][:, None, :], axis=2)

@@ -117,3 +117,47 @@ def test_config_with_flag_overrides(tmp_path):
     record = json.loads((out / "phantom.json").read_text())
     assert record["phantom"]["fat_pattern"] == "gynoid" and record["phantom"]["fat_mm"] == 4
     assert record["scan"]["shape"] == [24, 20, 12] and record["scan"]["contrast"] == "dixon"
+
+
+def test_fatmap_command_writes_labels_thickness_table_figure_and_record(tmp_path, capsys):
+    import csv
+
+    from mri_anatomy.phantom import PhantomParams, ScanParams, make_subject
+
+    subject = make_subject(PhantomParams.preset("android", arms=False),
+                           ScanParams(contrast="ct", shape=(110, 80, 12),
+                                      spacing_mm=(4.0, 4.0, 6.0), region="abdomen"))
+    scan = tmp_path / "ct.nii.gz"
+    from mri_anatomy.io import save_volume
+
+    save_volume(subject.image, scan)
+    out = tmp_path / "fm"
+    assert main(["fatmap", str(scan), "--out", str(out), "--contrast", "ct"]) == 0
+    assert "skin voxels with fat" in capsys.readouterr().out
+    record = json.loads((out / "fatmap.json").read_text())
+    assert record["provenance"]["inputs"][0]["sha256"]
+    assert set(record["summary"]["by_side"]) == {"anterior", "posterior", "left", "right"}
+    android_belly = record["summary"]["by_side"]["anterior"]["median_mm"]
+    assert android_belly > record["summary"]["by_side"]["posterior"]["median_mm"]
+    thickness = load_volume(out / "thickness_mm.nii.gz")
+    np.testing.assert_allclose(thickness.affine, subject.image.affine, atol=1e-5)
+    labels = load_labels(out / "tissue_labels.nii.gz")
+    assert labels.names[2] == "subcutaneous_fat"
+    with open(out / "skin_thickness.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == int((labels.data == 1).sum())
+    row = rows[len(rows) // 2]
+    ijk = (int(row["i"]), int(row["j"]), int(row["k"]))
+    np.testing.assert_allclose([float(row[c]) for c in ("x_mm", "y_mm", "z_mm")],
+                               thickness.ijk_to_ras(ijk), atol=0.01)
+    assert float(row["thickness_mm"]) == pytest.approx(float(thickness.data[ijk]), abs=1e-3)
+    assert (out / "fatmap_slices.png").stat().st_size > 10000
+
+
+def test_fatmap_command_rejects_bad_input(tmp_path, capsys):
+    bad = tmp_path / "scan.nii.gz"
+    bad.write_text("not an image")
+    assert main(["fatmap", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert "scan.nii.gz" in capsys.readouterr().err
+    assert main(["fatmap", str(tmp_path / "missing.nii"), "--out", str(tmp_path / "o")]) == 2
+    assert not (tmp_path / "o" / "fatmap.json").exists()

@@ -16,8 +16,8 @@ from scipy import ndimage
 from ..tissue_classes import CLASS_COLORS, tissue_class_of
 from ..volume import LabelVolume, Volume
 
-__all__ = ["VIEWS", "SlicePlane", "make_plane", "plot_orthogonal", "plot_slice", "plot_views",
-           "sample_plane"]
+__all__ = ["VIEWS", "SlicePlane", "make_plane", "plot_orthogonal", "plot_slice", "plot_thickness",
+           "plot_views", "sample_plane", "thickness_overlay"]
 
 VIEWS = ("axial", "coronal", "sagittal")
 
@@ -207,3 +207,53 @@ def plot_orthogonal(volume: Volume, *, labels: LabelVolume | None = None,
     views = [(v, center[{"axial": 2, "coronal": 1, "sagittal": 0}[v]]) for v in VIEWS]
     return plot_views(volume, views, labels=labels, convention=convention, classes=classes,
                       title=title, window=window)
+
+
+def thickness_overlay(forest, shape) -> np.ndarray:
+    """A volume (float32) holding, at each subcutaneous fat voxel, the thickness of its tree's
+    root, and at each skin voxel its own thickness (mm); -1 elsewhere."""
+    values = np.full(int(np.prod(shape)), -1.0, np.float32)
+    root_pos = np.searchsorted(forest.skin_index, forest.root)
+    values[forest.fat_index] = forest.thickness_mm[root_pos]
+    values[forest.skin_index] = forest.thickness_mm
+    return values.reshape(shape)
+
+
+def plot_thickness(volume: Volume, labels: LabelVolume, forest, *, views=None,
+                   convention: str = "radiological", title: str = "fat thickness",
+                   panel_size=(5.2, 5.2), vmax: float | None = None):
+    """Slices with the subcutaneous fat coloured by the thickness under the skin (mm): each fat
+    voxel takes the colour of its tree's root. Axial views at a quarter, half and three
+    quarters of the scanned height, a coronal and a sagittal view through the centre."""
+    import matplotlib.pyplot as plt
+
+    overlay = Volume(thickness_overlay(forest, volume.shape), volume.affine)
+    corners = volume.corners_ras()
+    lo, hi = corners.min(0), corners.max(0)
+    mid = 0.5 * (lo + hi)
+    if views is None:
+        views = [("axial", lo[2] + f * (hi[2] - lo[2])) for f in (0.25, 0.5, 0.75)] + \
+            [("coronal", mid[1]), ("sagittal", mid[0])]
+    values = forest.thickness_mm[forest.thickness_mm > 0]
+    top = vmax or (float(np.percentile(values, 99)) if values.size else 1.0)
+    ncols = 3
+    nrows = int(np.ceil(len(views) / ncols))
+    fig, axes = plt.subplots(nrows, ncols, figsize=(panel_size[0] * ncols + 1.5,
+                                                    panel_size[1] * nrows),
+                             constrained_layout=True, squeeze=False)
+    sample = np.asarray(volume.data, dtype=np.float32)[::2, ::2, ::2]
+    window = (float(np.percentile(sample, 0.5)), float(np.percentile(sample, 99.5)))
+    image = None
+    for ax, (view, pos) in zip(axes.ravel(), views):
+        plot_slice(ax, volume, view, position_mm=pos, convention=convention, window=window)
+        plane = make_plane(volume, view, position_mm=pos, convention=convention)
+        colour = sample_plane(overlay, plane, order=0, cval=-1.0)
+        image = ax.imshow(np.ma.masked_less(colour, 0.0), cmap="plasma", vmin=0, vmax=top,
+                          extent=plane.extent, interpolation="nearest", alpha=0.85)
+    for ax in axes.ravel()[len(views):]:
+        ax.set_visible(False)
+    if image is not None:
+        bar = fig.colorbar(image, ax=axes.ravel().tolist(), shrink=0.8)
+        bar.set_label("subcutaneous fat thickness under the skin (mm)")
+    fig.suptitle(f"{title} - {convention} convention")
+    return fig

@@ -1,0 +1,104 @@
+"""Segmentation and shortest-path forest on phantoms: voxel counts, wall time, peak memory, and
+the ratio against a straightforward baseline run in the same process (scipy's csgraph Dijkstra
+on an explicitly built 26-neighbour graph).
+
+    python benchmarks/bench_thickness.py                    # 256x256x200
+    python benchmarks/bench_thickness.py --sizes 256,256,200 512,512,400 --baseline-max 4e6
+
+Prints figures; asserts nothing (the targets are in the issue tracker: the forest on 256x256x200
+in <= 3 s, on 512x512x400 in <= 30 s within 6 GB, on a 2-core machine).
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import itertools
+import resource
+import time
+import tracemalloc
+
+import numpy as np
+
+
+def peak(fn, *args, **kwargs):
+    """Run ``fn``; return its result, wall time (s) and peak traced memory (MB)."""
+    gc.collect()
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    out = fn(*args, **kwargs)
+    dt = time.perf_counter() - t0
+    _, top = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    return out, dt, top / 2 ** 20
+
+
+def csgraph_forest(skin, fat, affine):
+    """The baseline: build the 26-neighbour graph explicitly and run scipy's Dijkstra from all
+    skin voxels at once (``min_only``), which also gives each voxel's nearest root."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    nodes = np.flatnonzero(skin | fat)
+    index = np.full(skin.size, -1, np.int64)
+    index[nodes] = np.arange(len(nodes))
+    ijk = np.column_stack(np.unravel_index(nodes, skin.shape))
+    rows, cols, weights = [], [], []
+    for step in itertools.product((-1, 0, 1), repeat=3):
+        if not any(step):
+            continue
+        nb = ijk + step
+        ok = np.all((nb >= 0) & (nb < skin.shape), axis=1)
+        tgt = index[np.ravel_multi_index(nb[ok].T, skin.shape)]
+        src = np.flatnonzero(ok)
+        keep = (tgt >= 0)
+        keep[keep] = fat.flat[nodes[tgt[keep]]]
+        rows.append(src[keep])
+        cols.append(tgt[keep])
+        weights.append(np.full(keep.sum(), np.linalg.norm(affine[:3, :3] @ np.array(step))))
+    graph = csr_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))),
+                       shape=(len(nodes), len(nodes)))
+    roots = index[np.flatnonzero(skin)]
+    return dijkstra(graph, indices=roots, min_only=True, return_predecessors=True)
+
+
+def main(argv=None):
+    from mri_anatomy.phantom import PhantomParams, ScanParams, make_subject
+    from mri_anatomy.segment import SegmentParams, segment
+    from mri_anatomy.thickness import thickness_forest
+
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--sizes", nargs="+", default=["256,256,200"])
+    parser.add_argument("--preset", default="obese")
+    parser.add_argument("--region", default="abdomen")
+    parser.add_argument("--baseline-max", type=float, default=4e6,
+                        help="run the baseline only up to this many fat voxels")
+    args = parser.parse_args(argv)
+    print(f"{'grid':>14} {'voxels':>10} {'fat vox':>10} {'skin vox':>9} | "
+          f"{'segment s':>9} {'MB':>7} | {'forest s':>8} {'MB':>7} | {'baseline s':>10} "
+          f"{'MB':>7} {'ratio':>6}")
+    for text in args.sizes:
+        shape = tuple(int(v) for v in text.split(","))
+        subject = make_subject(PhantomParams.preset(args.preset, arms=False),
+                               ScanParams(contrast="t1", shape=shape, region=args.region))
+        image = subject.image
+        del subject
+        labels, t_seg, m_seg = peak(segment, image, params=SegmentParams(contrast="t1"))
+        forest, t_for, m_for = peak(thickness_forest, labels)
+        n_fat, n_skin = forest.n_fat, forest.n_skin
+        base = "-"
+        if n_fat <= args.baseline_max:
+            (dist, _, _), t_base, m_base = peak(csgraph_forest, labels.data == 1,
+                                                labels.data == 2, labels.affine)
+            reached = np.isfinite(dist).sum() - n_skin
+            assert reached == n_fat, (reached, n_fat)  # the same forest
+            base = f"{t_base:10.2f} {m_base:7.0f} {t_base / t_for:6.1f}x"
+        print(f"{'x'.join(map(str, shape)):>14} {np.prod(shape):>10} {n_fat:>10} {n_skin:>9} | "
+              f"{t_seg:9.2f} {m_seg:7.0f} | {t_for:8.2f} {m_for:7.0f} | {base}")
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"peak resident memory of the whole run: {rss:.0f} MB")
+
+
+if __name__ == "__main__":
+    main()
