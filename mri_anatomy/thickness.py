@@ -299,8 +299,14 @@ def fat_forest(skin: NDArray[np.bool_], fat: NDArray[np.bool_], affine, *,
 
     rooted = np.zeros(n_roots, dtype=bool)
     rooted[root_local] = True
-    # a tree is complete when it reaches the fascia: one of its voxels touches inner tissue
-    interface = _fascia_interface(fat_index, skin, fat, shape, affine)
+    # a tree is complete when it reaches the fascia: one of its deeper voxels touches the
+    # tissue under the fat (voxels high in their tree that touch non-fat meet a speck of it)
+    deepest = np.zeros(n_roots)
+    if len(root_local):
+        np.maximum.at(deepest, root_local, straight)
+    deep = np.flatnonzero(straight >= _DEEP_SHARE * deepest[root_local])
+    voxel, mid, face = _fascia_interface(fat_index[deep], skin, fat, shape, affine)
+    interface = (deep[voxel], mid, face)
     complete = np.zeros(n_roots, dtype=bool)
     complete[root_local[interface[0]]] = True
     thickness = np.zeros(n_roots)
@@ -326,11 +332,11 @@ def _to_fascia(root_local, straight, fascia, rooted, fat_index, skin_index, shap
     """Distance from each root to the fascia.
 
     The fascia is where fat meets the tissue under it: the midpoints between fascia voxels and
-    their inner face neighbours. A root's thickness is the mean distance to the nearest of
-    these points that belong to its own tree or to trees rooted close by (under a curved skin
-    the perpendicular foot often falls in a neighbour's tree), less half a voxel on the skin's
-    side (the root's centre lies that far above the skin-fat interface, on average). Points high
-    in their tree are specks of non-fat inside the layer, not the fascia, and are ignored.
+    their inner face neighbours (those deep in their tree: see :func:`fat_forest`). A root's
+    thickness is the distance to a plane fitted to the nearest of these points that belong to
+    its own tree or to trees rooted close by (under a curved skin the perpendicular foot often
+    falls in a neighbour's tree) and face the root, less half a lattice step on the skin's side
+    (the root's centre lies that far above the skin-fat interface, on average).
 
     Returns the thickness per skin voxel and which roots were measured so; the others keep the
     depth of their own tree, to be filled in from their neighbours.
@@ -344,8 +350,6 @@ def _to_fascia(root_local, straight, fascia, rooted, fat_index, skin_index, shap
     np.maximum.at(deepest, root_local, straight)
     out[rooted] = deepest[rooted]
     measured = np.zeros(n_roots, dtype=bool)
-    keep = straight[fascia_voxel] >= _DEEP_SHARE * deepest[root_local[fascia_voxel]]
-    fascia_voxel, mid_ijk, face_ijk = fascia_voxel[keep], mid_ijk[keep], face_ijk[keep]
     if not len(fascia_voxel):
         return out, measured
     m = affine[:3, :3]
