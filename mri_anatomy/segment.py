@@ -234,17 +234,13 @@ def refine_edge(body: np.ndarray, signal: np.ndarray, *, band_voxels: int = 2) -
     band = grown & ~core
     inner = ndimage.binary_erosion(body, iterations=1, border_value=1)
     ring = inner & ~ndimage.binary_erosion(body, iterations=3, border_value=1)
-    refined = body
-    for tissue_voxels in (ring, None):
-        if tissue_voxels is None:
-            tissue_voxels = refined & ~ndimage.binary_erosion(refined, iterations=1,
-                                                              border_value=1)
-            tissue = float(np.percentile(signal[tissue_voxels], 75)) if tissue_voxels.any() \
-                else tissue
-        else:
-            tissue = float(np.median(signal[tissue_voxels])) if tissue_voxels.any() else 0.0
-        level = 0.5 * (tissue + air)
-        refined = core | (band & (signal > level))
+    if not ring.any():
+        return body
+    refined = core | (band & (signal > 0.5 * (float(np.median(signal[ring])) + air)))
+    outer = refined & ~ndimage.binary_erosion(refined, iterations=1, border_value=1)
+    if outer.any():
+        skin = float(np.percentile(signal[outer], 75))
+        refined = core | (band & (signal > 0.5 * (skin + air)))
     return refined
 
 
@@ -384,12 +380,13 @@ def _assemble(body, skin, fat, soft, affine, params) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # the three contrasts
 # --------------------------------------------------------------------------------------------
-def _mr_body(signal: np.ndarray, raw: np.ndarray, affine, params) -> np.ndarray:
+def _mr_body(signal: np.ndarray, raw: np.ndarray, affine, params):
+    """The body, and the frame of tissue cut off at the image border (see _fill_holes)."""
     t_body, t_air = _mr_levels(signal)
     frame = signal > t_air  # the image border where tissue, not air, is cut off
     body = body_mask(signal > t_body, affine, opening_mm=params.opening_mm,
                      min_part_ml=params.min_part_ml, frame=frame)
-    return _fill_holes(refine_edge(body, raw), _slice_axis(affine), frame=frame)
+    return _fill_holes(refine_edge(body, raw), _slice_axis(affine), frame=frame), frame
 
 
 def _fat_threshold(values: np.ndarray) -> float:
@@ -415,18 +412,23 @@ def _fat_threshold(values: np.ndarray) -> float:
     return float(0.5 * (mode(soft) + fat))
 
 
-def _segment_t1(vol: Volume, params: SegmentParams) -> np.ndarray:
-    from skimage.filters import threshold_multiotsu
-
+def _mr_signal(vol: Volume, params: SegmentParams, *, edge_after_n4: bool = True):
+    """The body of an MR image and its signal, bias-corrected when asked. The body is found
+    first; with ``edge_after_n4`` its edge is placed again on the corrected signal (not for
+    fat-only images, where the skin reads dark and N4's field says little near it)."""
     raw = np.asarray(vol.data, np.float32)
     signal = ndimage.gaussian_filter(raw, 0.6)
-    body = _mr_body(signal, raw, vol.affine, params)
+    body, frame = _mr_body(signal, raw, vol.affine, params)
     if params.bias_correction:
         raw = _n4(vol, body)
         signal = ndimage.gaussian_filter(raw, 0.6)
-        # the body is found; its edge is placed again on the corrected signal
-        body = _fill_holes(refine_edge(body, raw), _slice_axis(vol.affine),
-                           frame=signal > _mr_levels(signal)[1])
+        if edge_after_n4:
+            body = _fill_holes(refine_edge(body, raw), _slice_axis(vol.affine), frame=frame)
+    return signal, body
+
+
+def _segment_t1(vol: Volume, params: SegmentParams) -> np.ndarray:
+    signal, body = _mr_signal(vol, params)
     values = signal[body]
     if params.fat_threshold is not None:
         t_fat = float(params.fat_threshold)
@@ -442,12 +444,7 @@ def _segment_t1(vol: Volume, params: SegmentParams) -> np.ndarray:
 def _segment_fat_image(vol: Volume, params: SegmentParams) -> np.ndarray:
     from skimage.filters import threshold_otsu
 
-    raw = np.asarray(vol.data, np.float32)
-    signal = ndimage.gaussian_filter(raw, 0.6)
-    body = _mr_body(signal, raw, vol.affine, params)
-    if params.bias_correction:
-        raw = _n4(vol, body)
-        signal = ndimage.gaussian_filter(raw, 0.6)
+    signal, body = _mr_signal(vol, params, edge_after_n4=False)
     values = signal[body]
     t_fat = float(params.fat_threshold) if params.fat_threshold is not None else \
         float(threshold_otsu(values[:: max(1, values.size // 400000)]))
@@ -472,7 +469,7 @@ def _segment_dixon(fat_img: Volume, water_img: Volume, params: SegmentParams) ->
     w = ndimage.gaussian_filter(np.asarray(water_img.data, np.float32), 0.6)
     signal = f + w
     raw = np.asarray(fat_img.data, np.float32) + np.asarray(water_img.data, np.float32)
-    body = _mr_body(signal, raw, fat_img.affine, params)
+    body, _ = _mr_body(signal, raw, fat_img.affine, params)
     fraction = f / np.maximum(signal, 1e-6)  # the bias field cancels in the ratio
     tissue = signal > _mr_levels(signal)[0]
     skin = _skin(body, fat_img.affine, params)

@@ -143,3 +143,22 @@ def test_real_lumbar_mri_with_a_partial_field_of_view():
     t = forest.thickness_mm[forest.thickness_mm > 0]
     assert np.percentile(t, 10) >= 2.0 and np.percentile(t, 99) <= 60.0
     assert 10.0 < np.median(t) < 50.0
+
+
+def test_arms_resting_on_the_trunk_are_body_with_skin_where_air_touches():
+    """Arms against the flanks: one body, the arm-trunk contact is not skin."""
+    subject = make_subject(PhantomParams.preset("obese", arm_abduction_deg=0.0),
+                           ScanParams(contrast="t1", shape=(300, 165, 10),
+                                      spacing_mm=(2.0, 2.0, 6.0), region="abdomen"))
+    truth = subject.tissue_labels().data
+    labels = segment(subject.image)
+    from scipy import ndimage
+
+    assert dice(labels.data > 0, truth > 0) >= 0.95
+    assert dice(labels.data == 2, truth == 2) >= 0.9
+    # the skin drawn is skin: none inside the contact between the arm and the trunk (a few
+    # voxels sit at the mouth of the creases where arm and trunk meet, which the grid does not
+    # resolve)
+    skin = labels.data == 1
+    near_true_skin = ndimage.binary_dilation(truth == 1, iterations=2)
+    assert (skin & ~near_true_skin).sum() <= 0.06 * skin.sum()

@@ -23,6 +23,14 @@ REGIONS = {
 }
 
 
+def _from_dict(cls, values: dict, what: str):
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ValueError(f"unknown {what} parameters {unknown}; known: {sorted(known)}")
+    return cls(**values)
+
+
 def _check_range(name, value, lo, hi):
     if not (np.isfinite(value) and lo <= value <= hi):
         raise ValueError(f"{name} must be in [{lo}, {hi}], got {value!r}")
@@ -155,11 +163,7 @@ class PhantomParams:
 
     @classmethod
     def from_dict(cls, values: dict) -> "PhantomParams":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown phantom parameters {unknown}; known: {sorted(known)}")
-        return cls(**values)
+        return _from_dict(cls, values, "phantom")
 
 
 @dataclass(frozen=True)
@@ -229,9 +233,5 @@ class ScanParams:
 
     @classmethod
     def from_dict(cls, values: dict) -> "ScanParams":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown scan parameters {unknown}; known: {sorted(known)}")
-        return cls(**values)
+        return _from_dict(cls, values, "scan")
 
