@@ -295,7 +295,8 @@ def fat_forest(skin: NDArray[np.bool_], fat: NDArray[np.bool_], affine, *,
     path_mm = dist[reached]
     ijk_fat = np.column_stack(np.unravel_index(fat_index, shape))
     ijk_root = np.column_stack(np.unravel_index(root_flat, shape))
-    straight = np.linalg.norm((ijk_fat - ijk_root) @ affine[:3, :3].T, axis=1)
+    offset = (ijk_fat - ijk_root) @ affine[:3, :3].T
+    straight = np.sqrt(np.einsum("ij,ij->i", offset, offset))
 
     rooted = np.zeros(n_roots, dtype=bool)
     rooted[root_local] = True
@@ -364,11 +365,12 @@ def _to_fascia(root_local, straight, fascia, rooted, fat_index, skin_index, shap
     dist, idx = cKDTree(points).query(skin_xyz[roots], k=k, workers=-1)
     if k == 1:
         dist, idx = dist[:, None], idx[:, None]
-    lateral = np.linalg.norm(skin_xyz[point_root[idx]] - skin_xyz[roots][:, None, :], axis=2)
+    shift = skin_xyz[point_root[idx]] - skin_xyz[roots][:, None, :]
+    lateral2 = np.einsum("nkc,nkc->nk", shift, shift)
     # faces seen from the root: the floor of the layer, not a side wall where the fat ends
     rel = points[idx] - skin_xyz[roots][:, None, :]
     facing = np.einsum("nkc,nkc->nk", rel, faces[idx]) > 0.3 * dist
-    ok = (lateral <= np.maximum(4.0 * spacing.max(), 0.5 * dist)) & facing & \
+    ok = (lateral2 <= np.maximum(4.0 * spacing.max(), 0.5 * dist) ** 2) & facing & \
         (dist >= _DEEP_SHARE * deepest[roots][:, None])
     count = ok.sum(axis=1)
     found = count > 0
@@ -376,8 +378,9 @@ def _to_fascia(root_local, straight, fascia, rooted, fat_index, skin_index, shap
     # the fascia near each root as a plane fitted to its points: the distance to that plane
     weight = ok / np.maximum(count, 1)[:, None]
     centre = np.einsum("nk,nkc->nc", weight, rel)
-    dev = (rel - centre[:, None, :]) * np.sqrt(weight)[:, :, None]
-    _, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", dev, dev))
+    scatter = np.einsum("nk,nki,nkj->nij", weight, rel, rel, optimize=True) - \
+        centre[:, :, None] * centre[:, None, :]
+    _, vectors = np.linalg.eigh(scatter)
     normal = vectors[:, :, 0]
     planar = count >= 6
     to_plane = np.abs(np.einsum("nc,nc->n", centre, normal))
