@@ -86,6 +86,10 @@ def main(argv=None):
         del subject
         labels, t_seg, m_seg = peak(segment, image, params=SegmentParams(contrast="t1"))
         forest, t_for, m_for = peak(thickness_forest, labels)
+        # timed again untraced (tracemalloc hooks every allocation); best of the two
+        t0 = time.perf_counter()
+        thickness_forest(labels)
+        t_for = min(t_for, time.perf_counter() - t0)
         n_fat, n_skin = forest.n_fat, forest.n_skin
         base = "-"
         if n_fat <= args.baseline_max:

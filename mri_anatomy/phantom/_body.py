@@ -154,6 +154,35 @@ class PhantomBody:
         plane = np.einsum("ij,ij->i", q - f.verts[idx], f.normals[idx])
         return self.fat_thickness_at(q - plane[:, None] * f.normals[idx])
 
+    # ---- true correspondence between subjects (trunk) ----------------------------------------
+    def trunk_coordinates(self, points_ras_mm) -> tuple[Array, Array]:
+        """Anatomical coordinates of skin points over the trunk: the height of their fascia
+        foot in the reference man's frame (``z / s``, mm) and its angle on the trunk's
+        superellipse cross-section (radians; 0 towards the subject's right, pi/2 anterior).
+
+        Every phantom's lean trunk is the reference man's scaled per height, so two subjects'
+        points with equal coordinates are the same anatomical point: the truth a skin
+        registration is measured against. Valid between the hips and the armpits.
+        """
+        q = self.to_body(np.asarray(points_ras_mm, dtype=float).reshape(-1, 3))
+        f = self.fascia_in()
+        _, idx = f.tree.query(q, k=1, workers=-1)
+        plane = np.einsum("ij,ij->i", q - f.verts[idx], f.normals[idx])
+        foot = q - plane[:, None] * f.normals[idx]
+        x, y, z = foot.T
+        a, yc, b, _ = self.anatomy.trunk_profile(z)
+        a = a * (1.0 + 0.5 * self.params.asymmetry * np.tanh(x / 40.0))
+        return z / self.anatomy.s, np.arctan2((y - yc) / b, x / a)
+
+    def trunk_point(self, z_ref: Array, angle: Array) -> Array:
+        """World RAS mm of the lean trunk's surface at anatomical coordinates (the inverse of
+        :meth:`trunk_coordinates` on the fascia, asymmetry aside)."""
+        z = np.asarray(z_ref, float) * self.anatomy.s
+        a, yc, b, pw = self.anatomy.trunk_profile(z)
+        c, s = np.cos(angle), np.sin(angle)
+        r = (np.abs(c) ** pw + np.abs(s) ** pw) ** (-1.0 / pw)
+        return self.to_world(np.column_stack([a * r * c, yc + b * r * s, z]))
+
     # ---- painting ---------------------------------------------------------------------------
     @cached_property
     def label_names(self) -> dict[int, str]:

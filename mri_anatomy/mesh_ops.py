@@ -1,0 +1,187 @@
+"""Mesh operations the stages share: surfaces of masks, closest points on triangles, open
+boundaries, welding.
+
+Everything is in RAS mm and works on :class:`~mri_anatomy.surface.Surface`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from .surface import Surface
+from .volume import Volume
+
+__all__ = ["ClosestPoints", "boundary_vertices", "closest_points", "mask_surface", "weld"]
+
+
+def mask_surface(mask: Volume | NDArray, affine: NDArray | None = None, *,
+                 smooth_voxels: float = 0.7, largest: bool = True) -> Surface:
+    """The boundary of a binary mask as a triangle mesh in RAS mm, normals outward.
+
+    The mask is blurred a little (``smooth_voxels``, a Gaussian sigma in voxels per axis, so the
+    result follows the voxel grid's real spacing) and cut at one half. Where the mask touches
+    the edge of the array the mesh stays open: the cut faces of a field of view are not surface.
+    ``largest`` keeps the largest connected piece.
+    """
+    from scipy import ndimage
+    from skimage.measure import marching_cubes
+
+    if isinstance(mask, Volume):
+        affine, mask = mask.affine, mask.data
+    data = np.asarray(mask, dtype=bool)
+    if affine is None:
+        raise ValueError("mask_surface needs an affine (or a Volume)")
+    if not data.any() or data.all():
+        raise ValueError("the mask is empty or full: it has no boundary")
+    field = data.astype(np.float32)
+    if smooth_voxels > 0:
+        field = ndimage.gaussian_filter(field, smooth_voxels, mode="nearest")
+    verts, faces, _, _ = marching_cubes(field, level=0.5, allow_degenerate=False)
+    affine = np.asarray(affine, dtype=float)
+    points = verts @ affine[:3, :3].T + affine[:3, 3]
+    # marching cubes orients faces towards increasing values (inward here) in index space;
+    # a left-handed affine flips them once more
+    if np.linalg.det(affine[:3, :3]) > 0:
+        faces = faces[:, ::-1]
+    surface = Surface(points, faces.astype(np.int64))
+    return largest_component(surface) if largest else surface
+
+
+def largest_component(surface: Surface) -> Surface:
+    """The connected piece with the most triangles (vertices renumbered)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    f = surface.faces
+    if not len(f):
+        return surface
+    n = surface.n_points
+    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]]])
+    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    _, comp = connected_components(graph, directed=False)
+    face_comp = comp[f[:, 0]]
+    keep_comp = np.bincount(face_comp).argmax()
+    return _subset_faces(surface, face_comp == keep_comp)
+
+
+def _subset_faces(surface: Surface, keep: NDArray[np.bool_]) -> Surface:
+    faces = surface.faces[keep]
+    used = np.unique(faces)
+    new = np.full(surface.n_points, -1, np.int64)
+    new[used] = np.arange(len(used))
+    data = {k: np.asarray(v)[used] for k, v in surface.point_data.items()}
+    return Surface(surface.points_ras_mm[used], new[faces], data)
+
+
+def boundary_vertices(surface: Surface) -> NDArray[np.bool_]:
+    """Which vertices lie on an open boundary (an edge used by one triangle only)."""
+    f = surface.faces
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    key = edges[:, 0] * np.int64(surface.n_points) + edges[:, 1]
+    uniq, counts = np.unique(key, return_counts=True)
+    single = uniq[counts == 1]
+    out = np.zeros(surface.n_points, dtype=bool)
+    out[single // surface.n_points] = True
+    out[single % surface.n_points] = True
+    return out
+
+
+def weld(surface: Surface, *, tol_mm: float = 1e-6, by: tuple[str, ...] = ()) -> Surface:
+    """Merge vertices closer than ``tol_mm`` that also agree on the point arrays in ``by``
+    (``by=("uv",)`` welds a triangle soup but keeps its texture seams). Degenerate triangles
+    left by the merge are dropped."""
+    pts = surface.points_ras_mm
+    key = [np.round(pts / tol_mm).astype(np.int64)]
+    for name in by:
+        arr = np.asarray(surface.point_data[name], dtype=float).reshape(surface.n_points, -1)
+        key.append(np.round(arr * 1e6).astype(np.int64))
+    key = np.column_stack(key)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.ravel()
+    faces = inverse[surface.faces]
+    ok = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 2] != faces[:, 0])
+    data = {k: np.asarray(v)[first] for k, v in surface.point_data.items()}
+    return Surface(pts[first], faces[ok], data)
+
+
+@dataclass(frozen=True)
+class ClosestPoints:
+    """Closest points on a surface: ``points`` (N, 3), ``face`` (N,), barycentric weights of
+    the face's three vertices ``bary`` (N, 3), and ``distance`` (N,), all in RAS mm."""
+
+    points: NDArray[np.float64]
+    face: NDArray[np.int64]
+    bary: NDArray[np.float64]
+    distance: NDArray[np.float64]
+
+    def interpolate(self, surface: Surface, values: NDArray) -> NDArray:
+        """Per-vertex ``values`` of ``surface`` at these points (barycentric)."""
+        values = np.asarray(values, dtype=float)
+        corner = values[surface.faces[self.face]]          # (N, 3, ...)
+        w = self.bary.reshape(self.bary.shape + (1,) * (corner.ndim - 2))
+        return (corner * w).sum(axis=1)
+
+
+def closest_points(surface: Surface, queries: NDArray, *, k: int = 12,
+                   chunk: int = 200_000) -> ClosestPoints:
+    """Exact closest point on ``surface`` to each query, among the ``k`` triangles whose
+    centroids are nearest (exact wherever triangles are smaller than the distance to them, as
+    on the meshes of this toolkit)."""
+    q = np.asarray(queries, dtype=float).reshape(-1, 3)
+    tri = surface.points_ras_mm[surface.faces]            # (M, 3, 3)
+    tree = cKDTree(tri.mean(axis=1))
+    k = int(min(k, len(tri)))
+    out_p = np.empty_like(q)
+    out_f = np.empty(len(q), np.int64)
+    out_b = np.empty((len(q), 3))
+    for start in range(0, len(q), chunk):
+        sl = slice(start, start + chunk)
+        _, cand = tree.query(q[sl], k=k, workers=-1)
+        cand = cand.reshape(len(q[sl]), k)
+        p, b = _point_triangle(q[sl, None, :], tri[cand])
+        d2 = np.einsum("nkc,nkc->nk", p - q[sl, None, :], p - q[sl, None, :])
+        best = d2.argmin(axis=1)
+        rows = np.arange(len(best))
+        out_p[sl], out_f[sl], out_b[sl] = p[rows, best], cand[rows, best], b[rows, best]
+    return ClosestPoints(out_p, out_f, out_b, np.linalg.norm(out_p - q, axis=1))
+
+
+def _point_triangle(p: NDArray, tri: NDArray) -> tuple[NDArray, NDArray]:
+    """Closest point on triangles ``tri`` (..., 3, 3) to points ``p`` (..., 3) and its
+    barycentric weights (Ericson, *Real-Time Collision Detection*, 5.1.5), vectorised."""
+    a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = (ab * ap).sum(-1), (ac * ap).sum(-1)
+    bp = p - b
+    d3, d4 = (ab * bp).sum(-1), (ac * bp).sum(-1)
+    cp = p - c
+    d5, d6 = (ab * cp).sum(-1), (ac * cp).sum(-1)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    eps = 1e-30
+    # inside the face
+    denom = va + vb + vc
+    v = vb / np.where(np.abs(denom) > eps, denom, eps)
+    w = vc / np.where(np.abs(denom) > eps, denom, eps)
+    bary = np.stack([1 - v - w, v, w], -1)
+    # edge regions, then vertex regions (later assignments win, as in Ericson's order)
+    t_ab = d1 / np.where(np.abs(d1 - d3) > eps, d1 - d3, eps)
+    t_ac = d2 / np.where(np.abs(d2 - d6) > eps, d2 - d6, eps)
+    t_bc = (d4 - d3) / np.where(np.abs((d4 - d3) + (d5 - d6)) > eps, (d4 - d3) + (d5 - d6), eps)
+    regions = [
+        ((vc <= 0) & (d1 >= 0) & (d3 <= 0), np.stack([1 - t_ab, t_ab, 0 * t_ab], -1)),
+        ((vb <= 0) & (d2 >= 0) & (d6 <= 0), np.stack([1 - t_ac, 0 * t_ac, t_ac], -1)),
+        ((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0), np.stack([0 * t_bc, 1 - t_bc, t_bc], -1)),
+        ((d1 <= 0) & (d2 <= 0), np.broadcast_to([1.0, 0, 0], bary.shape)),
+        ((d3 >= 0) & (d4 <= d3), np.broadcast_to([0, 1.0, 0], bary.shape)),
+        ((d6 >= 0) & (d5 <= d6), np.broadcast_to([0, 0, 1.0], bary.shape)),
+    ]
+    for cond, value in regions:
+        bary = np.where(cond[..., None], value, bary)
+    point = (bary[..., :, None] * tri).sum(-2)
+    return point, bary
