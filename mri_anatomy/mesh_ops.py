@@ -101,8 +101,12 @@ def weld(surface: Surface, *, tol_mm: float = 1e-6, by: tuple[str, ...] = ()) ->
         key.append(np.round(arr * 1e6).astype(np.int64))
     key = np.column_stack(key)
     _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
-    inverse = inverse.ravel()
-    faces = inverse[surface.faces]
+    # keep the vertices in their first-occurrence order (a welded mesh comes back unchanged)
+    order = np.argsort(first)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    first = first[order]
+    faces = rank[inverse.ravel()][surface.faces]
     ok = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 2] != faces[:, 0])
     data = {k: np.asarray(v)[first] for k, v in surface.point_data.items()}
     return Surface(pts[first], faces[ok], data)

@@ -451,7 +451,7 @@ def _from_config(path: Path) -> ReferenceAnatomy:
 
     section = dict(load_config(path, sections=("reference",))["reference"])
     known = {"path", "manifest", "units", "frame", "licence", "skin", "name", "labels",
-             "names", "image", "contrast"}
+             "names", "names_map", "image", "contrast"}
     unknown = sorted(set(section) - known)
     if unknown:
         raise InputError(path, f"section 'reference': unknown keys {unknown}; known: "
@@ -460,8 +460,10 @@ def _from_config(path: Path) -> ReferenceAnatomy:
         from .io import load_labels, load_volume
 
         base = path.parent
-        labels = load_labels(base / section["labels"],
-                             names=base / section["names"] if "names" in section else None)
+        names = None
+        if "names" in section:
+            names = _names_table(base / section["names"], section.get("names_map"), path)
+        labels = load_labels(base / section["labels"], names=names)
         image = load_volume(base / section["image"]) if "image" in section else None
         return reference_from_labels(labels, image=image,
                                      contrast=section.get("contrast", "ct"),
@@ -474,6 +476,28 @@ def _from_config(path: Path) -> ReferenceAnatomy:
                           units=section.get("units"), frame=section.get("frame"),
                           licence=section.get("licence"), skin=section.get("skin"),
                           name=section.get("name"))
+
+
+def _names_table(file: Path, key: str | None, config: Path) -> dict[int, str]:
+    """An id-to-name JSON table; ``key`` picks one of several (TotalSegmentator's class maps
+    file holds ``total``, ``body``...): without it, ``total`` when present."""
+    import json
+
+    if not file.exists():
+        raise MissingInputError(file)
+    try:
+        raw = json.loads(file.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(file, f"not a JSON label table ({exc})") from None
+    if isinstance(raw, dict) and all(isinstance(v, dict) for v in raw.values()):
+        key = key or ("total" if "total" in raw else None)
+        if key not in raw:
+            raise InputError(config, f"names_map must pick one of {sorted(raw)} in {file.name}")
+        raw = raw[key]
+    try:
+        return {int(k): str(v) for k, v in raw.items()}
+    except (AttributeError, TypeError, ValueError):
+        raise InputError(file, "label names must map integer ids to names") from None
 
 
 def _read_csv_manifest(path: Path) -> list[dict]:
@@ -542,7 +566,9 @@ def _assemble(folder: Path, manifest_path: Path, entries: list[dict], meta: dict
             continue
         mesh = load_surface(file, units=units, frame=frame)
         if is_skin:
-            skin = weld(mesh, tol_mm=1e-3, by=("uv",) if "uv" in mesh.point_data else ())
+            if mesh.n_points > 0.9 * mesh.n_faces:  # a soup of faces (an OBJ read per corner)
+                mesh = weld(mesh, tol_mm=1e-4, by=("uv",) if "uv" in mesh.point_data else ())
+            skin = mesh
             continue
         if e.get("surface") or re.search(r"skin", e["name"], re.I):
             key = "skin_inner" if re.search(r"inner", e["name"], re.I) else e["name"]

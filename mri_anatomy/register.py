@@ -280,18 +280,22 @@ class _Subject:
 def _pairs(subject: _Subject, p: NDArray, n: NDArray, params: RegisterParams, gate: float):
     """Point-to-plane correspondences both ways for current control points ``p`` with
     normals ``n``: (control index, target position, weight), and the forward distances."""
-    d, j = subject.tree.query(p, workers=-1)
+    d, j = subject.tree.query(p, distance_upper_bound=gate, workers=-1)
+    found = np.isfinite(d)
+    j = np.where(found, j, 0)
     s, ns = subject.points[j], subject.normals[j]
     target = p - ns * np.einsum("nc,nc->n", p - s, ns)[:, None]
-    ok = (d < gate) & (np.einsum("nc,nc->n", n, ns) > params.normal_cos) & ~subject.border[j]
+    ok = found & (np.einsum("nc,nc->n", n, ns) > params.normal_cos) & ~subject.border[j]
     ctrl = [np.flatnonzero(ok)]
     tgts = [target[ok]]
     # backward: subject samples to their closest control point
     q = subject.points[subject.samples]
     nq = subject.normals[subject.samples]
     tree = cKDTree(p)
-    d2, i2 = tree.query(q, workers=-1)
-    ok2 = (d2 < gate) & (np.einsum("nc,nc->n", n[i2], nq) > params.normal_cos)
+    d2, i2 = tree.query(q, distance_upper_bound=gate, workers=-1)
+    ok2 = np.isfinite(d2)
+    i2 = np.where(ok2, i2, 0)
+    ok2 &= np.einsum("nc,nc->n", n[i2], nq) > params.normal_cos
     i2, q, nq = i2[ok2], q[ok2], nq[ok2]
     ctrl.append(i2)
     tgts.append(p[i2] + nq * np.einsum("nc,nc->n", q - p[i2], nq)[:, None])
@@ -531,14 +535,21 @@ def _diagnostics(deformed: Surface, subj: _Subject, params: RegisterParams) -> d
     reference points whose closest subject point is off the subject's open border, faces the
     same way and lies within ``max_distance_mm`` (what the subject does not have, such as
     the arms of a scan without them, is not overlap)."""
-    fwd = closest_points(subj.surface, deformed.points_ras_mm)
+    lo, hi = subj.surface.bounds_ras_mm
+    pts = deformed.points_ras_mm
+    near = np.flatnonzero(np.all((pts >= lo - params.max_distance_mm)
+                                 & (pts <= hi + params.max_distance_mm), axis=1))
+    fwd = closest_points(subj.surface, pts[near])
     tri_border = subj.border[subj.surface.faces[fwd.face]].any(axis=1)
-    n_ref = deformed.vertex_normals()
+    n_ref = deformed.vertex_normals()[near]
     n_sub = fwd.interpolate(subj.surface, subj.normals)
     n_sub /= np.maximum(np.linalg.norm(n_sub, axis=1, keepdims=True), 1e-12)
     facing = np.einsum("nc,nc->n", n_ref, n_sub) > params.normal_cos
     overlap = ~tri_border & facing & (fwd.distance < params.max_distance_mm)
+    # subject to reference: every subject point off the border (a fixed sample of 50 000)
     inner = np.flatnonzero(~subj.border)
+    if len(inner) > 50_000:
+        inner = np.sort(np.random.default_rng(0).choice(inner, 50_000, replace=False))
     back = closest_points(deformed, subj.points[inner])
     d_f = fwd.distance[overlap]
     return {
@@ -547,7 +558,7 @@ def _diagnostics(deformed: Surface, subj: _Subject, params: RegisterParams) -> d
         "p95_distance_mm": float(np.percentile(d_f, 95)) if d_f.size else float("nan"),
         "subject_to_reference_mean_mm": float(back.distance.mean()),
         "subject_to_reference_p95_mm": float(np.percentile(back.distance, 95)),
-        "overlap_share": float(overlap.mean()),
+        "overlap_share": float(overlap.sum() / len(pts)),
     }
 
 

@@ -1,0 +1,290 @@
+"""Fat maps: fat thickness as a texture in a reference skin's (u,v) space (paper, section 5).
+
+A subject's thickness per skin voxel is baked into the texture of the reference its skin was
+registered with: each value is splatted (bilinearly) at its point's reference (u,v), the texels
+the splats reach get the weighted mean, and the others are filled smoothly (the harmonic
+function that agrees with the measured texels: Laplace's equation on the texture grid). Maps of
+different people baked against one reference compare texel by texel and average into a
+population map (:func:`average_fatmaps`); any target registered to that reference can be eroded
+by sampling the map at its (u,v) (:meth:`FatMap.sample`).
+
+UV convention: ``u`` and ``v`` in [0, 1]; ``texture_mm[i, j]`` is the texel centred at
+``u = (j + 0.5) / width``, ``v = (i + 0.5) / height`` (row 0 at v = 0: the array is stored
+v-up, so images are drawn with ``origin="lower"``).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .errors import InputError, MissingInputError
+
+__all__ = ["FatMap", "average_fatmaps", "bake_fatmap", "load_fatmap"]
+
+UV_CONVENTION = ("u,v in [0,1]; texture[i, j] is the texel centred at u=(j+0.5)/width, "
+                 "v=(i+0.5)/height; row 0 at v=0 (v up)")
+FORMAT = "mri_anatomy.fatmap/1"
+
+
+@dataclass(frozen=True, eq=False, repr=False)
+class FatMap:
+    """Fat thickness (mm) over a reference skin's (u,v) square.
+
+    ``texture_mm`` (H, W) holds a value everywhere (measured or filled); ``coverage`` (H, W)
+    is the splat weight each texel received (0 where the value was filled in, not measured).
+    """
+
+    texture_mm: NDArray[np.float32]
+    coverage: NDArray[np.float32]
+    reference: str = ""
+    uv_convention: str = UV_CONVENTION
+    provenance: Mapping = field(default_factory=dict)
+
+    def __post_init__(self):
+        tex = np.asarray(self.texture_mm, dtype=np.float32)
+        cov = np.asarray(self.coverage, dtype=np.float32)
+        if tex.ndim != 2 or tex.shape != cov.shape or min(tex.shape) < 2:
+            raise ValueError(f"texture and coverage must be 2-D of one shape, got {tex.shape} "
+                             f"and {cov.shape}")
+        if not np.isfinite(tex).all():
+            raise ValueError("the texture holds NaN or infinite values")
+        for a in (tex, cov):
+            a.setflags(write=False)
+        object.__setattr__(self, "texture_mm", tex)
+        object.__setattr__(self, "coverage", cov)
+        object.__setattr__(self, "provenance", dict(self.provenance))
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.texture_mm.shape
+
+    @property
+    def measured(self) -> NDArray[np.bool_]:
+        return self.coverage > 0
+
+    def sample(self, uv: NDArray) -> NDArray[np.float64]:
+        """Thickness (mm) at (u,v) points (N, 2), bilinear; outside [0,1] clamps."""
+        from scipy import ndimage
+
+        uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+        h, w = self.shape
+        rows = np.clip(uv[:, 1], 0, 1) * h - 0.5
+        cols = np.clip(uv[:, 0], 0, 1) * w - 0.5
+        return ndimage.map_coordinates(self.texture_mm.astype(np.float64), [rows, cols],
+                                       order=1, mode="nearest")
+
+    def stats(self) -> dict:
+        m = self.measured
+        t = self.texture_mm[m]
+        return {"shape": list(self.shape), "measured_share": float(m.mean()),
+                "measured_mean_mm": float(t.mean()) if t.size else None,
+                "measured_median_mm": float(np.median(t)) if t.size else None,
+                "measured_max_mm": float(t.max()) if t.size else None}
+
+    def __repr__(self) -> str:
+        s = self.stats()
+        med = s["measured_median_mm"]
+        return (f"FatMap({self.shape[1]}x{self.shape[0]} texels on {self.reference!r}, "
+                f"{100 * s['measured_share']:.0f}% measured"
+                + (f", median {med:.1f} mm)" if med is not None else ")"))
+
+    # ---- files ------------------------------------------------------------------------------
+    def save(self, path: str | os.PathLike) -> Path:
+        """``.npz``: texture (mm), coverage, UV convention, reference, provenance (JSON).
+        Atomic."""
+        import json
+
+        from .io import atomic_path
+        from .provenance import _plain
+
+        path = Path(path)
+        if path.suffix != ".npz":
+            raise ValueError(f"{path}: a fat map is saved as .npz")
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez_compressed(fh, texture_mm=self.texture_mm, coverage=self.coverage,
+                                    format=FORMAT, uv_convention=self.uv_convention,
+                                    reference=self.reference,
+                                    provenance=json.dumps(_plain(self.provenance)))
+        return path
+
+    def save_png(self, path: str | os.PathLike, *, title: str | None = None,
+                 vmax: float | None = None) -> Path:
+        """A picture of the map (v up), unmeasured texels dimmed, atlas charts named when the
+        reference uses the segment atlas, and a colour bar in mm. Atomic."""
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        from .io import atomic_path
+
+        fig = self.figure(title=title, vmax=vmax)
+        with atomic_path(Path(path)) as tmp:
+            fig.savefig(tmp, dpi=100, format="png")
+        plt.close(fig)
+        return Path(path)
+
+    def figure(self, *, title: str | None = None, vmax: float | None = None):
+        import matplotlib.pyplot as plt
+
+        from .uv_atlas import CHARTS
+
+        tex = self.texture_mm
+        top = vmax or float(np.percentile(tex[self.measured], 99)) if self.measured.any() \
+            else float(tex.max() or 1.0)
+        fig, ax = plt.subplots(figsize=(7.5, 6.4), constrained_layout=True)
+        image = ax.imshow(tex, origin="lower", extent=(0, 1, 0, 1), cmap="plasma", vmin=0,
+                          vmax=max(top, 1e-3), interpolation="nearest")
+        shade = np.where(self.measured, 0.0, 0.55)
+        ax.imshow(np.dstack([np.ones_like(tex)] * 3 + [shade]), origin="lower",
+                  extent=(0, 1, 0, 1), interpolation="nearest")
+        if self.provenance.get("atlas") == "segment":
+            for name, (u0, u1) in CHARTS.items():
+                ax.add_patch(plt.Rectangle((u0, 0), u1 - u0, 1, fill=False, lw=0.6,
+                                           ec="white", alpha=0.6))
+                ax.text(0.5 * (u0 + u1), 1.01, name.replace("_", "\n"), ha="center",
+                        va="bottom", fontsize=7)
+        ax.set_xlabel("u")
+        ax.set_ylabel("v")
+        ax.set_title(title or f"fat thickness on {self.reference or 'the reference'}'s (u,v) "
+                              f"(dimmed: filled, not measured)", fontsize=9, pad=22)
+        fig.colorbar(image, ax=ax, shrink=0.85, label="fat thickness (mm)")
+        return fig
+
+
+def load_fatmap(path: str | os.PathLike) -> FatMap:
+    """Read a fat map written by :meth:`FatMap.save`."""
+    import json
+    import zipfile
+
+    path = Path(path)
+    if not path.exists():
+        raise MissingInputError(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if str(z.get("format", "")) != FORMAT:
+                raise InputError(path, f"not an mri_anatomy fat map (format "
+                                       f"{str(z.get('format', 'missing'))!r})")
+            return FatMap(z["texture_mm"], z["coverage"], reference=str(z["reference"]),
+                          uv_convention=str(z["uv_convention"]),
+                          provenance=json.loads(str(z["provenance"])))
+    except (zipfile.BadZipFile, OSError, ValueError, KeyError) as exc:
+        if isinstance(exc, InputError):
+            raise
+        raise InputError(path, f"cannot read this fat map ({type(exc).__name__}: {exc})") \
+            from None
+
+
+def _harmonic_fill(values: NDArray, known: NDArray) -> NDArray:
+    """The harmonic function on the grid equal to ``values`` where ``known`` (5-point
+    Laplacian, Neumann at the image border)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.linalg import spsolve
+
+    h, w = values.shape
+    out = values.astype(np.float64).copy()
+    unknown = ~known
+    if not unknown.any() or not known.any():
+        return out if known.any() else np.zeros_like(out)
+    index = np.full(values.shape, -1, np.int64)
+    index[unknown] = np.arange(unknown.sum())
+    ii, jj = np.nonzero(unknown)
+    rows, cols, data = [], [], []
+    rhs = np.zeros(len(ii))
+    degree = np.zeros(len(ii))
+    for di, dj in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+        ni, nj = ii + di, jj + dj
+        inside = (ni >= 0) & (ni < h) & (nj >= 0) & (nj < w)
+        degree += inside
+        a = np.flatnonzero(inside)
+        nb_index = index[ni[a], nj[a]]
+        free = nb_index >= 0
+        rows.append(a[free])
+        cols.append(nb_index[free])
+        data.append(-np.ones(free.sum()))
+        rhs[a[~free]] += out[ni[a[~free]], nj[a[~free]]]
+    n = len(ii)
+    rows.append(np.arange(n))
+    cols.append(np.arange(n))
+    data.append(degree)
+    matrix = coo_matrix((np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))),
+                        shape=(n, n)).tocsc()
+    out[unknown] = spsolve(matrix, rhs)
+    return out
+
+
+def bake_fatmap(uv: NDArray, thickness_mm: NDArray, *, size: int | tuple[int, int] = 512,
+                reference: str = "", min_weight: float = 0.05,
+                provenance: Mapping | None = None) -> FatMap:
+    """Bake thickness values at reference (u,v) points into a texture.
+
+    Parameters
+    ----------
+    uv : (N, 2)
+        Each value's reference (u,v) (from :func:`mri_anatomy.register.correspondence`).
+    thickness_mm : (N,)
+    size : int or (height, width)
+    min_weight : float
+        Texels with less splat weight are filled in rather than measured.
+    """
+    uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+    values = np.asarray(thickness_mm, dtype=float).ravel()
+    if len(uv) != len(values):
+        raise ValueError(f"{len(uv)} uv points but {len(values)} thickness values")
+    ok = np.isfinite(uv).all(1) & np.isfinite(values)
+    uv, values = uv[ok], values[ok]
+    h, w = (size, size) if np.isscalar(size) else size
+    x = np.clip(uv[:, 0], 0, 1) * w - 0.5
+    y = np.clip(uv[:, 1], 0, 1) * h - 0.5
+    x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+    fx, fy = x - x0, y - y0
+    acc = np.zeros(h * w)
+    wsum = np.zeros(h * w)
+    for dy, dx, wt in ((0, 0, (1 - fy) * (1 - fx)), (0, 1, (1 - fy) * fx),
+                       (1, 0, fy * (1 - fx)), (1, 1, fy * fx)):
+        r, c = np.clip(y0 + dy, 0, h - 1), np.clip(x0 + dx, 0, w - 1)
+        flat = r * w + c
+        acc += np.bincount(flat, wt * values, minlength=h * w)
+        wsum += np.bincount(flat, wt, minlength=h * w)
+    acc, wsum = acc.reshape(h, w), wsum.reshape(h, w)
+    known = wsum >= min_weight
+    mean = np.divide(acc, wsum, out=np.zeros_like(acc), where=known)
+    texture = _harmonic_fill(mean, known)
+    record = dict(provenance or {})
+    record.setdefault("points", int(len(values)))
+    return FatMap(texture.astype(np.float32), np.where(known, wsum, 0).astype(np.float32),
+                  reference=reference, provenance=record)
+
+
+def average_fatmaps(maps: Sequence[FatMap], *, weights: Sequence[float] | None = None
+                    ) -> FatMap:
+    """A population map: per texel, the mean of the maps that measured it (each weighted by
+    its coverage and by ``weights``); texels none measured are filled harmonically."""
+    maps = list(maps)
+    if not maps:
+        raise ValueError("average_fatmaps needs at least one map")
+    shape, ref = maps[0].shape, maps[0].reference
+    for i, m in enumerate(maps):
+        if m.shape != shape:
+            raise ValueError(f"map {i} has shape {m.shape}, map 0 {shape}: bake them at one size")
+        if m.reference != ref:
+            raise ValueError(f"map {i} is on reference {m.reference!r}, map 0 on {ref!r}: maps "
+                             f"compare only on one reference")
+    wts = np.ones(len(maps)) if weights is None else np.asarray(weights, float)
+    acc = sum(wt * m.coverage * m.texture_mm.astype(np.float64) for wt, m in zip(wts, maps))
+    cov = sum(wt * m.coverage.astype(np.float64) for wt, m in zip(wts, maps))
+    known = cov > 0
+    mean = np.divide(acc, cov, out=np.zeros(shape), where=known)
+    texture = _harmonic_fill(mean, known)
+    record = {"average_of": len(maps), "weights": wts.tolist(),
+              "atlas": maps[0].provenance.get("atlas"),
+              "inputs": [m.provenance.get("subject") for m in maps]}
+    return FatMap(texture.astype(np.float32), cov.astype(np.float32), reference=ref,
+                  provenance=record)
