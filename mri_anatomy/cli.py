@@ -90,6 +90,15 @@ def _parser() -> argparse.ArgumentParser:
     fm.add_argument("--skin-mm", type=float, default=2.0, help="skin thickness (default 2)")
     fm.add_argument("--no-bias-correction", dest="bias_correction", action="store_false",
                     help="skip N4 bias-field correction (MRI)")
+    fm.add_argument("--reference", help="also register a reference skin and bake the fat map "
+                                        "in its (u,v) space: 'phantom' (built in) or a folder "
+                                        "of meshes with a manifest, or a reference config")
+    fm.add_argument("--init", choices=["auto", "moments", "search", "identity"],
+                    help="initial alignment of the reference (default auto; landmarks or a "
+                         "transform go in --config's register: section)")
+    fm.add_argument("--config", help="YAML with register: (RegisterParams) and fatmap: "
+                                     "(texture_size) sections")
+    fm.add_argument("--texture-size", type=int, help="fat map texels per side (default 512)")
     return parser
 
 
@@ -98,9 +107,27 @@ def _fatmap(args, argv) -> int:
     from .pipeline import FatmapParams, fatmap, write_fatmap
     from .segment import SegmentParams
 
+    from .config import load_config, section_to
+    from .pipeline import resolve_reference
+    from .register import RegisterParams
+
+    config = load_config(args.config, sections=("register", "fatmap")) if args.config else {}
+    register = dict(config.get("register", {}))
+    if args.init:
+        register["init"] = args.init
+    for key in ("landmarks_reference", "landmarks_subject", "radii_mm", "search_scales"):
+        if key in register and isinstance(register[key], list):
+            register[key] = tuple(tuple(v) if isinstance(v, list) else v for v in register[key])
+    register = section_to(RegisterParams, register, source=args.config or "--init",
+                          section="register")
+    size = config.get("fatmap", {}).get("texture_size", 512)
+    if args.texture_size:
+        size = args.texture_size
     params = FatmapParams(segment=SegmentParams(contrast=args.contrast, skin_mm=args.skin_mm,
-                                                bias_correction=args.bias_correction))
+                                                bias_correction=args.bias_correction),
+                          register=register, texture_size=int(size))
     image = load_volume(args.scan, volume=args.volume)
+    reference = resolve_reference(args.reference) if args.reference else None
     inputs = [args.scan]
     if args.contrast == "dixon":
         if not args.water:
@@ -113,7 +140,9 @@ def _fatmap(args, argv) -> int:
         inputs.append(args.water)
     else:
         source = image
-    result = fatmap(source, params=params)
+    if args.reference and args.reference != "phantom":
+        inputs.append(args.reference)
+    result = fatmap(source, params=params, reference=reference)
     files = write_fatmap(result, args.out, image=image, inputs=inputs,
                          command=["mri-anatomy", *argv], title=f"fat thickness, {args.scan}")
     overall = result.summary["overall"]
@@ -124,6 +153,11 @@ def _fatmap(args, argv) -> int:
               f"{result.timings['forest_s']:.1f} s)")
     else:
         print("no subcutaneous fat found")
+    if result.registration is not None:
+        d = result.registration.diagnostics
+        print(f"registered {result.reference_name} ({d['init']} start): mean distance "
+              f"{d['mean_distance_mm']:.2f} mm over {100 * d['overlap_share']:.0f}% of its "
+              f"skin; fat map {result.fatmap}")
     print(f"wrote {files['fatmap.json'].parent}")
     return 0
 

@@ -10,12 +10,16 @@ from pathlib import Path
 import numpy as np
 
 from .io import atomic_files, atomic_path, save_labels, save_volume, write_json
-from .phantom import PhantomParams, ScanParams, make_subject
+from .phantom import PhantomBody, PhantomParams, ScanParams, make_subject
 from .pipeline import FatmapParams, fatmap, write_fatmap
-from .segment import SegmentParams
 from .provenance import provenance
+from .reference import phantom_reference
+from .register import RegisterParams
+from .segment import SegmentParams
 
 __all__ = ["DemoParams", "run_demo"]
+
+LANDMARKS = ("L1", "L5", "T10", "hip_right", "hip_left")
 
 
 @dataclass(frozen=True)
@@ -32,7 +36,8 @@ class DemoParams:
 def run_demo(out_dir: str | os.PathLike, params: DemoParams = DemoParams(), *,
              command: list[str] | None = None) -> dict[str, Path]:
     """Generate a phantom subject, write its scan and labels, draw its slices with the true
-    structures' contours, and run the fat-map stage on it (segmentation and the forest),
+    structures' contours, and run the fat-map stage on it (segmentation, the forest, the
+    registration of the built-in reference skin and the fat map in its (u,v) space),
     comparing the measured fat thickness with the truth. Returns the written files by role."""
     import matplotlib
 
@@ -67,9 +72,21 @@ def run_demo(out_dir: str | os.PathLike, params: DemoParams = DemoParams(), *,
         for name, vol in subject.images.items():
             save_volume(vol, tmp / f"{name}.nii.gz")
         save_labels(subject.labels, tmp / "labels.nii.gz")
-        # the fat-map stage on the subject's scan, checked against the phantom's truth
+        # the fat-map stage on the subject's scan, registered to the built-in reference and
+        # started from landmark pairs (the paper initialises by hand; the phantom knows where
+        # its vertebrae and hips are), checked against the phantom's truth
+        t0 = time.perf_counter()
+        reference = phantom_reference(structures=False)
+        timings["reference_s"] = round(time.perf_counter() - t0, 3)
+        ref_marks = PhantomBody(PhantomParams()).landmarks()
+        register = RegisterParams(
+            init="landmarks",
+            landmarks_reference=tuple(tuple(ref_marks[n]) for n in LANDMARKS),
+            landmarks_subject=tuple(tuple(marks[n]) for n in LANDMARKS))
         result = fatmap(subject.images if params.contrast == "dixon" else subject.image,
-                        params=FatmapParams(segment=SegmentParams(contrast=params.contrast)))
+                        params=FatmapParams(segment=SegmentParams(contrast=params.contrast),
+                                            register=register),
+                        reference=reference)
         timings.update(result.timings)
         write_fatmap(result, tmp / "fatmap", image=subject.image,
                      title=f"phantom '{params.preset}', measured fat thickness")
@@ -80,6 +97,12 @@ def run_demo(out_dir: str | os.PathLike, params: DemoParams = DemoParams(), *,
                  "median_abs_error_mm": float(np.median(error)) if error.size else None,
                  "p90_abs_error_mm": float(np.percentile(error, 90)) if error.size else None,
                  "largest_spacing_mm": float(max(subject.labels.spacing))}
+        # the fat map sampled back at the skin voxels' reference (u,v), against the truth
+        back = result.fatmap.sample(result.uv)[with_fat]
+        map_error = np.abs(back - true_t[with_fat])
+        check["fatmap_round_trip_median_abs_error_mm"] = float(np.median(map_error))
+        check["registration_mean_distance_mm"] = \
+            result.registration.diagnostics["mean_distance_mm"]
         write_json(tmp / "demo.json", {
             "subject": repr(subject),
             "fat_thickness_vs_truth": check,
@@ -89,6 +112,7 @@ def run_demo(out_dir: str | os.PathLike, params: DemoParams = DemoParams(), *,
                                      command=command, step="demo"),
         })
     files = {"figure": out / "demo_slices.png", "labels": out / "labels.nii.gz",
-             "record": out / "demo.json", "fatmap": out / "fatmap" / "fatmap_slices.png"}
+             "record": out / "demo.json", "fatmap": out / "fatmap" / "fatmap_slices.png",
+             "texture": out / "fatmap" / "fatmap.png"}
     files.update({name: out / f"{name}.nii.gz" for name in subject.images})
     return files

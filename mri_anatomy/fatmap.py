@@ -136,13 +136,23 @@ class FatMap:
 
         from .uv_atlas import CHARTS
 
+        from scipy import ndimage
+
         tex = self.texture_mm
-        top = vmax or float(np.percentile(tex[self.measured], 99)) if self.measured.any() \
-            else float(tex.max() or 1.0)
+        if vmax is not None:
+            top = float(vmax)
+        elif self.measured.any():
+            top = float(np.percentile(tex[self.measured], 99))
+        else:
+            top = float(tex.max())
         fig, ax = plt.subplots(figsize=(7.5, 6.4), constrained_layout=True)
         image = ax.imshow(tex, origin="lower", extent=(0, 1, 0, 1), cmap="plasma", vmin=0,
                           vmax=max(top, 1e-3), interpolation="nearest")
-        shade = np.where(self.measured, 0.0, 0.55)
+        # dim what was filled in far from any measurement (not the thin gaps between the
+        # rows a sliced scan leaves)
+        near = ndimage.binary_closing(self.measured, structure=np.ones((7, 7), bool),
+                                      border_value=0) | self.measured
+        shade = np.where(near, 0.0, 0.55)
         ax.imshow(np.dstack([np.ones_like(tex)] * 3 + [shade]), origin="lower",
                   extent=(0, 1, 0, 1), interpolation="nearest")
         if self.provenance.get("atlas") == "segment":

@@ -1,7 +1,10 @@
 """Chains of stages, as the commands run them. No stage logic lives here.
 
 ``fatmap``: scan -> tissue labels (:mod:`.segment`) -> shortest-path forest and thickness per
-skin voxel (:mod:`.thickness`) -> a summary by body region; ``write_fatmap`` writes it all.
+skin voxel (:mod:`.thickness`) -> a summary by body region; with a reference anatomy, also the
+subject's skin surface -> registration of the reference skin onto it (:mod:`.register`) -> the
+thickness baked into the reference's (u,v) texture (:mod:`.fatmap`). ``write_fatmap`` writes it
+all.
 """
 
 from __future__ import annotations
@@ -16,23 +19,29 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import atomic_files, atomic_path, save_labels, save_volume, write_json
+from .fatmap import FatMap, bake_fatmap
+from .io import atomic_files, atomic_path, save_labels, save_surface, save_volume, write_json
 from .provenance import provenance
+from .register import RegisterParams, SkinRegistration, correspondence, register_skin
 from .segment import SegmentParams, segment
 from .thickness import ForestParams, ThicknessForest, thickness_forest
 from .volume import LabelVolume, Volume
 
-__all__ = ["FatmapParams", "FatmapResult", "fatmap", "thickness_summary", "write_fatmap"]
+__all__ = ["FatmapParams", "FatmapResult", "fatmap", "resolve_reference", "thickness_summary",
+           "write_fatmap"]
 
 FATMAP_DONE = "fatmap.json"
 
 
 @dataclass(frozen=True)
 class FatmapParams:
-    """The fat-map stage: segmentation, then the forest."""
+    """The fat-map stage: segmentation, the forest, and (with a reference) registration and
+    the texture of ``texture_size`` texels square."""
 
     segment: SegmentParams = field(default_factory=SegmentParams)
     forest: ForestParams = field(default_factory=ForestParams)
+    register: RegisterParams = field(default_factory=RegisterParams)
+    texture_size: int = 512
 
 
 @dataclass(frozen=True, eq=False)
@@ -45,19 +54,45 @@ class FatmapResult:
     summary: dict
     timings: dict
     params: FatmapParams
+    registration: SkinRegistration | None = None
+    uv: np.ndarray | None = None
+    fatmap: FatMap | None = None
+    reference_name: str | None = None
 
 
-def fatmap(image: Volume | Mapping[str, Volume], *,
-           params: FatmapParams = FatmapParams()) -> FatmapResult:
-    """Segment a scan and measure the subcutaneous fat under every skin voxel."""
+def fatmap(image: Volume | Mapping[str, Volume], *, params: FatmapParams = FatmapParams(),
+           reference=None) -> FatmapResult:
+    """Segment a scan and measure the subcutaneous fat under every skin voxel; with a
+    ``reference`` (:class:`~mri_anatomy.reference.ReferenceAnatomy`), register its skin onto
+    the subject's and bake the thickness into the reference's (u,v) texture."""
+    from .mesh_ops import mask_surface
+
     t0 = time.perf_counter()
     labels = segment(image, params=params.segment)
     t1 = time.perf_counter()
     forest = thickness_forest(labels, params=params.forest)
     t2 = time.perf_counter()
     timings = {"segment_s": round(t1 - t0, 3), "forest_s": round(t2 - t1, 3)}
-    return FatmapResult(labels, forest, forest.thickness_volume(),
-                        thickness_summary(forest, labels), timings, params)
+    summary = thickness_summary(forest, labels)
+    if reference is None:
+        return FatmapResult(labels, forest, forest.thickness_volume(), summary, timings, params)
+    skin = mask_surface(labels.data > 0, labels.affine)
+    registration = register_skin(reference, skin, params.register)
+    t3 = time.perf_counter()
+    corr = correspondence(registration, forest.skin_points_ras())
+    atlas = "segment" if "atlas_chart" in reference.skin.point_data else "own"
+    texture = bake_fatmap(corr.uv, forest.thickness_mm, size=params.texture_size,
+                          reference=reference.name,
+                          provenance={"atlas": atlas, "reference": reference.name,
+                                      "reference_provenance": dict(reference.provenance),
+                                      "registration": registration.diagnostics})
+    t4 = time.perf_counter()
+    timings.update(register_s=round(t3 - t2, 3), bake_s=round(t4 - t3, 3))
+    summary["registration"] = {k: v for k, v in registration.diagnostics.items()
+                               if k not in ("timings",)}
+    summary["fatmap"] = texture.stats()
+    return FatmapResult(labels, forest, forest.thickness_volume(), summary, timings, params,
+                        registration, corr.uv, texture, reference.name)
 
 
 def _stats(values: np.ndarray) -> dict:
@@ -103,14 +138,18 @@ def thickness_summary(forest: ThicknessForest, labels: LabelVolume) -> dict:
     return out
 
 
-def _table(forest: ThicknessForest) -> str:
+def _table(forest: ThicknessForest, uv: np.ndarray | None = None) -> str:
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(["i", "j", "k", "x_mm", "y_mm", "z_mm", "thickness_mm", "own_tree"])
+    writer.writerow(["i", "j", "k", "x_mm", "y_mm", "z_mm", "thickness_mm", "own_tree"]
+                    + (["u", "v"] if uv is not None else []))
     ijk = forest.skin_ijk()
     pts = forest.skin_points_ras()
-    for (i, j, k), (x, y, z), t, rooted in zip(ijk, pts, forest.thickness_mm, forest.rooted):
-        writer.writerow([i, j, k, f"{x:.2f}", f"{y:.2f}", f"{z:.2f}", f"{t:.3f}", int(rooted)])
+    uvs = uv if uv is not None else [()] * len(pts)
+    for (i, j, k), (x, y, z), t, rooted, c in zip(ijk, pts, forest.thickness_mm, forest.rooted,
+                                                 uvs):
+        writer.writerow([i, j, k, f"{x:.2f}", f"{y:.2f}", f"{z:.2f}", f"{t:.3f}", int(rooted)]
+                        + [f"{v:.5f}" for v in c])
     return buf.getvalue()
 
 
@@ -118,8 +157,10 @@ def write_fatmap(result: FatmapResult, out_dir: str | os.PathLike, *, image: Vol
                  inputs=(), command: list[str] | None = None, title: str = "fat thickness"
                  ) -> dict[str, Path]:
     """Write a fat map: ``tissue_labels.nii.gz``, ``thickness_mm.nii.gz`` (on the scan's
-    grid), ``skin_thickness.csv`` (one row per skin voxel: voxel, RAS mm, thickness),
-    ``fatmap_slices.png`` and ``fatmap.json`` (summary, timings, provenance), written last."""
+    grid), ``skin_thickness.csv`` (one row per skin voxel: voxel, RAS mm, thickness, and its
+    reference (u,v) when registered), ``fatmap_slices.png`` and ``fatmap.json`` (summary,
+    timings, provenance), written last. With a reference: ``fatmap.npz`` and ``fatmap.png``
+    (the texture), ``subject_skin.vtp`` and ``reference_skin_registered.vtp``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -133,7 +174,18 @@ def write_fatmap(result: FatmapResult, out_dir: str | os.PathLike, *, image: Vol
         save_labels(result.labels, tmp / "tissue_labels.nii.gz")
         save_volume(result.thickness, tmp / "thickness_mm.nii.gz")
         with atomic_path(tmp / "skin_thickness.csv") as csv_path:
-            csv_path.write_text(_table(result.forest), encoding="utf-8")
+            csv_path.write_text(_table(result.forest, result.uv), encoding="utf-8")
+        if result.fatmap is not None:
+            result.fatmap.save(tmp / "fatmap.npz")
+            result.fatmap.save_png(tmp / "fatmap.png",
+                                   title=f"{title} on {result.reference_name}'s (u,v) "
+                                         f"(dimmed: filled in, not measured)")
+            reg = result.registration
+            save_surface(reg.deformed, tmp / "reference_skin_registered.vtp")
+            from .mesh_ops import mask_surface
+
+            save_surface(mask_surface(result.labels.data > 0, result.labels.affine),
+                         tmp / "subject_skin.vtp")
         fig = plot_thickness(image, result.labels, result.forest, title=title)
         with atomic_path(tmp / "fatmap_slices.png") as png:
             fig.savefig(png, dpi=90, format="png")
@@ -148,6 +200,19 @@ def write_fatmap(result: FatmapResult, out_dir: str | os.PathLike, *, image: Vol
             "provenance": provenance(parameters=result.params, inputs=inputs, command=command,
                                      step="fatmap"),
         })
-    return {name: out / name for name in ("tissue_labels.nii.gz", "thickness_mm.nii.gz",
-                                          "skin_thickness.csv", "fatmap_slices.png",
-                                          FATMAP_DONE)}
+    names = ["tissue_labels.nii.gz", "thickness_mm.nii.gz", "skin_thickness.csv",
+             "fatmap_slices.png", FATMAP_DONE]
+    if result.fatmap is not None:
+        names += ["fatmap.npz", "fatmap.png", "subject_skin.vtp",
+                  "reference_skin_registered.vtp"]
+    return {name: out / name for name in names}
+
+
+def resolve_reference(spec: str | os.PathLike):
+    """``"phantom"`` (the built-in lean phantom's skin, no structure meshes: all a fat map
+    needs) or a path: a folder of meshes with a manifest, or a ``reference:`` config."""
+    from .reference import load_reference, phantom_reference
+
+    if str(spec) == "phantom":
+        return phantom_reference(structures=False)
+    return load_reference(spec)

@@ -161,3 +161,42 @@ def test_fatmap_command_rejects_bad_input(tmp_path, capsys):
     assert "scan.nii.gz" in capsys.readouterr().err
     assert main(["fatmap", str(tmp_path / "missing.nii"), "--out", str(tmp_path / "o")]) == 2
     assert not (tmp_path / "o" / "fatmap.json").exists()
+
+
+def test_fatmap_with_a_reference_writes_the_texture(tmp_path, capsys):
+    """``--reference phantom``: the built-in reference skin registered onto the scan's, the
+    fat map in its (u,v) space. The phantom's scanner frame is the reference's (L4 at the
+    origin), so a config gives the identity as the hand-made starting transform."""
+    import csv
+
+    from mri_anatomy.fatmap import load_fatmap
+    from mri_anatomy.io import save_volume
+    from mri_anatomy.phantom import PhantomParams, ScanParams, make_subject
+
+    subject = make_subject(PhantomParams.preset("android", arms=False),
+                           ScanParams(contrast="ct", shape=(110, 80, 40),
+                                      spacing_mm=(4.0, 4.0, 4.0), region="abdomen"))
+    scan = tmp_path / "ct.nii.gz"
+    save_volume(subject.image, scan)
+    config = tmp_path / "register.yaml"
+    config.write_text("register:\n  init: transform\n  transform: [1,0,0,0, 0,1,0,0, 0,0,1,0, "
+                      "0,0,0,1]\nfatmap:\n  texture_size: 128\n")
+    out = tmp_path / "fm"
+    assert main(["fatmap", str(scan), "--out", str(out), "--contrast", "ct",
+                 "--reference", "phantom", "--config", str(config)]) == 0
+    assert "registered phantom" in capsys.readouterr().out
+    record = json.loads((out / "fatmap.json").read_text())
+    reg = record["summary"]["registration"]
+    assert reg["init"] == "transform" and reg["mean_distance_mm"] < 2.0
+    fm = load_fatmap(out / "fatmap.npz")
+    assert fm.shape == (128, 128) and fm.reference == "phantom (lean)"
+    assert fm.provenance["atlas"] == "segment"
+    with open(out / "skin_thickness.csv") as f:
+        rows = list(csv.DictReader(f))
+    uv = np.array([[float(r["u"]), float(r["v"])] for r in rows])
+    thickness = np.array([float(r["thickness_mm"]) for r in rows])
+    assert uv.min() >= 0 and uv.max() <= 1
+    # the texture agrees with the table it was baked from
+    assert np.median(np.abs(fm.sample(uv) - thickness)) < 1.5
+    for name in ("fatmap.png", "subject_skin.vtp", "reference_skin_registered.vtp"):
+        assert (out / name).stat().st_size > 10_000, name
