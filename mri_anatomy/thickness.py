@@ -362,7 +362,9 @@ def _to_fascia(root_local, straight, fascia, rooted, fat_index, skin_index, shap
     skin_xyz = np.column_stack(np.unravel_index(skin_index, shape)).astype(float) @ m.T
     roots = np.flatnonzero(rooted)
     k = min(_K_NEAREST, len(points))
-    dist, idx = cKDTree(points).query(skin_xyz[roots], k=k, workers=-1)
+    # sliding-midpoint splits: on lattice points (ties everywhere) twice as fast to query
+    tree = cKDTree(points, balanced_tree=False, compact_nodes=False)
+    dist, idx = tree.query(skin_xyz[roots], k=k, workers=-1)
     if k == 1:
         dist, idx = dist[:, None], idx[:, None]
     shift = skin_xyz[point_root[idx]] - skin_xyz[roots][:, None, :]
@@ -455,7 +457,8 @@ def _from_complete_trees(thickness, rooted, complete, skin_index, shape, affine,
     def take(takers, donors, bound):
         if not takers.size or not donors.size:
             return
-        dist, idx = cKDTree(xyz[donors]).query(xyz[takers], k=1, distance_upper_bound=bound)
+        dist, idx = cKDTree(xyz[donors], balanced_tree=False, compact_nodes=False).query(
+            xyz[takers], k=1, distance_upper_bound=bound)
         ok = np.isfinite(dist)
         out[takers[ok]] = out[donors[idx[ok]]]
 
