@@ -1,0 +1,68 @@
+"""Harmonic interpolation against solutions known exactly."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mri_anatomy.interpolate import HarmonicParams, harmonic_fill, laplacian
+
+
+def _box(shape):
+    fixed = np.zeros(shape, bool)
+    fixed[[0, -1]] = True
+    fixed[:, [0, -1]] = True
+    fixed[:, :, [0, -1]] = True
+    return fixed
+
+
+@pytest.mark.parametrize("spacing", [(1.0, 1.0, 1.0), (0.9, 0.9, 4.4), (2.0, 1.0, 1.5)])
+def test_linear_fields_are_reproduced_on_anisotropic_grids(spacing):
+    """Linear functions are discrete-harmonic: fixed on a box's faces, the fill is exact."""
+    shape = (40, 36, 20)
+    xyz = np.indices(shape).transpose(1, 2, 3, 0) * np.asarray(spacing)
+    field = np.stack([0.3 * xyz[..., 0] + 0.1 * xyz[..., 2], 5 - 0.2 * xyz[..., 1],
+                      0.05 * xyz[..., 2]], -1)
+    fixed = _box(shape)
+    given = np.where(fixed[..., None], field, 0.0)
+    res = harmonic_fill(given, fixed, np.ones(shape, bool), spacing,
+                        params=HarmonicParams(tol=1e-4))
+    assert np.abs(res.values - field).max() < 1e-3
+    assert res.levels >= 2 and res.error_estimate < 1e-4
+    np.testing.assert_array_equal(res.values[fixed], field[fixed])  # fixed values kept
+
+
+def test_matches_a_direct_solve_on_a_masked_domain(rng):
+    """An irregular domain with a hole: the multigrid solution equals a sparse direct solve of
+    the same equations, and no flux leaves through voxels outside the domain."""
+    from scipy.sparse.linalg import spsolve
+
+    shape = (30, 34, 26)
+    ijk = np.indices(shape).transpose(1, 2, 3, 0)
+    r = np.linalg.norm((ijk - np.array(shape) / 2) / np.array([13, 15, 11]), axis=-1)
+    domain = (r < 1.0) & ~((r < 0.35) & (ijk[..., 2] > 13))
+    fixed = domain & (r > 0.88)
+    values = rng.normal(size=shape + (2,)) * 10
+    spacing = (1.2, 1.0, 2.0)
+    res = harmonic_fill(values, fixed, domain, spacing, params=HarmonicParams(tol=1e-6))
+    unknown = domain & ~fixed
+    a, idx, boundary = laplacian(unknown, domain, spacing)
+    flat = values.reshape(-1, 2)
+    b = np.zeros((len(idx), 2))
+    for rows, nb, w in boundary:
+        np.add.at(b, rows, w * flat[nb])
+    direct = np.column_stack([spsolve(a.tocsc(), b[:, c]) for c in range(2)])
+    np.testing.assert_allclose(res.values.reshape(-1, 2)[idx], direct, atol=1e-5)
+    # maximum principle, and the outside is untouched
+    assert res.values[unknown].max() <= values[fixed].max() + 1e-9
+    np.testing.assert_array_equal(res.values[~domain], values[~domain])
+
+
+def test_bad_input():
+    shape = (8, 8, 8)
+    with pytest.raises(ValueError, match="fixed"):
+        harmonic_fill(np.zeros(shape), np.zeros(shape, bool), np.ones(shape, bool), (1, 1, 1))
+    with pytest.raises(ValueError, match="spacing"):
+        harmonic_fill(np.zeros(shape), _box(shape), np.ones(shape, bool), (1, 0, 1))
+    with pytest.raises(ValueError, match="grid"):
+        harmonic_fill(np.zeros((8, 8, 9)), _box(shape), np.ones(shape, bool), (1, 1, 1))
