@@ -1,0 +1,93 @@
+"""The displacement field type: a 3-vector volume in RAS mm over a domain.
+
+``DisplacementField.warp`` moves points by the trilinearly interpolated displacement (the
+interpolation is in voxel space of the field's own grid, whatever its orientation), and
+``jacobian_determinant`` is ``det(I + du/dx)`` with the derivatives taken in world millimetres
+through the affine, so foldovers are found on oblique and anisotropic grids alike.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .volume import Volume
+
+__all__ = ["DisplacementField"]
+
+
+@dataclass(frozen=True, eq=False, repr=False)
+class DisplacementField:
+    """A displacement (mm, RAS components) on a grid, and the domain where it was solved.
+
+    Parameters
+    ----------
+    displacement : Volume
+        Shape (I, J, K, 3); component ``c`` is the displacement along RAS axis ``c``.
+    domain : (I, J, K) bool array
+    """
+
+    displacement: Volume
+    domain: NDArray[np.bool_]
+
+    def __post_init__(self):
+        d = self.displacement
+        if d.data.ndim != 4 or d.data.shape[3] != 3:
+            raise ValueError(f"a displacement field has shape (I, J, K, 3), got {d.data.shape}")
+        dom = np.asarray(self.domain, dtype=bool)
+        if dom.shape != d.data.shape[:3]:
+            raise ValueError(f"domain {dom.shape} is not on the field's grid {d.data.shape[:3]}")
+        dom = dom.view()
+        dom.setflags(write=False)
+        object.__setattr__(self, "domain", dom)
+
+    @property
+    def affine(self) -> NDArray:
+        return self.displacement.affine
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return self.displacement.data.shape[:3]
+
+    def at(self, points_ras_mm: NDArray) -> NDArray:
+        """The displacement at world points (N, 3), trilinear; beyond the grid, the nearest
+        edge value."""
+        from scipy import ndimage
+
+        pts = np.asarray(points_ras_mm, dtype=float).reshape(-1, 3)
+        ijk = (pts - self.affine[:3, 3]) @ np.linalg.inv(self.affine[:3, :3]).T
+        data = np.asarray(self.displacement.data, dtype=np.float64)
+        return np.stack([ndimage.map_coordinates(data[..., c], ijk.T, order=1, mode="nearest")
+                         for c in range(3)], axis=1)
+
+    def warp(self, points_ras_mm: NDArray) -> NDArray:
+        """Points moved by the field."""
+        pts = np.asarray(points_ras_mm, dtype=float).reshape(-1, 3)
+        return pts + self.at(pts)
+
+    def jacobian_determinant(self) -> NDArray[np.float64]:
+        """``det(I + du/dx)`` at every voxel (central differences, one-sided at the edges),
+        derivatives in world mm."""
+        data = np.asarray(self.displacement.data, dtype=np.float64)
+        to_ijk = np.linalg.inv(self.affine[:3, :3])      # d(ijk)/d(x)
+        grads = np.stack([np.stack(np.gradient(data[..., c]), -1) for c in range(3)], -2)
+        jac = grads @ to_ijk + np.eye(3)                  # (I, J, K, 3 comps, 3 world axes)
+        return np.linalg.det(jac)
+
+    def foldovers(self) -> dict:
+        """Minimum Jacobian determinant over the domain and the share of domain voxels where
+        it is not positive (a folded or collapsed field)."""
+        det = self.jacobian_determinant()[self.domain]
+        if not det.size:
+            return {"jacobian_min": None, "nonpositive_share": 0.0, "nonpositive_voxels": 0}
+        bad = det <= 0
+        return {"jacobian_min": float(det.min()), "nonpositive_share": float(bad.mean()),
+                "nonpositive_voxels": int(bad.sum())}
+
+    def __repr__(self) -> str:
+        mag = np.linalg.norm(np.asarray(self.displacement.data)[self.domain], axis=-1)
+        top = float(mag.max()) if mag.size else 0.0
+        return (f"DisplacementField({'x'.join(map(str, self.shape))} on "
+                f"{self.domain.sum()} domain voxels, largest {top:.1f} mm)")

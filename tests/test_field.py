@@ -1,0 +1,44 @@
+"""Displacement fields: warping and Jacobians in world coordinates on any grid."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mri_anatomy.affines import apply_affine
+from mri_anatomy.field import DisplacementField
+from mri_anatomy.volume import Volume
+
+
+def _oblique_affine():
+    c, s = np.cos(0.4), np.sin(0.4)
+    rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.array([[1, 0, 0], [0, 0.8, -0.6],
+                                                                    [0, 0.6, 0.8]])
+    a = np.eye(4)
+    a[:3, :3] = rot @ np.diag([0.9, 1.1, 3.0])
+    a[:3, 3] = [-40.0, 12.0, 7.0]
+    return a
+
+
+def test_an_affine_field_warps_exactly_and_has_its_determinant(rng):
+    affine = _oblique_affine()
+    shape = (30, 28, 16)
+    world = apply_affine(affine, np.indices(shape).reshape(3, -1).T)
+    m = np.array([[1.1, 0.05, 0.0], [0.0, 0.95, 0.1], [0.02, 0.0, 1.2]])
+    t = np.array([3.0, -2.0, 5.0])
+    disp = (world @ (m - np.eye(3)).T + t).reshape(shape + (3,))
+    field = DisplacementField(Volume(disp, affine), np.ones(shape, bool))
+    inside = apply_affine(affine, rng.uniform([2, 2, 2], np.array(shape) - 3, size=(200, 3)))
+    np.testing.assert_allclose(field.warp(inside), inside @ m.T + t, atol=1e-9)
+    np.testing.assert_allclose(field.jacobian_determinant(), np.linalg.det(m), atol=1e-9)
+    assert field.foldovers()["nonpositive_share"] == 0.0
+
+
+def test_a_folded_field_is_reported():
+    shape = (20, 20, 20)
+    affine = np.diag([2.0, 2.0, 2.0, 1.0])
+    x = np.indices(shape)[0] * 2.0
+    disp = np.zeros(shape + (3,))
+    disp[..., 0] = -2.5 * np.where((x > 15) & (x < 25), x - 15, 0.0)  # du/dx = -2.5: folded
+    field = DisplacementField(Volume(disp, affine), np.ones(shape, bool))
+    report = field.foldovers()
+    assert report["jacobian_min"] < 0 and 0 < report["nonpositive_share"] < 0.5
