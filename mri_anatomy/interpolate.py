@@ -13,8 +13,8 @@ any shape and the fixed voxels need no special rules on the coarse grids. Smooth
 Jacobi (symmetric, as conjugate gradients needs). All components are solved at once.
 
 Stopping: when the estimated error (the last step's largest change times ``rho / (1 - rho)``,
-``rho`` the observed residual reduction per step) falls below ``tol`` (in the values' unit, mm
-for displacements); the true error is checked in ``benchmarks/bench_interpolate.py``.
+``rho`` the observed residual reduction per step) falls below half of ``tol`` (in the values'
+unit, mm for displacements); the true error is checked in ``benchmarks/bench_interpolate.py``.
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ class HarmonicParams:
 
     tol: float = 0.01
     max_iterations: int = 200
-    smoothing: int = 2
+    smoothing: int = 1
     omega: float = 0.8
     coarsest: int = 4000
 
@@ -88,32 +88,43 @@ def laplacian(unknown: NDArray[np.bool_], present: NDArray[np.bool_], spacing
     shape = unknown.shape
     idx = np.flatnonzero(unknown)
     n = len(idx)
-    number = np.full(unknown.size, -1, np.int64)
-    number[idx] = np.arange(n)
-    ijk = np.unravel_index(idx, shape)
+    itype = np.int32 if unknown.size < 2 ** 31 else np.int64
+    number = np.full(unknown.size, -1, itype)
+    number[idx] = np.arange(n, dtype=itype)
+    present = present.ravel()
     diag = np.zeros(n)
-    rows, cols, vals, boundary = [], [], [], []
-    flat_strides = np.array([shape[1] * shape[2], shape[2], 1])
+    # the matrix as seven columns per row (the six neighbours, then the diagonal), -1 where
+    # a neighbour is not an unknown; rows come out sorted by construction
+    cols = np.full((n, 7), -1, itype)
+    vals = np.zeros((n, 7), np.float64)
+    boundary = []
+    flat_strides = (shape[1] * shape[2], shape[2], 1)
+    slot = 0
     for axis in range(3):
         w = 1.0 / float(spacing[axis]) ** 2
+        coord = np.unravel_index(idx, shape)[axis]
         for step in (-1, 1):
-            c = ijk[axis] + step
-            inside = np.flatnonzero((c >= 0) & (c < shape[axis]))
+            inside = np.flatnonzero((coord + step >= 0) & (coord + step < shape[axis]))
             nb = idx[inside] + step * flat_strides[axis]
-            ok = present.ravel()[nb]
+            ok = present[nb]
             inside, nb = inside[ok], nb[ok]
             diag[inside] += w
             j = number[nb]
             free = j >= 0
-            rows.append(inside[free])
-            cols.append(j[free])
-            vals.append(np.full(free.sum(), -w))
+            cols[inside[free], slot] = j[free]
+            vals[inside[free], slot] = -w
             boundary.append((inside[~free], nb[~free], w))
-    rows.append(np.arange(n))
-    cols.append(np.arange(n))
-    vals.append(diag)
-    a = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                      shape=(n, n))
+            slot += 1
+        del coord
+    cols[:, 6] = np.arange(n, dtype=itype)
+    vals[:, 6] = diag
+    order = np.argsort(cols, axis=1, kind="stable")       # CSR wants sorted columns
+    cols = np.take_along_axis(cols, order, axis=1)
+    vals = np.take_along_axis(vals, order, axis=1)
+    keep = cols >= 0
+    indptr = np.concatenate([[0], np.cumsum(keep.sum(axis=1))]).astype(itype)
+    a = sp.csr_matrix((vals[keep], cols[keep], indptr), shape=(n, n))
+    a.has_sorted_indices = True
     return a, idx, boundary
 
 
@@ -142,16 +153,20 @@ class _Hierarchy:
         from scipy.sparse.linalg import splu
 
         self.params = params
-        self.a, self.p, self.dinv = [a], [], [1.0 / a.diagonal()]
+        a = a.astype(np.float32)
+        self.a, self.p, self.dinv = [a], [], [(1.0 / a.diagonal()).astype(np.float32)]
+        self.pt = []
         while self.a[-1].shape[0] > params.coarsest:
             p, shape, spacing, idx = _aggregation(idx, shape, spacing)
             if p.shape[1] >= 0.9 * p.shape[0]:
                 break  # nothing left to coarsen
+            p = p.astype(np.float32)
             coarse = (p.T @ self.a[-1] @ p).tocsr()
             self.p.append(p)
+            self.pt.append(p.T.tocsr())
             self.a.append(coarse)
-            self.dinv.append(1.0 / coarse.diagonal())
-        self.lu = splu(self.a[-1].tocsc())
+            self.dinv.append((1.0 / coarse.diagonal()).astype(np.float32))
+        self.lu = splu(self.a[-1].astype(np.float64).tocsc())
 
     @property
     def levels(self) -> int:
@@ -160,16 +175,22 @@ class _Hierarchy:
     def vcycle(self, r: NDArray, level: int = 0) -> NDArray:
         """One V-cycle on A z = r (r of shape (n, C))."""
         if level == len(self.a) - 1:
-            return self.lu.solve(r)
-        a, dinv, om = self.a[level], self.dinv[level][:, None], self.params.omega
-        z = om * dinv * r
+            return self.lu.solve(r.astype(np.float64)).astype(np.float32)
+        a = self.a[level]
+        scale = (np.float32(self.params.omega) * self.dinv[level])[:, None]
+        z = scale * r
         for _ in range(self.params.smoothing - 1):
-            z += om * dinv * (r - a @ z)
-        coarse_r = self.p[level].T @ (r - a @ z)
+            z += scale * (r - a @ z)
+        coarse_r = self.pt[level] @ (r - a @ z)
         z += self.p[level] @ self.vcycle(coarse_r, level + 1)
         for _ in range(self.params.smoothing):
-            z += om * dinv * (r - a @ z)
+            z += scale * (r - a @ z)
         return z
+
+
+def _dot(u: NDArray, v: NDArray) -> NDArray:
+    """Column-wise dot products, summed in float64."""
+    return np.einsum("ij,ij->j", u, v, dtype=np.float64)
 
 
 def harmonic_fill(values: NDArray, fixed: NDArray[np.bool_], domain: NDArray[np.bool_],
@@ -207,47 +228,56 @@ def harmonic_fill(values: NDArray, fixed: NDArray[np.bool_], domain: NDArray[np.
     spacing = np.asarray(spacing, dtype=float).reshape(3)
     if not (np.isfinite(spacing).all() and (spacing > 0).all()):
         raise ValueError(f"spacing must be three positive numbers, got {spacing}")
-    vec = values.reshape(values.shape[:3] + (-1,)).astype(np.float64)
+    comps = int(np.prod(values.shape[3:], dtype=int)) if values.ndim > 3 else 1
     unknown = domain & ~fixed
     if not fixed.any():
         raise ValueError("no fixed voxels: a harmonic fill needs boundary values")
     a, idx, boundary = laplacian(unknown, unknown | fixed, spacing)
-    n, comps = len(idx), vec.shape[-1]
-    flat = vec.reshape(-1, comps)
+    n = len(idx)
+    flat = values.reshape(-1, comps)
     b = np.zeros((n, comps))
     for rows, nb, w in boundary:
-        np.add.at(b, rows, w * flat[nb])
+        given = flat[nb].astype(np.float64)
+        for c in range(comps):
+            b[:, c] += np.bincount(rows, w * given[:, c], minlength=n)
+    b = b.astype(np.float32)
     t_setup = time.perf_counter()
     hier = _Hierarchy(a, idx, shape, spacing, params)
+    del a
+    a = hier.a[0]
     t_hier = time.perf_counter()
-    x = np.zeros((n, comps)) if initial is None else \
-        np.asarray(initial, float).reshape(-1, comps)[idx].copy()
+    # float32 vectors (the values are mm; single precision is 1e-5 mm at a metre), float64 sums
+    x = np.zeros((n, comps), np.float32) if initial is None else \
+        np.asarray(initial, np.float32).reshape(-1, comps)[idx]
     r = b - a @ x
-    norm_b = max(np.linalg.norm(b), 1e-300)
+    norm_b = max(float(np.sqrt(_dot(b, b).sum())), 1e-300)
     z = hier.vcycle(r)
     p = z.copy()
-    rz = np.einsum("ij,ij->j", r, z)
-    history = [np.linalg.norm(r)]
+    rz = _dot(r, z)
+    history = [float(np.sqrt(_dot(r, r).sum()))]
     estimate, it = np.inf, 0
     for it in range(1, params.max_iterations + 1):
         ap = a @ p
-        alpha = rz / np.maximum(np.einsum("ij,ij->j", p, ap), 1e-300)
+        alpha = (rz / np.maximum(_dot(p, ap), 1e-300)).astype(np.float32)
         step = p * alpha
         x += step
         r -= ap * alpha
-        history.append(np.linalg.norm(r))
+        del ap
+        history.append(float(np.sqrt(_dot(r, r).sum())))
         rho = min((history[-1] / history[-4]) ** (1 / 3) if len(history) > 3
                   else history[-1] / history[-2], 0.99)
         estimate = float(np.abs(step).max()) * rho / (1.0 - rho)
-        if estimate < params.tol or history[-1] <= 1e-14 * norm_b:
+        del step
+        if estimate < 0.5 * params.tol or history[-1] <= 1e-7 * norm_b:
             break
         z = hier.vcycle(r)
-        rz_new = np.einsum("ij,ij->j", r, z)
-        p = z + p * (rz_new / np.maximum(rz, 1e-300))
+        rz_new = _dot(r, z)
+        p *= (rz_new / np.maximum(rz, 1e-300)).astype(np.float32)
+        p += z
         rz = rz_new
-    out = vec.copy()
+    dtype = np.float32 if values.dtype == np.float32 else np.float64
+    out = np.array(values, dtype=dtype, copy=True)
     out.reshape(-1, comps)[idx] = x
-    out = out.reshape(values.shape)
     t_end = time.perf_counter()
     return HarmonicResult(out, it, estimate, float(history[-1] / norm_b), n, hier.levels,
                           {"setup": t_setup - t0, "hierarchy": t_hier - t_setup,

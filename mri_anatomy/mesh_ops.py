@@ -189,3 +189,40 @@ def _point_triangle(p: NDArray, tri: NDArray) -> tuple[NDArray, NDArray]:
         bary = np.where(cond[..., None], value, bary)
     point = (bary[..., :, None] * tri).sum(-2)
     return point, bary
+
+
+def surface_samples(surface: Surface, step_mm: float) -> tuple[NDArray, NDArray, NDArray]:
+    """Points on every triangle no farther apart than about ``step_mm``: positions, their
+    triangle and barycentric weights."""
+    tri = surface.points_ras_mm[surface.faces]
+    longest = np.max(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2), axis=1)
+    subdiv = np.maximum(1, np.ceil(longest / step_mm)).astype(np.int64)
+    pts, faces, barys = [], [], []
+    for n in np.unique(subdiv):
+        sel = np.flatnonzero(subdiv == n)
+        i, j = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
+        keep = i + j <= n
+        b = np.column_stack([i[keep], j[keep]]) / n
+        bary = np.column_stack([1 - b.sum(1), b])                      # (S, 3)
+        p = np.einsum("sk,tkc->tsc", bary, tri[sel]).reshape(-1, 3)
+        pts.append(p)
+        faces.append(np.repeat(sel, len(bary)))
+        barys.append(np.tile(bary, (len(sel), 1)))
+    return np.vstack(pts), np.concatenate(faces), np.vstack(barys)
+
+
+def voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int]) -> NDArray[np.bool_]:
+    """Voxels of a grid inside a closed surface (or touched by it): the surface is sampled
+    finer than the voxels, its voxels marked (and closed over one voxel), and the enclosed
+    cavities filled."""
+    from scipy import ndimage
+
+    affine = np.asarray(affine, float)
+    spacing = np.linalg.norm(affine[:3, :3], axis=0)
+    pts, _, _ = surface_samples(surface, 0.5 * float(spacing.min()))
+    ijk = np.rint((pts - affine[:3, 3]) @ np.linalg.inv(affine[:3, :3]).T).astype(np.int64)
+    ok = np.all((ijk >= 0) & (ijk < shape), axis=1)
+    shell = np.zeros(shape, dtype=bool)
+    shell[tuple(ijk[ok].T)] = True
+    shell = ndimage.binary_closing(shell, iterations=1) | shell
+    return ndimage.binary_fill_holes(shell)
