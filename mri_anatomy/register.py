@@ -419,7 +419,9 @@ class SkinRegistration:
 
     ``deformed`` is the reference skin (all its point arrays, ``uv`` included) on the subject;
     ``diagnostics`` holds the distances over the overlap, the share of the reference that
-    overlaps the subject, the initial method and the timings.
+    overlaps the subject, the initial method and the timings; ``overlap`` says which
+    reference skin vertices lie on the subject's skin (within ``max_distance_mm``, facing the
+    same way, off its open border) and ``distance_mm`` how far each is from it.
     """
 
     deformation: SkinDeformation
@@ -427,6 +429,8 @@ class SkinRegistration:
     reference_skin: Surface
     params: RegisterParams
     diagnostics: dict
+    overlap: np.ndarray | None = None
+    distance_mm: np.ndarray | None = None
 
     def __repr__(self) -> str:
         d = self.diagnostics
@@ -523,11 +527,11 @@ def register_skin(reference, subject: Surface, params: RegisterParams | None = N
     timings["shape_matching"] = time.perf_counter() - t0 - timings["init"] - timings["global"]
 
     deformed = skin.with_points(deformation.apply(skin.points_ras_mm))
-    diagnostics = _diagnostics(deformed, subj, params)
+    diagnostics, overlap, distance = _diagnostics(deformed, subj, params)
     diagnostics.update(init=method, initial_transform=init.tolist(), global_affine=m.tolist(),
                        controls=int(len(ctrl)), seconds=time.perf_counter() - t0,
                        timings=timings)
-    return SkinRegistration(deformation, deformed, skin, params, diagnostics)
+    return SkinRegistration(deformation, deformed, skin, params, diagnostics, overlap, distance)
 
 
 def _diagnostics(deformed: Surface, subj: _Subject, params: RegisterParams) -> dict:
@@ -552,6 +556,10 @@ def _diagnostics(deformed: Surface, subj: _Subject, params: RegisterParams) -> d
         inner = np.sort(np.random.default_rng(0).choice(inner, 50_000, replace=False))
     back = closest_points(deformed, subj.points[inner])
     d_f = fwd.distance[overlap]
+    overlap_all = np.zeros(len(pts), dtype=bool)
+    overlap_all[near[overlap]] = True
+    distance_all = np.full(len(pts), np.inf)
+    distance_all[near] = fwd.distance
     return {
         "mean_distance_mm": float(d_f.mean()) if d_f.size else float("nan"),
         "median_distance_mm": float(np.median(d_f)) if d_f.size else float("nan"),
@@ -559,7 +567,7 @@ def _diagnostics(deformed: Surface, subj: _Subject, params: RegisterParams) -> d
         "subject_to_reference_mean_mm": float(back.distance.mean()),
         "subject_to_reference_p95_mm": float(np.percentile(back.distance, 95)),
         "overlap_share": float(overlap.sum() / len(pts)),
-    }
+    }, overlap_all, distance_all
 
 
 # =============================================================================================

@@ -1,0 +1,445 @@
+"""Anatomy transfer: erosion, harmonic interpolation, bone registration, warping (paper,
+sections 5, 7 and 8).
+
+The stages, each callable alone:
+
+1. :func:`erode_skin` — the target skin (the reference skin registered onto it) moved inward by
+   the fat depth read from a :class:`~mri_anatomy.fatmap.FatMap` at each vertex's (u,v), plus
+   the skin's own thickness, along smoothed inward normals; foldovers of the eroded skin are
+   counted (triangles whose normal turns over).
+2. :func:`skin_field` — the displacement from the reference's own eroded skin (its skin less
+   its fat and skin thickness) to the target's eroded skin, fixed on the voxels the reference's
+   eroded skin crosses and filled inside by Laplace's equation (:mod:`.interpolate`).
+3. :func:`fit_bones` — one affine transform per bone, fitted to where the field moves its
+   vertices (springs to their interpolated positions); axial bones get a transform that keeps
+   them symmetric about the sagittal plane.
+4. :func:`final_field` — Laplace again, with the eroded skin and the registered bones' voxels
+   as boundary; every other structure is warped through it (:func:`warp_anatomy`).
+
+:func:`transfer` chains them into a :class:`TransferResult`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .field import DisplacementField
+from .interpolate import HarmonicParams, harmonic_fill
+from .mesh_ops import surface_samples, voxelize
+from .reference import Plane, ReferenceAnatomy, Structure
+from .surface import Surface
+from .volume import Volume
+
+__all__ = ["TransferParams", "TransferResult", "erode_skin", "final_field", "fit_bones",
+           "skin_field", "transfer", "warp_anatomy"]
+
+
+@dataclass(frozen=True)
+class TransferParams:
+    """Parameters of the transfer.
+
+    Parameters
+    ----------
+    grid_mm : float
+        Voxel size of the interpolation grid (isotropic, in the reference's space).
+    skin_mm : float
+        Skin thickness of the target (added to the fat depth when eroding).
+    reference_skin_mm : float
+        Skin thickness of the reference.
+    normal_smoothing : int
+        Averaging passes over the mesh applied to the normals the erosion follows.
+    margin_mm : float
+        Grid margin around the reference's skin.
+    harmonic : HarmonicParams
+    register_bones : bool
+        Fit an affine per bone (else bones are warped by the first field, like any structure).
+    symmetric_axial : bool
+        Axial bones keep sagittal symmetry.
+    bone_model : {"affine", "similarity"}
+        The transform fitted to each other bone: a general affine, as the paper does, or a
+        similarity (rotation, translation, one scale), which cannot shear a bone.
+    """
+
+    grid_mm: float = 4.0
+    skin_mm: float = 2.0
+    reference_skin_mm: float = 2.0
+    normal_smoothing: int = 4
+    margin_mm: float = 12.0
+    harmonic: HarmonicParams = field(default_factory=HarmonicParams)
+    register_bones: bool = True
+    symmetric_axial: bool = True
+    bone_model: str = "affine"
+
+    def __post_init__(self):
+        if not self.grid_mm > 0:
+            raise ValueError(f"grid_mm must be positive, got {self.grid_mm}")
+        if self.skin_mm < 0 or self.reference_skin_mm < 0:
+            raise ValueError("skin thicknesses must not be negative")
+        if self.bone_model not in ("affine", "similarity"):
+            raise ValueError(f"bone_model must be 'affine' or 'similarity', got "
+                             f"{self.bone_model!r}")
+
+
+# =============================================================================================
+# 1. erosion
+# =============================================================================================
+def _vertex_neighbours(surface: Surface):
+    import scipy.sparse as sp
+
+    f = surface.faces
+    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0]])
+    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2]])
+    adj = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(surface.n_points,) * 2)
+    adj.data[:] = 1.0
+    return adj
+
+
+def smoothed_normals(surface: Surface, passes: int) -> NDArray:
+    """Vertex normals averaged ``passes`` times over each vertex's ring, unit length."""
+    n = surface.vertex_normals()
+    if passes <= 0:
+        return n
+    adj = _vertex_neighbours(surface)
+    for _ in range(passes):
+        n = n + adj @ n
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    return n
+
+
+def erode_skin(skin: Surface, depth_mm: NDArray, *, normal_smoothing: int = 4,
+               where: NDArray | None = None) -> tuple[Surface, dict]:
+    """Move each vertex of ``skin`` inward by ``depth_mm`` along smoothed normals.
+
+    Returns the eroded surface and a report: how many triangles turned over (their normal
+    points against the original's), the share of them, and the depth statistics; over the
+    vertices ``where`` (a mask; all by default), e.g. those on a target's skin.
+    """
+    depth = np.asarray(depth_mm, dtype=float).reshape(-1)
+    if depth.shape != (skin.n_points,):
+        raise ValueError(f"one depth per vertex: {skin.n_points} vertices, got {depth.shape}")
+    if not np.isfinite(depth).all() or (depth < 0).any():
+        raise ValueError("depths must be finite and not negative")
+    normals = smoothed_normals(skin, normal_smoothing)
+    eroded = skin.with_points(skin.points_ras_mm - depth[:, None] * normals)
+    sel = np.ones(skin.n_points, bool) if where is None else np.asarray(where, bool)
+    faces = sel[skin.faces].all(axis=1)
+    flipped = np.einsum("ij,ij->i", skin.face_normals()[faces], eroded.face_normals()[faces]) < 0
+    d = depth[sel] if sel.any() else depth
+    return eroded, {"folded_triangles": int(flipped.sum()),
+                    "folded_share": float(flipped.mean()) if len(flipped) else 0.0,
+                    "depth_median_mm": float(np.median(d)), "depth_max_mm": float(d.max())}
+
+
+# =============================================================================================
+# 2. the skin field
+# =============================================================================================
+@dataclass(frozen=True)
+class _Grid:
+    affine: NDArray
+    shape: tuple[int, int, int]
+
+    @classmethod
+    def around(cls, points: NDArray, step: float, margin: float) -> "_Grid":
+        lo = points.min(0) - margin
+        hi = points.max(0) + margin
+        shape = tuple(int(v) for v in np.ceil((hi - lo) / step).astype(int) + 1)
+        affine = np.diag([step, step, step, 1.0])
+        affine[:3, 3] = lo
+        return cls(affine, shape)
+
+    def ijk(self, points: NDArray) -> NDArray:
+        return np.rint((points - self.affine[:3, 3]) / self.affine[0, 0]).astype(np.int64)
+
+    def centres(self, flat: NDArray) -> NDArray:
+        ijk = np.column_stack(np.unravel_index(flat, self.shape))
+        return ijk * self.affine[0, 0] + self.affine[:3, 3]
+
+
+def _splat(grid: _Grid, points: NDArray, values: NDArray) -> tuple[NDArray, NDArray]:
+    """Mean of ``values`` per voxel the points fall in: (fixed mask, (I, J, K, 3) values)."""
+    ijk = grid.ijk(points)
+    ok = np.all((ijk >= 0) & (ijk < grid.shape), axis=1)
+    flat = np.ravel_multi_index(ijk[ok].T, grid.shape)
+    size = int(np.prod(grid.shape))
+    count = np.bincount(flat, minlength=size)
+    out = np.zeros((size, 3))
+    for c in range(3):
+        out[:, c] = np.bincount(flat, values[ok, c], minlength=size)
+    fixed = count > 0
+    out[fixed] /= count[fixed, None]
+    return fixed.reshape(grid.shape), out.reshape(grid.shape + (3,))
+
+
+def reference_eroded_skin(reference: ReferenceAnatomy, params: TransferParams) -> Surface:
+    """The reference skin moved inward by its own fat (``thickness_mm`` on its skin, 0 when it
+    has none: a lean reference) and skin thickness."""
+    skin = reference.skin
+    fat = np.asarray(skin.point_data.get("thickness_mm", np.zeros(skin.n_points)), float)
+    eroded, _ = erode_skin(skin, fat + params.reference_skin_mm,
+                           normal_smoothing=params.normal_smoothing)
+    return eroded
+
+
+def skin_field(reference: ReferenceAnatomy, eroded_target: Surface, params: TransferParams,
+               *, overlap: NDArray | None = None, eroded_reference: Surface | None = None
+               ) -> tuple[DisplacementField, dict, tuple]:
+    """The harmonic field moving the reference's eroded skin onto the target's.
+
+    ``eroded_target`` is the eroded registered reference skin (same vertices as the
+    reference's skin, on the target); ``overlap`` marks the reference skin vertices that lie
+    on the target's skin (all by default). Only their triangles fix the field, and the domain
+    is the reference's interior over the heights they span (a target cut by its field of view
+    transfers that band; the cut faces carry no flux); parts of the domain that no fixed voxel
+    reaches (a reference's arms beside a target scanned without them) are left out. Outside
+    the domain the field takes its nearest value.
+
+    Returns the field (on a grid in the reference's space), the solver's report, and the
+    grid's (fixed skin voxels, their values, domain) for reuse.
+    """
+    from scipy import ndimage
+
+    eroded_ref = eroded_reference or reference_eroded_skin(reference, params)
+    disp_v = eroded_target.points_ras_mm - eroded_ref.points_ras_mm
+    overlap = np.ones(eroded_ref.n_points, bool) if overlap is None else np.asarray(overlap)
+    grid = _Grid.around(reference.skin.points_ras_mm, params.grid_mm, params.margin_mm)
+    # the reference's eroded skin where it meets the target, sampled finer than the voxels,
+    # carrying the displacement
+    faces_ok = overlap[eroded_ref.faces].all(axis=1)
+    if faces_ok.sum() < 10:
+        raise ValueError("the registered reference skin does not overlap the target's")
+    part = Surface(eroded_ref.points_ras_mm, eroded_ref.faces[faces_ok])
+    pts, face, bary = surface_samples(part, 0.5 * params.grid_mm)
+    values = np.einsum("nk,nkc->nc", bary, disp_v[part.faces[face]])
+    fixed, fixed_values = _splat(grid, pts, values)
+    domain = voxelize(eroded_ref, grid.affine, grid.shape)
+    # the band of heights the overlap spans
+    z = grid.affine[2, 3] + grid.affine[2, 2] * np.arange(grid.shape[2])
+    lo, hi = pts[:, 2].min(), pts[:, 2].max()
+    domain[:, :, (z < lo) | (z > hi)] = False
+    # keep the pieces that touch fixed voxels
+    pieces, _ = ndimage.label(domain | fixed)
+    keep = np.zeros(pieces.max() + 1, bool)
+    keep[np.unique(pieces[fixed])] = True
+    keep[0] = False
+    domain = keep[pieces]
+    res = harmonic_fill(fixed_values, fixed, domain, (params.grid_mm,) * 3,
+                        params=params.harmonic)
+    values_all = _extend(res.values, domain)
+    fld = DisplacementField(Volume(values_all.astype(np.float32), grid.affine), domain)
+    report = {"unknowns": res.unknowns, "iterations": res.iterations,
+              "error_estimate_mm": res.error_estimate, "seconds": sum(res.seconds.values()),
+              "grid_shape": list(grid.shape), "grid_mm": params.grid_mm,
+              "fixed_voxels": int(fixed.sum()), "domain_voxels": int(domain.sum())}
+    return fld, report, (grid, fixed & domain, fixed_values, domain)
+
+
+def _extend(values: NDArray, domain: NDArray) -> NDArray:
+    """Values outside ``domain`` replaced by those of the nearest domain voxel."""
+    from scipy import ndimage
+
+    if domain.all() or not domain.any():
+        return values
+    _, nearest = ndimage.distance_transform_edt(~domain, return_indices=True)
+    return values[tuple(nearest)]
+
+
+# =============================================================================================
+# 3. bones
+# =============================================================================================
+def _affine_lstsq(x: NDArray, y: NDArray) -> NDArray:
+    """Least-squares affine x -> y in any dimension d, as a (d+1)x(d+1) matrix."""
+    d = x.shape[1]
+    xh = np.column_stack([x, np.ones(len(x))])
+    sol, *_ = np.linalg.lstsq(xh, y, rcond=None)
+    m = np.eye(d + 1)
+    m[:d, :] = sol.T
+    return m
+
+
+def _symmetric_affine(x: NDArray, y: NDArray, plane_ref: Plane, plane_tgt: Plane) -> NDArray:
+    """The least-squares affine x -> y that maps mirror images about the reference's sagittal
+    plane to mirror images about the target's: in frames whose first axis is each plane's
+    normal (origin on the plane) the linear part does not mix that axis with the others and
+    the translation has no component along it."""
+    def frame(plane: Plane) -> NDArray:
+        n = plane.normal
+        a = np.array([0.0, 0.0, 1.0]) if abs(n[2]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        u = np.cross(a, n)
+        u /= np.linalg.norm(u)
+        v = np.cross(n, u)
+        f = np.eye(4)
+        f[:3, :3] = np.stack([n, u, v])  # rows: world -> frame
+        f[:3, 3] = -f[:3, :3] @ plane.point
+        return f
+
+    fr, ft = frame(plane_ref), frame(plane_tgt)
+    xl = x @ fr[:3, :3].T + fr[:3, 3]
+    yl = y @ ft[:3, :3].T + ft[:3, 3]
+    m = np.eye(4)
+    m[0, 0] = (xl[:, 0] @ yl[:, 0]) / max(xl[:, 0] @ xl[:, 0], 1e-12)   # x' = a x
+    other = _affine_lstsq(xl[:, 1:], yl[:, 1:]) if len(x) > 3 else np.eye(3)
+    m[1:3, 1:3] = other[:2, :2]
+    m[1:3, 3] = other[:2, 2]
+    return np.linalg.inv(ft) @ m @ fr
+
+
+def fit_bones(reference: ReferenceAnatomy, fld: DisplacementField, params: TransferParams,
+              *, target_plane: Plane | None = None) -> dict[str, NDArray]:
+    """One 4x4 affine per bone (reference RAS -> target RAS), fitted to where ``fld`` moves
+    the bone's vertices; axial bones symmetric about the sagittal planes (the target's plane
+    is the reference's moved by the field when not given)."""
+    bones = reference.of_class("bone")
+    plane_ref = reference.sagittal_plane
+    if target_plane is None and bones:
+        # the target's midsagittal plane: the reference's, carried by the field
+        p0 = plane_ref.point
+        n0 = plane_ref.normal
+        moved = fld.warp(np.stack([p0, p0 + 20 * n0, p0 - 20 * n0]))
+        target_plane = Plane(moved[0], moved[1] - moved[2])
+    out = {}
+    for bone in bones:
+        x = bone.mesh.points_ras_mm
+        inside = _in_domain(fld, x)
+        if inside.mean() < 0.5:  # mostly beyond the field's domain: left to the field
+            continue
+        x = x[inside]
+        y = fld.warp(x)
+        if bone.axial and params.symmetric_axial:
+            out[bone.name] = _symmetric_affine(x, y, plane_ref, target_plane)
+        elif params.bone_model == "similarity":
+            from .register import _similarity
+
+            out[bone.name] = _similarity(x, y)
+        else:
+            out[bone.name] = _affine_lstsq(x, y)
+    return out
+
+
+def _in_domain(fld: DisplacementField, points: NDArray) -> NDArray[np.bool_]:
+    ijk = np.rint((points - fld.affine[:3, 3]) @ np.linalg.inv(fld.affine[:3, :3]).T)
+    ijk = ijk.astype(np.int64)
+    ok = np.all((ijk >= 0) & (ijk < fld.shape), axis=1)
+    out = np.zeros(len(points), bool)
+    out[ok] = fld.domain[tuple(ijk[ok].T)]
+    return out
+
+
+# =============================================================================================
+# 4. the final field and the warp
+# =============================================================================================
+def final_field(reference: ReferenceAnatomy, skin_grid: tuple, bone_affines: dict[str, NDArray],
+                params: TransferParams, *, initial: DisplacementField | None = None
+                ) -> tuple[DisplacementField, dict]:
+    """Laplace again, fixed on the eroded skin's voxels and on every registered bone's voxels
+    (their affine displacement)."""
+    grid, fixed, fixed_values, domain = skin_grid
+    fixed = fixed.copy()
+    values = fixed_values.copy()
+    for name, m in bone_affines.items():
+        inside = voxelize(reference.structure(name).mesh, grid.affine, grid.shape)
+        flat = np.flatnonzero(inside)
+        c = grid.centres(flat)
+        values.reshape(-1, 3)[flat] = c @ m[:3, :3].T + m[:3, 3] - c
+        fixed.ravel()[flat] = True
+    fixed &= domain
+    res = harmonic_fill(values, fixed, domain, (params.grid_mm,) * 3, params=params.harmonic,
+                        initial=None if initial is None else initial.displacement.data)
+    fld = DisplacementField(Volume(_extend(res.values, domain).astype(np.float32), grid.affine),
+                            domain)
+    return fld, {"unknowns": res.unknowns, "iterations": res.iterations,
+                 "error_estimate_mm": res.error_estimate, "seconds": sum(res.seconds.values())}
+
+
+def warp_anatomy(reference: ReferenceAnatomy, fld: DisplacementField,
+                 bone_affines: dict[str, NDArray] | None = None) -> tuple[Structure, ...]:
+    """Every structure of the reference moved into the target: bones with registered affines
+    by them, everything else through the field."""
+    out = []
+    for s in reference.structures:
+        if bone_affines and s.name in bone_affines:
+            m = bone_affines[s.name]
+            pts = s.mesh.points_ras_mm @ m[:3, :3].T + m[:3, 3]
+            faces = s.mesh.faces if np.linalg.det(m[:3, :3]) > 0 else s.mesh.faces[:, ::-1]
+            mesh = Surface(pts, faces, s.mesh.point_data)
+        else:
+            mesh = s.mesh.with_points(fld.warp(s.mesh.points_ras_mm))
+        out.append(Structure(s.name, s.tissue_class, mesh, side=s.side, mirror=s.mirror,
+                             axial=s.axial, label=s.label))
+    return tuple(out)
+
+
+# =============================================================================================
+# the chain
+# =============================================================================================
+@dataclass(frozen=True, repr=False)
+class TransferResult:
+    """The transferred anatomy (target space), the fields, per-bone affines, diagnostics and
+    timings."""
+
+    anatomy: ReferenceAnatomy
+    eroded_skin: Surface
+    skin_field: DisplacementField
+    field: DisplacementField
+    bone_affines: dict
+    diagnostics: dict
+    timings: dict
+
+    def __repr__(self) -> str:
+        f = self.diagnostics.get("foldovers", {})
+        return (f"TransferResult({len(self.anatomy.structures)} structures, "
+                f"{len(self.bone_affines)} registered bones, Jacobian min "
+                f"{f.get('jacobian_min')}, {sum(self.timings.values()):.1f} s)")
+
+
+def transfer(reference: ReferenceAnatomy, registration, fatmap, params: TransferParams | None
+             = None) -> TransferResult:
+    """Transfer ``reference`` into the target its skin was registered onto.
+
+    Parameters
+    ----------
+    reference : ReferenceAnatomy
+    registration : SkinRegistration
+        The reference skin registered onto the target skin (:func:`~.register.register_skin`).
+    fatmap : FatMap
+        The target's fat thickness in the reference's (u,v) space.
+    """
+    params = params or TransferParams()
+    t = {}
+    t0 = time.perf_counter()
+    uv = np.asarray(reference.skin.point_data["uv"])
+    depth = np.maximum(fatmap.sample(uv), 0.0) + params.skin_mm
+    overlap = registration.overlap
+    eroded, erosion = erode_skin(registration.deformed, depth,
+                                 normal_smoothing=params.normal_smoothing, where=overlap)
+    t["erode_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    fld1, rep1, skin_grid = skin_field(reference, eroded, params, overlap=overlap)
+    t["skin_field_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    affines = fit_bones(reference, fld1, params) if params.register_bones else {}
+    t["bones_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if affines:
+        fld2, rep2 = final_field(reference, skin_grid, affines, params, initial=fld1)
+    else:
+        fld2, rep2 = fld1, rep1
+    t["final_field_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    structures = warp_anatomy(reference, fld2, affines)
+    t["warp_s"] = time.perf_counter() - t0
+    moved_plane = fld2.warp(np.stack([reference.sagittal_plane.point,
+                                      reference.sagittal_plane.point
+                                      + 20 * reference.sagittal_plane.normal]))
+    anatomy = ReferenceAnatomy(
+        f"{reference.name} -> target", registration.deformed, structures,
+        Plane(moved_plane[0], moved_plane[1] - moved_plane[0]),
+        surfaces={"eroded_skin": eroded}, provenance={"transferred_from": reference.name},
+        licence=reference.licence)
+    diagnostics = {"erosion": erosion, "skin_field": rep1, "final_field": rep2,
+                   "foldovers": fld2.foldovers(),
+                   "foldovers_skin_field": fld1.foldovers()}
+    return TransferResult(anatomy, eroded, fld1, fld2, affines, diagnostics, t)

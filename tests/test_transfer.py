@@ -1,0 +1,110 @@
+"""Anatomy transfer on a phantom subject whose anatomy is known: a shorter, narrower subject
+with another fat pattern, moved in the scanner, against the lean built-in reference."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mri_anatomy.fatmap import bake_fatmap
+from mri_anatomy.mesh_ops import closest_points, mask_surface
+from mri_anatomy.phantom import PhantomBody, PhantomParams, ScanParams, make_subject
+from mri_anatomy.phantom import structure_mesh
+from mri_anatomy.reference import phantom_reference
+from mri_anatomy.register import RegisterParams, _affine_apply, correspondence, register_skin
+from mri_anatomy.thickness import thickness_forest
+from mri_anatomy.transfer import TransferParams, erode_skin, transfer
+
+VOXEL = 2.0
+BONES = ["vertebrae_L1", "vertebrae_L3", "vertebrae_L5", "sacrum"]
+ORGANS = ["liver", "kidney_left", "kidney_right", "spleen"]
+LANDMARKS = ("L1", "L5", "T10", "hip_right", "hip_left")
+
+
+def mean_surface_distance(a, b) -> float:
+    return 0.5 * (closest_points(b, a.points_ras_mm).distance.mean()
+                  + closest_points(a, b.points_ras_mm).distance.mean())
+
+
+@pytest.fixture(scope="module")
+def case():
+    reference = phantom_reference(structures=BONES + ORGANS)
+    params = PhantomParams.preset("gynoid", arms=False, shift_mm=(10.0, -5.0, 15.0))
+    subject = make_subject(params, ScanParams(contrast="t1", shape=(200, 140, 160),
+                                              spacing_mm=(VOXEL,) * 3, region="abdomen"))
+    skin = mask_surface(subject.labels.data > 0, subject.affine)
+    ref_marks = PhantomBody(PhantomParams()).landmarks()
+    marks = subject.body.landmarks()
+    reg = register_skin(reference, skin, RegisterParams(
+        init="landmarks", landmarks_reference=tuple(tuple(ref_marks[n]) for n in LANDMARKS),
+        landmarks_subject=tuple(tuple(marks[n]) for n in LANDMARKS)))
+    forest = thickness_forest(subject.tissue_labels())
+    uv = correspondence(reg, forest.skin_points_ras()).uv
+    fatmap = bake_fatmap(uv, forest.thickness_mm, reference=reference.name)
+    result = transfer(reference, reg, fatmap)
+    plain = transfer(reference, reg, fatmap, TransferParams(register_bones=False))
+    truth = {name: structure_mesh(subject.body, name, step_mm=VOXEL) for name in BONES + ORGANS}
+    return reference, subject, reg, result, plain, truth
+
+
+def test_every_structure_is_transferred_inside_the_body_without_foldovers(case):
+    reference, subject, _, result, _, _ = case
+    assert result.anatomy.names == reference.names
+    assert result.diagnostics["foldovers"]["nonpositive_voxels"] == 0
+    assert result.diagnostics["foldovers"]["jacobian_min"] > 0
+    body = subject.labels.data > 0
+    inv = np.linalg.inv(subject.affine)
+    pts = np.vstack([s.mesh.points_ras_mm for s in result.anatomy.structures])
+    ijk = np.rint(pts @ inv[:3, :3].T + inv[:3, 3]).astype(int)
+    ok = np.all((ijk >= 0) & (ijk < body.shape), axis=1)
+    assert ok.mean() > 0.9  # most of them lies in the field of view (the liver's top not)
+    assert body[tuple(ijk[ok].T)].mean() >= 0.99  # where the skin is known, inside it
+
+
+def test_transferred_structures_lie_on_the_true_ones(case):
+    reference, _, reg, result, _, truth = case
+    init = np.array(reg.diagnostics["initial_transform"])
+    for name in BONES + ORGANS:
+        moved = result.anatomy.structure(name).mesh
+        limit = 1.5 * VOXEL if name in BONES else 3.0 * VOXEL
+        d = mean_surface_distance(moved, truth[name])
+        assert d <= limit, (name, d)
+    # the organs come closer than the initial (landmark) alignment put them
+    before = np.mean([mean_surface_distance(reference.structure(n).mesh.with_points(
+        _affine_apply(init, reference.structure(n).mesh.points_ras_mm)), truth[n])
+        for n in ORGANS])
+    after = np.mean([mean_surface_distance(result.anatomy.structure(n).mesh, truth[n])
+                     for n in ORGANS])
+    assert after < before, (after, before)
+
+
+def test_axial_bones_stay_symmetric_only_with_bone_registration(case):
+    """The spine's left-right symmetry residual about the transferred sagittal plane: lower
+    with the per-bone symmetric fit than with the field alone."""
+    _, _, _, result, plain, _ = case
+
+    def residual(res):
+        plane = res.anatomy.sagittal_plane
+        out = []
+        for name in BONES:
+            mesh = res.anatomy.structure(name).mesh
+            out.append(closest_points(mesh, plane.reflect(mesh.points_ras_mm)).distance.mean())
+        return float(np.mean(out))
+
+    assert set(BONES) <= set(result.bone_affines)
+    assert residual(result) < residual(plain)
+
+
+def test_erosion_moves_inward_by_the_depth():
+    import trimesh
+
+    from mri_anatomy.surface import Surface
+
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=100.0)
+    skin = Surface(sphere.vertices, sphere.faces)
+    eroded, report = erode_skin(skin, np.full(skin.n_points, 12.0))
+    r = np.linalg.norm(eroded.points_ras_mm, axis=1)
+    np.testing.assert_allclose(r, 88.0, atol=0.05)
+    assert report["folded_triangles"] == 0
+    with pytest.raises(ValueError, match="negative"):
+        erode_skin(skin, np.full(skin.n_points, -1.0))
