@@ -99,7 +99,95 @@ def _parser() -> argparse.ArgumentParser:
     fm.add_argument("--config", help="YAML with register: (RegisterParams) and fatmap: "
                                      "(texture_size) sections")
     fm.add_argument("--texture-size", type=int, help="fat map texels per side (default 512)")
+    tr = sub.add_parser("transfer", help="transfer a reference anatomy (bones, muscles, organs) "
+                                         "into a scan or a skin mesh")
+    tr.add_argument("target", help="a scan (its fat map is computed) or a skin mesh "
+                                   "(.vtp/.ply/.obj/.stl, RAS mm) with --fatmap")
+    tr.add_argument("--reference", default="phantom",
+                    help="'phantom' (built in, default) or a folder of meshes with a manifest, "
+                         "or a reference config")
+    tr.add_argument("--fatmap", help="the target's fat map (.npz) on this reference (a mesh "
+                                     "target needs one; a scan's is measured)")
+    tr.add_argument("--out", required=True, help="output folder")
+    tr.add_argument("--contrast", default="t1", choices=["t1", "ct", "fat"],
+                    help="the scan's contrast (default t1)")
+    tr.add_argument("--init", choices=["auto", "moments", "search", "identity"],
+                    help="initial alignment of the reference skin (default auto)")
+    tr.add_argument("--config", help="YAML with register:, fatmap: and transfer: sections")
+    tr.add_argument("--mesh-step", type=float, default=2.0,
+                    help="grid step (mm) of the built-in reference's structure meshes")
     return parser
+
+
+def _register_params(config: dict, args):
+    from .config import section_to
+    from .register import RegisterParams
+
+    register = dict(config.get("register", {}))
+    if getattr(args, "init", None):
+        register["init"] = args.init
+    for key in ("landmarks_reference", "landmarks_subject", "radii_mm", "search_scales"):
+        if key in register and isinstance(register[key], list):
+            register[key] = tuple(tuple(v) if isinstance(v, list) else v for v in register[key])
+    return section_to(RegisterParams, register, source=args.config or "--init",
+                      section="register")
+
+
+def _transfer(args, argv) -> int:
+    from pathlib import Path
+
+    from .config import load_config, section_to
+    from .errors import InputError
+    from .fatmap import load_fatmap
+    from .io import SURFACE_SUFFIXES, load_surface, load_volume
+    from .io._atomic import suffix_of
+    from .pipeline import (FatmapParams, TransferPipelineParams, fatmap, resolve_reference,
+                           write_transfer)
+    from .register import register_skin
+    from .segment import SegmentParams
+    from .transfer import TransferParams, transfer
+
+    config = load_config(args.config, sections=("register", "fatmap", "transfer")) \
+        if args.config else {}
+    register = _register_params(config, args)
+    tparams = section_to(TransferParams, dict(config.get("transfer", {})),
+                         source=args.config or "transfer", section="transfer")
+    size = int(config.get("fatmap", {}).get("texture_size", 512))
+    params = TransferPipelineParams(
+        FatmapParams(segment=SegmentParams(contrast=args.contrast), register=register,
+                     texture_size=size), tparams)
+    t0 = time.perf_counter()
+    reference = resolve_reference(args.reference, structures=True, step_mm=args.mesh_step)
+    print(f"{reference} in {time.perf_counter() - t0:.1f} s")
+    if not reference.structures:
+        raise InputError(args.reference, "the reference holds no structures to transfer")
+    inputs = [args.target] + ([args.fatmap] if args.fatmap else []) + \
+        ([args.reference] if args.reference != "phantom" else [])
+    target = Path(args.target)
+    if suffix_of(target) in SURFACE_SUFFIXES:
+        if not args.fatmap:
+            raise InputError(target, "a skin mesh target needs --fatmap (its fat thickness "
+                                     "in the reference's (u,v) space)")
+        skin = load_surface(target)
+        fm = load_fatmap(args.fatmap)
+        if fm.reference != reference.name:
+            raise InputError(args.fatmap, f"was baked on reference {fm.reference!r}, not "
+                                          f"{reference.name!r}")
+        registration = register_skin(reference, skin, register)
+        image, fat = None, None
+    else:
+        image = load_volume(target)
+        fat = fatmap(image, params=params.fatmap, reference=reference)
+        registration, fm = fat.registration, fat.fatmap
+        if args.fatmap:
+            fm = load_fatmap(args.fatmap)
+    result = transfer(reference, registration, fm, params.transfer)
+    files = write_transfer(reference, result, args.out, image=image, fat=fat, params=params,
+                           inputs=inputs, command=["mri-anatomy", *argv])
+    fold = result.diagnostics["foldovers"]
+    print(f"{result}; {fold['nonpositive_voxels']} voxels with Jacobian <= 0")
+    print(f"wrote {files['record'].parent}")
+    return 0
 
 
 def _fatmap(args, argv) -> int:
@@ -107,19 +195,11 @@ def _fatmap(args, argv) -> int:
     from .pipeline import FatmapParams, fatmap, write_fatmap
     from .segment import SegmentParams
 
-    from .config import load_config, section_to
+    from .config import load_config
     from .pipeline import resolve_reference
-    from .register import RegisterParams
 
     config = load_config(args.config, sections=("register", "fatmap")) if args.config else {}
-    register = dict(config.get("register", {}))
-    if args.init:
-        register["init"] = args.init
-    for key in ("landmarks_reference", "landmarks_subject", "radii_mm", "search_scales"):
-        if key in register and isinstance(register[key], list):
-            register[key] = tuple(tuple(v) if isinstance(v, list) else v for v in register[key])
-    register = section_to(RegisterParams, register, source=args.config or "--init",
-                          section="register")
+    register = _register_params(config, args)
     size = config.get("fatmap", {}).get("texture_size", 512)
     if args.texture_size:
         size = args.texture_size
@@ -208,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = _parser()
     args = parser.parse_args(argv)
-    commands = {"demo": _demo, "phantom": _phantom, "fatmap": _fatmap}
+    commands = {"demo": _demo, "phantom": _phantom, "fatmap": _fatmap, "transfer": _transfer}
     try:
         return commands[args.command](args, argv)
     except InputError as exc:

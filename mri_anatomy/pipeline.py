@@ -25,6 +25,7 @@ from .provenance import provenance
 from .register import RegisterParams, SkinRegistration, correspondence, register_skin
 from .segment import SegmentParams, segment
 from .thickness import ForestParams, ThicknessForest, thickness_forest
+from .transfer import TransferParams
 from .volume import LabelVolume, Volume
 
 __all__ = ["FatmapParams", "FatmapResult", "fatmap", "resolve_reference", "thickness_summary",
@@ -208,11 +209,163 @@ def write_fatmap(result: FatmapResult, out_dir: str | os.PathLike, *, image: Vol
     return {name: out / name for name in names}
 
 
-def resolve_reference(spec: str | os.PathLike):
-    """``"phantom"`` (the built-in lean phantom's skin, no structure meshes: all a fat map
-    needs) or a path: a folder of meshes with a manifest, or a ``reference:`` config."""
+def resolve_reference(spec: str | os.PathLike, *, structures: bool = False,
+                      step_mm: float = 2.0):
+    """``"phantom"`` (the built-in lean phantom; its structure meshes, of ``step_mm``, only
+    when ``structures``: a fat map needs the skin alone) or a path: a folder of meshes with a
+    manifest, or a ``reference:`` config."""
     from .reference import load_reference, phantom_reference
 
     if str(spec) == "phantom":
-        return phantom_reference(structures=False)
+        return phantom_reference(structures=structures, step_mm=step_mm)
     return load_reference(spec)
+
+
+# =============================================================================================
+# transfer: scan (or skin mesh + fat map) -> the reference's anatomy in the target
+# =============================================================================================
+TRANSFER_DONE = "transfer.json"
+
+
+@dataclass(frozen=True)
+class TransferPipelineParams:
+    """The transfer command: the fat-map stage (for a scan target) and the transfer."""
+
+    fatmap: FatmapParams = field(default_factory=FatmapParams)
+    transfer: TransferParams = field(default_factory=TransferParams)
+
+
+def label_volume(structures, affine, shape) -> LabelVolume:
+    """The structures voxelized on a grid: soft tissue and organs first, bones last (they win
+    where meshes overlap); ids from the structures' labels when they have them."""
+    from .mesh_ops import voxelize
+
+    order = sorted(structures, key=lambda s: (s.tissue_class == "bone", s.name))
+    data = np.zeros(shape, np.int16)
+    names = {0: "background"}
+    used = {int(s.label) for s in structures if s.label}
+    next_id = max(used, default=0) + 1
+    for s in order:
+        sid = int(s.label) if s.label else next_id
+        if not s.label:
+            next_id += 1
+        inside = voxelize(s.mesh, affine, shape)
+        if inside.any():
+            data[inside] = sid
+            names[sid] = s.name
+    return LabelVolume(data, affine, {i: n for i, n in names.items()
+                                      if i == 0 or (data == i).any()})
+
+
+def _colour_tables(labels: LabelVolume, classes: dict[str, str]) -> tuple[str, str]:
+    """3D Slicer (.ctbl) and ITK-SNAP label description texts, colours by tissue class."""
+    from matplotlib.colors import to_rgb
+
+    from .tissue_classes import CLASS_COLORS
+
+    slicer = ["# Color table written by mri_anatomy (3D Slicer: id name R G B A)"]
+    snap = ["# ITK-SNAP Label Description File (written by mri_anatomy)",
+            "# IDX   -R-  -G-  -B-  -A--  VIS MSH  LABEL"]
+    snap.append('    0     0    0    0     0  0  0    "Clear Label"')
+    for i, name in sorted(labels.names.items()):
+        if i == 0:
+            continue
+        r, g, b = (int(round(255 * c)) for c in to_rgb(CLASS_COLORS.get(classes.get(name, ""),
+                                                                      CLASS_COLORS["other"])))
+        slicer.append(f"{i} {name} {r} {g} {b} 255")
+        snap.append(f"{i:5d} {r:5d} {g:4d} {b:4d}  1.00  1  1    \"{name}\"")
+    return "\n".join(slicer) + "\n", "\n".join(snap) + "\n"
+
+
+def _straightness(structure) -> float:
+    """RMS distance (mm) of a bone's vertices from its principal axis: bending shows as growth
+    over the reference's."""
+    p = structure.mesh.points_ras_mm
+    c = p - p.mean(0)
+    axis = np.linalg.eigh(c.T @ c)[1][:, -1]
+    return float(np.sqrt(np.mean(np.sum((c - np.outer(c @ axis, axis)) ** 2, axis=1))))
+
+
+def transfer_diagnostics(reference, result, *, body: LabelVolume | None = None) -> dict:
+    """What the transfer did to the anatomical rules: per-bone straightness (RMS off-axis
+    spread, before and after), the trunk's symmetry residual, structures outside the skin."""
+    from .mesh_ops import closest_points
+
+    out = dict(result.diagnostics)
+    bones = {}
+    for s in result.anatomy.of_class("bone"):
+        bones[s.name] = {"registered": s.name in result.bone_affines,
+                         "off_axis_rms_mm": _straightness(s),
+                         "reference_off_axis_rms_mm": _straightness(reference.structure(s.name))}
+    out["bones"] = bones
+    plane = result.anatomy.sagittal_plane
+    axial = [s for s in result.anatomy.structures if s.axial]
+    if axial:
+        res = [float(closest_points(s.mesh, plane.reflect(s.mesh.points_ras_mm)).distance.mean())
+               for s in axial]
+        out["axial_symmetry_residual_mm"] = float(np.mean(res))
+    if body is not None:
+        inv = np.linalg.inv(body.affine)
+        outside = {}
+        for s in result.anatomy.structures:
+            ijk = np.rint(s.mesh.points_ras_mm @ inv[:3, :3].T + inv[:3, 3]).astype(int)
+            ok = np.all((ijk >= 0) & (ijk < body.shape), axis=1)
+            if ok.any():
+                share = 1.0 - float((body.data[tuple(ijk[ok].T)] > 0).mean())
+                if share > 0.01:
+                    outside[s.name] = share
+        out["structures_outside_skin"] = outside
+    return out
+
+
+def write_transfer(reference, result, out_dir: str | os.PathLike, *, image: Volume | None,
+                   fat: FatmapResult | None = None, params=None, inputs=(),
+                   command: list[str] | None = None) -> dict[str, Path]:
+    """Write a transfer: every structure as ``meshes/<name>.vtp`` and ``.ply`` (RAS mm), the
+    eroded skin, the registered reference skin, and for a scan target a label volume on the
+    scan's grid with 3D Slicer and ITK-SNAP colour tables, the fat map (``fatmap.npz``) and
+    the subject's skin; per-bone affines, diagnostics, timings and provenance in
+    ``transfer.json`` (written last)."""
+    out = Path(out_dir)
+    (out / TRANSFER_DONE).unlink(missing_ok=True)
+    files = {}
+    with atomic_files(out, last=(TRANSFER_DONE,)) as tmp:
+        for s in result.anatomy.structures:
+            save_surface(s.mesh, tmp / "meshes" / f"{s.name}.vtp")
+            save_surface(s.mesh, tmp / "meshes" / f"{s.name}.ply")
+        save_surface(result.eroded_skin, tmp / "eroded_skin.vtp")
+        save_surface(result.anatomy.skin, tmp / "skin_registered.vtp")
+        body = fat.labels if fat is not None else None
+        if fat is not None and fat.fatmap is not None:
+            fat.fatmap.save(tmp / "fatmap.npz")
+            from .mesh_ops import mask_surface
+
+            save_surface(mask_surface(fat.labels.data > 0, fat.labels.affine),
+                         tmp / "subject_skin.vtp")
+        if image is not None:
+            labels = label_volume(result.anatomy.structures, image.affine, image.shape[:3])
+            save_labels(labels, tmp / "transferred_labels.nii.gz")
+            classes = {s.name: s.tissue_class for s in result.anatomy.structures}
+            slicer, snap = _colour_tables(labels, classes)
+            from .io import write_text
+
+            write_text(tmp / "transferred_labels.ctbl", slicer)
+            write_text(tmp / "transferred_labels_itksnap.txt", snap)
+            files["labels"] = out / "transferred_labels.nii.gz"
+        diagnostics = transfer_diagnostics(reference, result, body=body)
+        timings = dict(result.timings)
+        if fat is not None:
+            timings.update(fat.timings)
+        write_json(tmp / TRANSFER_DONE, {
+            "reference": reference.name,
+            "structures": [s.name for s in result.anatomy.structures],
+            "bone_affines": {k: np.asarray(v).tolist() for k, v in result.bone_affines.items()},
+            "diagnostics": diagnostics,
+            "registration": None if fat is None or fat.registration is None
+            else fat.registration.diagnostics,
+            "timings": timings,
+            "provenance": provenance(parameters=params, inputs=inputs, command=command,
+                                     step="transfer"),
+        })
+    files.update(record=out / TRANSFER_DONE, meshes=out / "meshes")
+    return files

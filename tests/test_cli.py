@@ -200,3 +200,50 @@ def test_fatmap_with_a_reference_writes_the_texture(tmp_path, capsys):
     assert np.median(np.abs(fm.sample(uv) - thickness)) < 1.5
     for name in ("fatmap.png", "subject_skin.vtp", "reference_skin_registered.vtp"):
         assert (out / name).stat().st_size > 10_000, name
+
+
+def test_transfer_command_on_a_scan_then_on_its_skin_mesh(tmp_path, capsys):
+    """``transfer`` into a CT phantom (its fat map measured), with a small saved reference;
+    then into the subject's skin mesh with the fat map the first run wrote."""
+    from mri_anatomy.io import save_volume
+    from mri_anatomy.phantom import PhantomParams, ScanParams, make_subject
+    from mri_anatomy.reference import phantom_reference
+
+    names = ["vertebrae_L3", "vertebrae_L4", "kidney_left", "kidney_right"]
+    reference = phantom_reference(structures=names, step_mm=3.0)
+    ref_dir = reference.save(tmp_path / "reference")
+    subject = make_subject(PhantomParams.preset("gynoid", arms=False),
+                           ScanParams(contrast="ct", shape=(110, 80, 40),
+                                      spacing_mm=(4.0, 4.0, 4.0), region="abdomen"))
+    scan = tmp_path / "ct.nii.gz"
+    save_volume(subject.image, scan)
+    config = tmp_path / "c.yaml"
+    config.write_text("register:\n  init: identity\nfatmap:\n  texture_size: 128\n"
+                      "transfer:\n  grid_mm: 5.0\n")
+    out = tmp_path / "tr"
+    assert main(["transfer", str(scan), "--reference", str(ref_dir), "--contrast", "ct",
+                 "--config", str(config), "--out", str(out)]) == 0
+    assert "voxels with Jacobian <= 0" in capsys.readouterr().out
+    record = json.loads((out / "transfer.json").read_text())
+    assert sorted(record["structures"]) == sorted(names)
+    assert record["diagnostics"]["foldovers"]["nonpositive_voxels"] == 0
+    assert {"vertebrae_L3", "vertebrae_L4"} <= set(record["bone_affines"])
+    labels = load_labels(out / "transferred_labels.nii.gz")
+    np.testing.assert_allclose(labels.affine, subject.image.affine, atol=1e-5)
+    assert set(labels.names.values()) == {"background", *names}
+    ctbl = (out / "transferred_labels.ctbl").read_text().splitlines()
+    assert len(ctbl) == 1 + len(names) and "kidney_left" in "".join(ctbl)
+    for name in names:
+        assert (out / "meshes" / f"{name}.vtp").exists() and (out / "meshes" / f"{name}.ply").exists()
+    # the same subject as a skin mesh with the measured fat map
+    out2 = tmp_path / "tr_mesh"
+    assert main(["transfer", str(out / "subject_skin.vtp"), "--reference", str(ref_dir),
+                 "--fatmap", str(out / "fatmap.npz"), "--config", str(config),
+                 "--out", str(out2)]) == 0
+    record2 = json.loads((out2 / "transfer.json").read_text())
+    assert sorted(record2["structures"]) == sorted(names) and not (out2 / "transferred_labels.nii.gz").exists()
+    # a mesh target without a fat map is refused, naming the file
+    capsys.readouterr()
+    assert main(["transfer", str(out / "subject_skin.vtp"), "--reference", str(ref_dir),
+                 "--out", str(tmp_path / "x")]) == 2
+    assert "subject_skin.vtp" in capsys.readouterr().err
