@@ -214,7 +214,9 @@ def surface_samples(surface: Surface, step_mm: float) -> tuple[NDArray, NDArray,
 def voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int]) -> NDArray[np.bool_]:
     """Voxels of a grid inside a closed surface (or touched by it): the surface is sampled
     finer than the voxels, its voxels marked (and closed over one voxel), and the enclosed
-    cavities filled."""
+    cavities filled. A surface with a hole (a mesh not quite watertight) leaks in 3-D; then
+    each slice is filled in 2-D along each axis and a voxel is inside when two of the three
+    say so."""
     from scipy import ndimage
 
     affine = np.asarray(affine, float)
@@ -225,4 +227,11 @@ def voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int]) -> 
     shell = np.zeros(shape, dtype=bool)
     shell[tuple(ijk[ok].T)] = True
     shell = ndimage.binary_closing(shell, iterations=1) | shell
-    return ndimage.binary_fill_holes(shell)
+    filled = ndimage.binary_fill_holes(shell)
+    if filled.sum() >= 1.5 * shell.sum():
+        return filled
+    votes = np.zeros(shape, np.uint8)
+    for axis in range(3):
+        moved = np.moveaxis(shell, axis, 0)
+        votes += np.moveaxis(np.stack([ndimage.binary_fill_holes(s) for s in moved]), 0, axis)
+    return (votes >= 2) | shell

@@ -174,11 +174,38 @@ def _splat(grid: _Grid, points: NDArray, values: NDArray) -> tuple[NDArray, NDAr
     return fixed.reshape(grid.shape), out.reshape(grid.shape + (3,))
 
 
-def reference_eroded_skin(reference: ReferenceAnatomy, params: TransferParams) -> Surface:
-    """The reference skin moved inward by its own fat (``thickness_mm`` on its skin, 0 when it
-    has none: a lean reference) and skin thickness."""
+def reference_fat_thickness(reference: ReferenceAnatomy, *, skin_mm: float = 2.0,
+                            smoothing: int = 10) -> NDArray:
+    """The reference's own fat under each skin vertex: its ``thickness_mm`` when the skin
+    carries one (the phantom's, true), else the distance from the skin to the nearest muscle
+    or bone less the skin's thickness (a mesh atlas such as BodyParts3D models no fat layer;
+    the gap between its skin and its muscles is the fat), smoothed over the mesh, 0 without
+    muscles and bones."""
+    from .mesh_ops import closest_points
+
     skin = reference.skin
-    fat = np.asarray(skin.point_data.get("thickness_mm", np.zeros(skin.n_points)), float)
+    if "thickness_mm" in skin.point_data:
+        return np.asarray(skin.point_data["thickness_mm"], float)
+    inner = [s.mesh for s in reference.structures if s.tissue_class in ("muscle", "bone")]
+    if not inner:
+        return np.zeros(skin.n_points)
+    pts = np.vstack([m.points_ras_mm for m in inner])
+    offset = np.cumsum([0] + [m.n_points for m in inner[:-1]])
+    faces = np.vstack([m.faces + o for m, o in zip(inner, offset)])
+    depth = closest_points(Surface(pts, faces), skin.points_ras_mm).distance - skin_mm
+    depth = np.clip(depth, 0.0, 80.0)
+    adj = _vertex_neighbours(skin)
+    degree = np.asarray(adj.sum(axis=1)).ravel() + 1.0
+    for _ in range(smoothing):
+        depth = (depth + adj @ depth) / degree
+    return depth
+
+
+def reference_eroded_skin(reference: ReferenceAnatomy, params: TransferParams) -> Surface:
+    """The reference skin moved inward by its own fat (:func:`reference_fat_thickness`) and
+    skin thickness."""
+    skin = reference.skin
+    fat = reference_fat_thickness(reference, skin_mm=params.reference_skin_mm)
     eroded, _ = erode_skin(skin, fat + params.reference_skin_mm,
                            normal_smoothing=params.normal_smoothing)
     return eroded
@@ -218,7 +245,7 @@ def skin_field(reference: ReferenceAnatomy, eroded_target: Surface, params: Tran
     domain = voxelize(eroded_ref, grid.affine, grid.shape)
     # the band of heights the overlap spans
     z = grid.affine[2, 3] + grid.affine[2, 2] * np.arange(grid.shape[2])
-    lo, hi = pts[:, 2].min(), pts[:, 2].max()
+    lo, hi = np.percentile(pts[:, 2], [1, 99])  # a few stray matches do not widen the band
     domain[:, :, (z < lo) | (z > hi)] = False
     # keep the pieces that touch fixed voxels
     pieces, _ = ndimage.label(domain | fixed)
