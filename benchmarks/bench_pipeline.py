@@ -1,0 +1,65 @@
+"""The whole pipeline on phantom subjects, stage by stage: segmentation, forest, skin
+registration, fat map, transfer (erosion, the two fields, bones, warp).
+
+    python benchmarks/bench_pipeline.py                       # 64x31x171 whole body, 256x256x200
+    python benchmarks/bench_pipeline.py --grids 64,31,171
+
+The first grid is the paper's 64x171x31 (width x height x depth) as a scan of the whole body
+(x, y = depth, z = height); the second a trunk scan. The reference (the built-in lean phantom
+with every structure's mesh) is built once, before the clock starts, as a user's cached
+reference would be. Subjects start from landmark pairs (as the paper starts by hand). Prints
+seconds per stage and in all; asserts nothing. The paper: about five minutes in all.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+
+def main(argv=None):
+    from mri_anatomy.phantom import PhantomBody, PhantomParams, ScanParams, make_subject
+    from mri_anatomy.pipeline import FatmapParams, fatmap
+    from mri_anatomy.reference import phantom_reference
+    from mri_anatomy.register import RegisterParams
+    from mri_anatomy.segment import SegmentParams
+    from mri_anatomy.transfer import transfer
+
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--grids", nargs="+", default=["64,31,171:whole", "256,256,200:trunk"])
+    parser.add_argument("--preset", default="gynoid")
+    parser.add_argument("--mesh-step", type=float, default=3.0)
+    args = parser.parse_args(argv)
+    t0 = time.perf_counter()
+    reference = phantom_reference(structures=True, step_mm=args.mesh_step)
+    print(f"reference: {reference} in {time.perf_counter() - t0:.1f} s (not counted)")
+    names = ("L1", "L5", "T10", "hip_right", "hip_left")
+    ref_marks = PhantomBody(PhantomParams()).landmarks()
+    for text in args.grids:
+        grid, _, region = text.partition(":")
+        shape = tuple(int(v) for v in grid.split(","))
+        subject = make_subject(PhantomParams.preset(args.preset),
+                               ScanParams(contrast="t1", shape=shape, region=region or "trunk"))
+        marks = subject.body.landmarks()
+        register = RegisterParams(init="landmarks",
+                                  landmarks_reference=tuple(tuple(ref_marks[n]) for n in names),
+                                  landmarks_subject=tuple(tuple(marks[n]) for n in names))
+        t0 = time.perf_counter()
+        fat = fatmap(subject.image, params=FatmapParams(segment=SegmentParams(contrast="t1"),
+                                                         register=register),
+                     reference=reference)
+        t1 = time.perf_counter()
+        result = transfer(reference, fat.registration, fat.fatmap)
+        t2 = time.perf_counter()
+        stages = {**{k.replace("_s", ""): v for k, v in fat.timings.items()},
+                  **{k.replace("_s", ""): v for k, v in result.timings.items()}}
+        spacing = "x".join(f"{s:.1f}" for s in subject.image.spacing)
+        print(f"{'x'.join(map(str, shape))} ({spacing} mm, {region}): total {t2 - t0:.1f} s "
+              f"(fat map {t1 - t0:.1f} s, transfer {t2 - t1:.1f} s); "
+              + ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
+              + f"; Jacobian min {result.diagnostics['foldovers']['jacobian_min']:.2f}")
+
+
+if __name__ == "__main__":
+    main()
