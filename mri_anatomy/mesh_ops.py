@@ -223,15 +223,24 @@ def voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int]) -> 
     spacing = np.linalg.norm(affine[:3, :3], axis=0)
     pts, _, _ = surface_samples(surface, 0.5 * float(spacing.min()))
     ijk = np.rint((pts - affine[:3, 3]) @ np.linalg.inv(affine[:3, :3]).T).astype(np.int64)
+    out = np.zeros(shape, dtype=bool)
     ok = np.all((ijk >= 0) & (ijk < shape), axis=1)
-    shell = np.zeros(shape, dtype=bool)
-    shell[tuple(ijk[ok].T)] = True
+    if not ok.any():
+        return out
+    # work in the surface's box (two voxels of margin), not on the whole grid
+    lo = np.maximum(ijk[ok].min(0) - 2, 0)
+    hi = np.minimum(ijk[ok].max(0) + 3, shape)
+    box = tuple(int(h - l) for l, h in zip(lo, hi))
+    shell = np.zeros(box, dtype=bool)
+    shell[tuple((ijk[ok] - lo).T)] = True
     shell = ndimage.binary_closing(shell, iterations=1) | shell
     filled = ndimage.binary_fill_holes(shell)
-    if filled.sum() >= 1.5 * shell.sum():
-        return filled
-    votes = np.zeros(shape, np.uint8)
-    for axis in range(3):
-        moved = np.moveaxis(shell, axis, 0)
-        votes += np.moveaxis(np.stack([ndimage.binary_fill_holes(s) for s in moved]), 0, axis)
-    return (votes >= 2) | shell
+    if filled.sum() < 1.5 * shell.sum():
+        votes = np.zeros(box, np.uint8)
+        for axis in range(3):
+            moved = np.moveaxis(shell, axis, 0)
+            votes += np.moveaxis(np.stack([ndimage.binary_fill_holes(s) for s in moved]), 0,
+                                 axis)
+        filled = (votes >= 2) | shell
+    out[tuple(slice(int(l), int(h)) for l, h in zip(lo, hi))] = filled
+    return out
