@@ -529,6 +529,7 @@ def register_skin(reference, subject: Surface, params: RegisterParams | None = N
     deformed = skin.with_points(deformation.apply(skin.points_ras_mm))
     diagnostics, overlap, distance = _diagnostics(deformed, subj, params)
     diagnostics.update(init=method, initial_transform=init.tolist(), global_affine=m.tolist(),
+                       subject_bounds_ras_mm=subject.bounds_ras_mm.tolist(),
                        controls=int(len(ctrl)), seconds=time.perf_counter() - t0,
                        timings=timings)
     return SkinRegistration(deformation, deformed, skin, params, diagnostics, overlap, distance)

@@ -212,7 +212,8 @@ def reference_eroded_skin(reference: ReferenceAnatomy, params: TransferParams) -
 
 
 def skin_field(reference: ReferenceAnatomy, eroded_target: Surface, params: TransferParams,
-               *, overlap: NDArray | None = None, eroded_reference: Surface | None = None
+               *, overlap: NDArray | None = None, band_mm: tuple | None = None,
+               eroded_reference: Surface | None = None
                ) -> tuple[DisplacementField, dict, tuple]:
     """The harmonic field moving the reference's eroded skin onto the target's.
 
@@ -222,7 +223,8 @@ def skin_field(reference: ReferenceAnatomy, eroded_target: Surface, params: Tran
     is the reference's interior over the heights they span (a target cut by its field of view
     transfers that band; the cut faces carry no flux); parts of the domain that no fixed voxel
     reaches (a reference's arms beside a target scanned without them) are left out. Outside
-    the domain the field takes its nearest value.
+    the domain the field takes its nearest value. ``band_mm`` (low, high), the heights in
+    the reference's frame that the target's field of view covers, bounds the band further.
 
     Returns the field (on a grid in the reference's space), the solver's report, and the
     grid's (fixed skin voxels, their values, domain) for reuse.
@@ -235,6 +237,9 @@ def skin_field(reference: ReferenceAnatomy, eroded_target: Surface, params: Tran
     grid = _Grid.around(reference.skin.points_ras_mm, params.grid_mm, params.margin_mm)
     # the reference's eroded skin where it meets the target, sampled finer than the voxels,
     # carrying the displacement
+    if band_mm is not None:
+        height = reference.skin.points_ras_mm[:, 2]
+        overlap = overlap & (height >= band_mm[0]) & (height <= band_mm[1])
     faces_ok = overlap[eroded_ref.faces].all(axis=1)
     if faces_ok.sum() < 10:
         raise ValueError("the registered reference skin does not overlap the target's")
@@ -402,6 +407,19 @@ def warp_anatomy(reference: ReferenceAnatomy, fld: DisplacementField,
 # =============================================================================================
 # the chain
 # =============================================================================================
+def _reference_band(registration) -> tuple[float, float] | None:
+    """The heights (reference frame) of the target's field of view: its box's corners taken
+    back through the registration's global affine."""
+    d = registration.diagnostics
+    if "subject_bounds_ras_mm" not in d:
+        return None
+    lo, hi = np.asarray(d["subject_bounds_ras_mm"])
+    corners = np.array(np.meshgrid(*zip(lo, hi), indexing="ij")).reshape(3, -1).T
+    m = np.asarray(d["global_affine"])
+    back = (corners - m[:3, 3]) @ np.linalg.inv(m[:3, :3]).T
+    return float(back[:, 2].min()), float(back[:, 2].max())
+
+
 @dataclass(frozen=True, repr=False)
 class TransferResult:
     """The transferred anatomy (target space), the fields, per-bone affines, diagnostics and
@@ -444,7 +462,8 @@ def transfer(reference: ReferenceAnatomy, registration, fatmap, params: Transfer
                                  normal_smoothing=params.normal_smoothing, where=overlap)
     t["erode_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    fld1, rep1, skin_grid = skin_field(reference, eroded, params, overlap=overlap)
+    band = _reference_band(registration)
+    fld1, rep1, skin_grid = skin_field(reference, eroded, params, overlap=overlap, band_mm=band)
     t["skin_field_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     affines = fit_bones(reference, fld1, params) if params.register_bones else {}
