@@ -478,9 +478,10 @@ def _from_config(path: Path) -> ReferenceAnatomy:
                           name=section.get("name"))
 
 
-def _names_table(file: Path, key: str | None, config: Path) -> dict[int, str]:
-    """An id-to-name JSON table; ``key`` picks one of several (TotalSegmentator's class maps
-    file holds ``total``, ``body``...): without it, ``total`` when present."""
+def _names_table(file: Path, key: str | None, config: Path) -> dict | Path:
+    """The id-to-name table for a label volume: the JSON file itself, or, when it holds
+    several maps (TotalSegmentator's class maps file: ``total``, ``body``...), the one ``key``
+    picks (``total`` by default); :func:`~mri_anatomy.io.load_labels` checks the ids."""
     import json
 
     if not file.exists():
@@ -489,15 +490,12 @@ def _names_table(file: Path, key: str | None, config: Path) -> dict[int, str]:
         raw = json.loads(file.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise InputError(file, f"not a JSON label table ({exc})") from None
-    if isinstance(raw, dict) and all(isinstance(v, dict) for v in raw.values()):
-        key = key or ("total" if "total" in raw else None)
-        if key not in raw:
-            raise InputError(config, f"names_map must pick one of {sorted(raw)} in {file.name}")
-        raw = raw[key]
-    try:
-        return {int(k): str(v) for k, v in raw.items()}
-    except (AttributeError, TypeError, ValueError):
-        raise InputError(file, "label names must map integer ids to names") from None
+    if not (isinstance(raw, dict) and raw and all(isinstance(v, dict) for v in raw.values())):
+        return file
+    key = key or ("total" if "total" in raw else None)
+    if key not in raw:
+        raise InputError(config, f"names_map must pick one of {sorted(raw)} in {file.name}")
+    return raw[key]
 
 
 def _read_csv_manifest(path: Path) -> list[dict]:
