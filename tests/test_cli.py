@@ -73,6 +73,11 @@ def test_demo_writes_a_figure_and_its_record(tmp_path):
     record = json.loads((out / "demo.json").read_text())
     assert record["provenance"]["step"] == "demo"
     assert load_labels(out / "labels.nii.gz").shape == (72, 48, 60)
+    # the transferred anatomy lands on the subject's true structures
+    dice = record["transfer_vs_truth"]["dice_vs_truth"]
+    assert {"liver", "kidney_left", "vertebrae_L3", "sacrum"} <= set(dice)
+    assert np.median(list(dice.values())) > 0.4, dice
+    assert (out / "transfer_slices.png").stat().st_size > 10_000
 
 
 def test_sample_configs_load_and_round_trip(tmp_path):
