@@ -24,6 +24,7 @@ from .io import atomic_files, atomic_path, save_labels, save_surface, save_volum
 from .provenance import provenance
 from .register import RegisterParams, SkinRegistration, correspondence, register_skin
 from .segment import SegmentParams, segment
+from .surface import Surface
 from .thickness import ForestParams, ThicknessForest, thickness_forest
 from .transfer import TransferParams
 from .volume import LabelVolume, Volume
@@ -59,6 +60,7 @@ class FatmapResult:
     uv: np.ndarray | None = None
     fatmap: FatMap | None = None
     reference_name: str | None = None
+    skin: Surface | None = None
 
 
 def fatmap(image: Volume | Mapping[str, Volume], *, params: FatmapParams = FatmapParams(),
@@ -93,7 +95,7 @@ def fatmap(image: Volume | Mapping[str, Volume], *, params: FatmapParams = Fatma
                                if k not in ("timings",)}
     summary["fatmap"] = texture.stats()
     return FatmapResult(labels, forest, forest.thickness_volume(), summary, timings, params,
-                        registration, corr.uv, texture, reference.name)
+                        registration, corr.uv, texture, reference.name, skin)
 
 
 def _stats(values: np.ndarray) -> dict:
@@ -183,10 +185,7 @@ def write_fatmap(result: FatmapResult, out_dir: str | os.PathLike, *, image: Vol
                                          f"(dimmed: filled in, not measured)")
             reg = result.registration
             save_surface(reg.deformed, tmp / "reference_skin_registered.vtp")
-            from .mesh_ops import mask_surface
-
-            save_surface(mask_surface(result.labels.data > 0, result.labels.affine),
-                         tmp / "subject_skin.vtp")
+            save_surface(result.skin, tmp / "subject_skin.vtp")
         fig = plot_thickness(image, result.labels, result.forest, title=title)
         with atomic_path(tmp / "fatmap_slices.png") as png:
             fig.savefig(png, dpi=90, format="png")
@@ -338,10 +337,7 @@ def write_transfer(reference, result, out_dir: str | os.PathLike, *, image: Volu
         body = fat.labels if fat is not None else None
         if fat is not None and fat.fatmap is not None:
             fat.fatmap.save(tmp / "fatmap.npz")
-            from .mesh_ops import mask_surface
-
-            save_surface(mask_surface(fat.labels.data > 0, fat.labels.affine),
-                         tmp / "subject_skin.vtp")
+            save_surface(fat.skin, tmp / "subject_skin.vtp")
         if image is not None:
             labels = label_volume(result.anatomy.structures, image.affine, image.shape[:3])
             save_labels(labels, tmp / "transferred_labels.nii.gz")
