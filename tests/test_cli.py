@@ -124,18 +124,24 @@ def test_config_with_flag_overrides(tmp_path):
     assert record["scan"]["shape"] == [24, 20, 12] and record["scan"]["contrast"] == "dixon"
 
 
+def _ct_scan(tmp_path, preset: str, slices: int):
+    """A small CT phantom of the abdomen (4 mm voxels) saved as NIfTI: (subject, path)."""
+    from mri_anatomy.io import save_volume
+    from mri_anatomy.phantom import PhantomParams, ScanParams, make_subject
+
+    subject = make_subject(PhantomParams.preset(preset, arms=False),
+                           ScanParams(contrast="ct", shape=(110, 80, slices),
+                                      spacing_mm=(4.0, 4.0, 4.0 if slices > 12 else 6.0),
+                                      region="abdomen"))
+    scan = tmp_path / "ct.nii.gz"
+    save_volume(subject.image, scan)
+    return subject, scan
+
+
 def test_fatmap_command_writes_labels_thickness_table_figure_and_record(tmp_path, capsys):
     import csv
 
-    from mri_anatomy.phantom import PhantomParams, ScanParams, make_subject
-
-    subject = make_subject(PhantomParams.preset("android", arms=False),
-                           ScanParams(contrast="ct", shape=(110, 80, 12),
-                                      spacing_mm=(4.0, 4.0, 6.0), region="abdomen"))
-    scan = tmp_path / "ct.nii.gz"
-    from mri_anatomy.io import save_volume
-
-    save_volume(subject.image, scan)
+    subject, scan = _ct_scan(tmp_path, "android", 12)
     out = tmp_path / "fm"
     assert main(["fatmap", str(scan), "--out", str(out), "--contrast", "ct"]) == 0
     assert "skin voxels with fat" in capsys.readouterr().out
@@ -175,14 +181,8 @@ def test_fatmap_with_a_reference_writes_the_texture(tmp_path, capsys):
     import csv
 
     from mri_anatomy.fatmap import load_fatmap
-    from mri_anatomy.io import save_volume
-    from mri_anatomy.phantom import PhantomParams, ScanParams, make_subject
 
-    subject = make_subject(PhantomParams.preset("android", arms=False),
-                           ScanParams(contrast="ct", shape=(110, 80, 40),
-                                      spacing_mm=(4.0, 4.0, 4.0), region="abdomen"))
-    scan = tmp_path / "ct.nii.gz"
-    save_volume(subject.image, scan)
+    subject, scan = _ct_scan(tmp_path, "android", 40)
     config = tmp_path / "register.yaml"
     config.write_text("register:\n  init: transform\n  transform: [1,0,0,0, 0,1,0,0, 0,0,1,0, "
                       "0,0,0,1]\nfatmap:\n  texture_size: 128\n")
@@ -210,18 +210,12 @@ def test_fatmap_with_a_reference_writes_the_texture(tmp_path, capsys):
 def test_transfer_command_on_a_scan_then_on_its_skin_mesh(tmp_path, capsys):
     """``transfer`` into a CT phantom (its fat map measured), with a small saved reference;
     then into the subject's skin mesh with the fat map the first run wrote."""
-    from mri_anatomy.io import save_volume
-    from mri_anatomy.phantom import PhantomParams, ScanParams, make_subject
     from mri_anatomy.reference import phantom_reference
 
     names = ["vertebrae_L3", "vertebrae_L4", "kidney_left", "kidney_right"]
     reference = phantom_reference(structures=names, step_mm=3.0)
     ref_dir = reference.save(tmp_path / "reference")
-    subject = make_subject(PhantomParams.preset("gynoid", arms=False),
-                           ScanParams(contrast="ct", shape=(110, 80, 40),
-                                      spacing_mm=(4.0, 4.0, 4.0), region="abdomen"))
-    scan = tmp_path / "ct.nii.gz"
-    save_volume(subject.image, scan)
+    subject, scan = _ct_scan(tmp_path, "gynoid", 40)
     config = tmp_path / "c.yaml"
     config.write_text("register:\n  init: identity\nfatmap:\n  texture_size: 128\n"
                       "transfer:\n  grid_mm: 5.0\n")
