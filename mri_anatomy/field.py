@@ -4,6 +4,8 @@
 interpolation is in voxel space of the field's own grid, whatever its orientation), and
 ``jacobian_determinant`` is ``det(I + du/dx)`` with the derivatives taken in world millimetres
 through the affine, so foldovers are found on oblique and anisotropic grids alike.
+:meth:`DisplacementField.foldovers` takes them within the domain only (:func:`domain_jacobian`):
+outside it the field holds copied values whose jumps at the domain's edge are no fold.
 """
 
 from __future__ import annotations
@@ -15,7 +17,40 @@ from numpy.typing import NDArray
 
 from .volume import Volume
 
-__all__ = ["DisplacementField"]
+__all__ = ["DisplacementField", "domain_jacobian"]
+
+
+def domain_jacobian(displacement: NDArray, domain: NDArray[np.bool_], affine: NDArray
+                    ) -> NDArray[np.float64]:
+    """``det(I + du/dx)`` at each voxel of ``domain`` (in ``np.flatnonzero`` order), with
+    differences taken between domain voxels only: central where both neighbours along an
+    axis are in the domain, one-sided where one is, none where neither is.
+
+    ``displacement`` is (I, J, K, 3) in mm; ``affine`` the grid's voxel-to-RAS matrix.
+    """
+    domain = np.asarray(domain, dtype=bool)
+    if not domain.any():
+        return np.zeros(0)
+    lo = [int(np.flatnonzero(domain.any(axis=tuple(b for b in range(3) if b != a))).min())
+          for a in range(3)]
+    hi = [int(np.flatnonzero(domain.any(axis=tuple(b for b in range(3) if b != a))).max()) + 1
+          for a in range(3)]
+    box = tuple(slice(a, b) for a, b in zip(lo, hi))
+    dom = np.pad(domain[box], 1)
+    u = np.pad(np.asarray(displacement[box], dtype=np.float64), ((1, 1),) * 3 + ((0, 0),))
+    flat_dom = dom.ravel()
+    flat_u = u.reshape(-1, 3)
+    p = np.flatnonzero(flat_dom)
+    u0 = flat_u[p]
+    grads = np.empty((len(p), 3, 3))             # [voxel, component, voxel axis]
+    for a, stride in enumerate(np.array(dom.strides) // dom.itemsize):
+        fwd, bwd = flat_dom[p + stride], flat_dom[p - stride]
+        uf, ub = flat_u[p + stride], flat_u[p - stride]
+        d = np.where((fwd & bwd)[:, None], 0.5 * (uf - ub),
+                     np.where(fwd[:, None], uf - u0, np.where(bwd[:, None], u0 - ub, 0.0)))
+        grads[:, :, a] = d
+    jac = grads @ np.linalg.inv(np.asarray(affine, float)[:3, :3]) + np.eye(3)
+    return np.linalg.det(jac)
 
 
 @dataclass(frozen=True, eq=False, repr=False)
@@ -78,8 +113,9 @@ class DisplacementField:
 
     def foldovers(self) -> dict:
         """Minimum Jacobian determinant over the domain and the share of domain voxels where
-        it is not positive (a folded or collapsed field)."""
-        det = self.jacobian_determinant()[self.domain]
+        it is not positive (a folded or collapsed field); differences within the domain
+        (:func:`domain_jacobian`)."""
+        det = domain_jacobian(self.displacement.data, self.domain, self.affine)
         if not det.size:
             return {"jacobian_min": None, "nonpositive_share": 0.0, "nonpositive_voxels": 0}
         bad = det <= 0

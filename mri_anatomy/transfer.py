@@ -8,8 +8,9 @@ The stages, each callable alone:
    the skin's own thickness, along smoothed inward normals; foldovers of the eroded skin are
    counted (triangles whose normal turns over).
 2. :func:`skin_field` — the displacement from the reference's own eroded skin (its skin less
-   its fat and skin thickness) to the target's eroded skin, fixed on the voxels the reference's
-   eroded skin crosses and filled inside by Laplace's equation (:mod:`.interpolate`).
+   its skin thickness and, where the reference models one, its fat) to the target's eroded
+   skin, fixed on the voxels the reference's eroded skin crosses and filled inside by Laplace's
+   equation (:mod:`.interpolate`).
 3. :func:`fit_bones` — one affine transform per bone, fitted to where the field moves its
    vertices (springs to their interpolated positions); axial bones get a transform that keeps
    them symmetric about the sagittal plane.
@@ -27,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from .field import DisplacementField
+from .field import DisplacementField, domain_jacobian
 from .interpolate import HarmonicParams, harmonic_fill
 from .mesh_ops import surface_samples, voxelize
 from .reference import Plane, ReferenceAnatomy, Structure
@@ -50,6 +51,12 @@ class TransferParams:
         Skin thickness of the target (added to the fat depth when eroding).
     reference_skin_mm : float
         Skin thickness of the reference.
+    reference_fat : {"lean", "gap"}
+        The reference's own fat (:func:`reference_fat_thickness`): "lean", as the paper has
+        it ("our source model includes almost no fat"), takes the fat the reference's skin
+        carries as ``thickness_mm`` (the phantom's, true) and none elsewhere; "gap" estimates
+        it, for an atlas without such data, as the gap from the skin to the nearest muscle or
+        bone, which overestimates it wherever the atlas leaves a muscle out.
     normal_smoothing : int
         Averaging passes over the mesh applied to the normals the erosion follows.
     margin_mm : float
@@ -59,9 +66,12 @@ class TransferParams:
         Fit an affine per bone (else bones are warped by the first field, like any structure).
     symmetric_axial : bool
         Axial bones keep sagittal symmetry.
+    repair_rounds : int
+        Rounds of foldover repair on the final field (:func:`final_field`); 0 only reports.
     bone_model : {"affine", "similarity"}
-        The transform fitted to each other bone: a general affine, as the paper does, or a
-        similarity (rotation, translation, one scale), which cannot shear a bone.
+        The transform fitted to each bone: a general affine, as the paper does, or a
+        similarity (rotation, translation, one scale), which can neither shear nor squash a
+        bone (axial bones keep their symmetry either way).
     """
 
     grid_mm: float = 4.0
@@ -73,6 +83,8 @@ class TransferParams:
     register_bones: bool = True
     symmetric_axial: bool = True
     bone_model: str = "affine"
+    reference_fat: str = "lean"
+    repair_rounds: int = 4
 
     def __post_init__(self):
         if not self.grid_mm > 0:
@@ -82,6 +94,11 @@ class TransferParams:
         if self.bone_model not in ("affine", "similarity"):
             raise ValueError(f"bone_model must be 'affine' or 'similarity', got "
                              f"{self.bone_model!r}")
+        if self.repair_rounds < 0:
+            raise ValueError(f"repair_rounds must not be negative, got {self.repair_rounds}")
+        if self.reference_fat not in ("lean", "gap"):
+            raise ValueError(f"reference_fat must be 'lean' or 'gap', got "
+                             f"{self.reference_fat!r}")
 
 
 # =============================================================================================
@@ -175,17 +192,22 @@ def _splat(grid: _Grid, points: NDArray, values: NDArray) -> tuple[NDArray, NDAr
 
 
 def reference_fat_thickness(reference: ReferenceAnatomy, *, skin_mm: float = 2.0,
-                            smoothing: int = 10) -> NDArray:
+                            smoothing: int = 10, model: str = "lean") -> NDArray:
     """The reference's own fat under each skin vertex: its ``thickness_mm`` when the skin
-    carries one (the phantom's, true), else the distance from the skin to the nearest muscle
-    or bone less the skin's thickness (a mesh atlas such as BodyParts3D models no fat layer;
-    the gap between its skin and its muscles is the fat), smoothed over the mesh, 0 without
-    muscles and bones."""
+    carries one (the phantom's, true); else, with ``model="lean"``, none (the paper's lean
+    source), and with ``model="gap"`` the distance from the skin to the nearest muscle or bone
+    less the skin's thickness, smoothed over the mesh (0 without muscles and bones). A mesh
+    atlas such as BodyParts3D models no fat layer, but it leaves muscles out too (latissimus
+    dorsi, rectus abdominis), and there the gap is no fat: transferred into the CT torso its
+    bones and muscles came out larger and further back with "gap" (mean Dice of the pelvic
+    structures 0.35 against 0.39 with "lean")."""
     from .mesh_ops import closest_points
 
     skin = reference.skin
     if "thickness_mm" in skin.point_data:
         return np.asarray(skin.point_data["thickness_mm"], float)
+    if model == "lean":
+        return np.zeros(skin.n_points)
     inner = [s.mesh for s in reference.structures if s.tissue_class in ("muscle", "bone")]
     if not inner:
         return np.zeros(skin.n_points)
@@ -205,7 +227,8 @@ def reference_eroded_skin(reference: ReferenceAnatomy, params: TransferParams) -
     """The reference skin moved inward by its own fat (:func:`reference_fat_thickness`) and
     skin thickness."""
     skin = reference.skin
-    fat = reference_fat_thickness(reference, skin_mm=params.reference_skin_mm)
+    fat = reference_fat_thickness(reference, skin_mm=params.reference_skin_mm,
+                                  model=params.reference_fat)
     eroded, _ = erode_skin(skin, fat + params.reference_skin_mm,
                            normal_smoothing=params.normal_smoothing)
     return eroded
@@ -292,11 +315,13 @@ def _affine_lstsq(x: NDArray, y: NDArray) -> NDArray:
     return m
 
 
-def _symmetric_affine(x: NDArray, y: NDArray, plane_ref: Plane, plane_tgt: Plane) -> NDArray:
+def _symmetric_affine(x: NDArray, y: NDArray, plane_ref: Plane, plane_tgt: Plane, *,
+                      similarity: bool = False) -> NDArray:
     """The least-squares affine x -> y that maps mirror images about the reference's sagittal
     plane to mirror images about the target's: in frames whose first axis is each plane's
     normal (origin on the plane) the linear part does not mix that axis with the others and
-    the translation has no component along it."""
+    the translation has no component along it. With ``similarity`` it is moreover a rotation
+    about the normal and one scale (a bone keeps its shape)."""
     def frame(plane: Plane) -> NDArray:
         n = plane.normal
         a = np.array([0.0, 0.0, 1.0]) if abs(n[2]) < 0.9 else np.array([0.0, 1.0, 0.0])
@@ -312,6 +337,17 @@ def _symmetric_affine(x: NDArray, y: NDArray, plane_ref: Plane, plane_tgt: Plane
     xl = x @ fr[:3, :3].T + fr[:3, 3]
     yl = y @ ft[:3, :3].T + ft[:3, 3]
     m = np.eye(4)
+    if similarity:
+        xm, ym = xl[:, 1:].mean(0), yl[:, 1:].mean(0)
+        xc, yc = xl[:, 1:] - xm, yl[:, 1:] - ym
+        u, _, vt = np.linalg.svd(yc.T @ xc)
+        r = u @ np.diag([1.0, np.sign(np.linalg.det(u @ vt)) or 1.0]) @ vt
+        scale = ((xl[:, 0] @ yl[:, 0] + np.sum(yc * (xc @ r.T)))
+                 / max(xl[:, 0] @ xl[:, 0] + np.sum(xc ** 2), 1e-12))
+        m[0, 0] = scale
+        m[1:3, 1:3] = scale * r
+        m[1:3, 3] = ym - scale * r @ xm
+        return np.linalg.inv(ft) @ m @ fr
     m[0, 0] = (xl[:, 0] @ yl[:, 0]) / max(xl[:, 0] @ xl[:, 0], 1e-12)   # x' = a x
     other = _affine_lstsq(xl[:, 1:], yl[:, 1:]) if len(x) > 3 else np.eye(3)
     m[1:3, 1:3] = other[:2, :2]
@@ -341,7 +377,8 @@ def fit_bones(reference: ReferenceAnatomy, fld: DisplacementField, params: Trans
         x = x[inside]
         y = fld.warp(x)
         if bone.axial and params.symmetric_axial:
-            out[bone.name] = _symmetric_affine(x, y, plane_ref, target_plane)
+            out[bone.name] = _symmetric_affine(x, y, plane_ref, target_plane,
+                                               similarity=params.bone_model == "similarity")
         elif params.bone_model == "similarity":
             from .register import _similarity
 
@@ -367,7 +404,7 @@ def final_field(reference: ReferenceAnatomy, skin_grid: tuple, bone_affines: dic
                 params: TransferParams, *, initial: DisplacementField | None = None
                 ) -> tuple[DisplacementField, dict]:
     """Laplace again, fixed on the eroded skin's voxels and on every registered bone's voxels
-    (their affine displacement)."""
+    (their affine displacement); then foldovers repaired (:func:`_release_folds`)."""
     grid, fixed, fixed_values, domain = skin_grid
     fixed = fixed.copy()
     values = fixed_values.copy()
@@ -380,10 +417,51 @@ def final_field(reference: ReferenceAnatomy, skin_grid: tuple, bone_affines: dic
     fixed &= domain
     res = harmonic_fill(values, fixed, domain, (params.grid_mm,) * 3, params=params.harmonic,
                         initial=None if initial is None else initial.displacement.data)
-    fld = DisplacementField(Volume(_extend(res.values, domain).astype(np.float32), grid.affine),
+    report = {"unknowns": res.unknowns, "iterations": res.iterations,
+              "error_estimate_mm": res.error_estimate, "seconds": sum(res.seconds.values())}
+    filled, repair = _release_folds(res.values, values, fixed, domain, grid, params)
+    report["repair"] = repair
+    fld = DisplacementField(Volume(_extend(filled, domain).astype(np.float32), grid.affine),
                             domain)
-    return fld, {"unknowns": res.unknowns, "iterations": res.iterations,
-                 "error_estimate_mm": res.error_estimate, "seconds": sum(res.seconds.values())}
+    return fld, report
+
+
+def _release_folds(filled: NDArray, values: NDArray, fixed: NDArray, domain: NDArray,
+                   grid: _Grid, params: TransferParams) -> tuple[NDArray, dict]:
+    """Repair foldovers of a harmonic field by releasing constraints.
+
+    Laplace's equation fills a domain smoothly, so the voxels where the field folds
+    (Jacobian determinant <= 0) lie on or next to its fixed voxels: two sheets of the eroded
+    skin within a voxel of each other that move apart, or a registered bone against the skin.
+    Each round frees the fixed voxels within ``round`` voxels of a fold and solves again from
+    the current field: the constraint there becomes the average of its neighbours. Up to
+    ``params.repair_rounds`` rounds; the report says how many voxels were freed and the
+    foldovers before and after, and what is left is reported by the caller, not hidden.
+    """
+    from scipy import ndimage
+
+    where = np.flatnonzero(domain)
+
+    def folds(v):
+        out = np.zeros(domain.shape, bool)
+        out.ravel()[where[domain_jacobian(v, domain, grid.affine) <= 0]] = True
+        return out
+
+    bad = folds(filled)
+    report = {"folded_voxels_before": int(bad.sum()), "released_voxels": 0, "rounds": 0}
+    fixed = fixed.copy()
+    for r in range(params.repair_rounds):
+        if not bad.any():
+            break
+        region = ndimage.binary_dilation(bad, iterations=r + 1) & fixed
+        fixed &= ~region
+        report["released_voxels"] += int(region.sum())
+        report["rounds"] = r + 1
+        filled = harmonic_fill(values, fixed, domain, (params.grid_mm,) * 3,
+                               params=params.harmonic, initial=filled).values
+        bad = folds(filled)
+    report["folded_voxels_after"] = int(bad.sum())
+    return filled, report
 
 
 def warp_anatomy(reference: ReferenceAnatomy, fld: DisplacementField,

@@ -1,0 +1,100 @@
+"""Cross-subject transfer on real data: the BodyParts3D male into the CT torso of
+../shared/data/scans/ct_torso (skin and fat from its CT, a field of view from the thighs to the
+lower chest), compared with the scan's TotalSegmentator label map."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from .conftest import REPO, data_path
+
+pytestmark = pytest.mark.data
+
+#: BodyParts3D structure -> TotalSegmentator names it is compared with.
+PAIRS = {
+    "bone_vert_lumbar": [f"vertebrae_L{i}" for i in range(1, 6)],
+    "bone_sacrum": ["sacrum"],
+    "bone_hip_bone_L": ["hip_left"], "bone_hip_bone_R": ["hip_right"],
+    "bone_femur_L": ["femur_left"], "bone_femur_R": ["femur_right"],
+    "organ_kidney_L": ["kidney_left"], "organ_kidney_R": ["kidney_right"],
+    "organ_liver": ["liver"], "organ_spleen": ["spleen"],
+    "muscle_iliopsoas_L": ["iliopsoas_left"], "muscle_iliopsoas_R": ["iliopsoas_right"],
+    "muscle_gluteus_maximus_L": ["gluteus_maximus_left"],
+    "muscle_gluteus_maximus_R": ["gluteus_maximus_right"],
+    "muscle_gluteus_medius_L": ["gluteus_medius_left"],
+    "muscle_gluteus_medius_R": ["gluteus_medius_right"],
+}
+#: Landmarks a user would place: (reference structures, target label names).
+LANDMARKS = [(["bone_vert_lumbar"], PAIRS["bone_vert_lumbar"]), (["bone_sacrum"], ["sacrum"]),
+             (["bone_hip_bone_L"], ["hip_left"]), (["bone_hip_bone_R"], ["hip_right"])]
+
+
+@pytest.fixture(scope="module")
+def torso():
+    import mri_anatomy as ma
+    from mri_anatomy.pipeline import FatmapParams, fatmap
+    from mri_anatomy.reference import load_reference
+    from mri_anatomy.register import RegisterParams
+    from mri_anatomy.segment import SegmentParams
+    from mri_anatomy.transfer import transfer
+
+    folder = data_path("scans", "ct_torso")
+    data_path("reference", "bodyparts3d", "names.csv")
+    ref = load_reference(REPO / "sample_configs" / "reference_bodyparts3d.yaml")
+    image = ma.load_volume(folder / "ct.nii.gz")
+    names = json.loads(data_path("scans", "totalseg_class_maps.json").read_text())["total"]
+    labels = ma.load_labels(folder / "seg_total_fast_multilabel.nii.gz")
+    ids = {n: int(i) for i, n in names.items()}
+
+    def truth(target_names):
+        return np.isin(labels.data, [ids[n] for n in target_names])
+
+    def centroid_ref(names_):
+        return np.vstack([ref.structure(n).mesh.points_ras_mm for n in names_]).mean(0)
+
+    marks_ref = tuple(tuple(centroid_ref(r)) for r, _ in LANDMARKS)
+    marks_tgt = tuple(tuple(labels.ijk_to_ras(np.argwhere(truth(t))).mean(0))
+                      for _, t in LANDMARKS)
+    fm = fatmap(image, reference=ref, params=FatmapParams(
+        segment=SegmentParams(contrast="ct"),
+        register=RegisterParams(init="landmarks", landmarks_reference=marks_ref,
+                                landmarks_subject=marks_tgt)))
+    result = transfer(ref, fm.registration, fm.fatmap)
+    return ref, image, fm, result, truth
+
+
+def test_transfer_beats_the_initial_alignment_on_pelvic_bones_organs_and_muscles(torso):
+    from mri_anatomy.mesh_ops import voxelize
+    from mri_anatomy.metrics import compare_masks, voxel_spacing
+    from mri_anatomy.register import _affine_apply
+
+    ref, image, fm, result, truth = torso
+    init = np.asarray(fm.registration.diagnostics["initial_transform"])
+    spacing = voxel_spacing(image.affine)
+    rows = []
+    for name, target_names in PAIRS.items():
+        gold = truth(target_names)
+        mesh = ref.structure(name).mesh
+        before = voxelize(mesh.with_points(_affine_apply(init, mesh.points_ras_mm)),
+                          image.affine, image.shape)
+        after = voxelize(result.anatomy.structure(name).mesh, image.affine, image.shape)
+        rows.append((name, compare_masks(before, gold, spacing),
+                     compare_masks(after, gold, spacing)))
+    print(f"\n{'structure':26s} Dice init -> transfer   ASSD mm init -> transfer")
+    for name, b, a in rows:
+        print(f"{name:26s} {b['dice']:.3f} -> {a['dice']:.3f}        "
+              f"{b['assd_mm']:6.1f} -> {a['assd_mm']:6.1f}")
+    dice_b, dice_a = (np.mean([r[i]["dice"] for r in rows]) for i in (1, 2))
+    assd_b, assd_a = (np.mean([r[i]["assd_mm"] for r in rows]) for i in (1, 2))
+    print(f"{'mean':26s} {dice_b:.3f} -> {dice_a:.3f}        {assd_b:6.1f} -> {assd_a:6.1f}")
+    # the initial alignment places the lumbar spine, sacrum and hips on landmarks taken from
+    # the label map itself, so it is a strong baseline for them; the transfer, which sees
+    # only the skin and the fat, must still do better on the mean (Dice; the mean surface
+    # distance is printed: 9.2 mm either way here)
+    assert dice_a > dice_b + 0.01
+    # every structure is there, and the field holds (almost) no folds
+    assert result.anatomy.names == ref.names
+    assert result.diagnostics["foldovers"]["nonpositive_share"] < 1e-3
