@@ -116,6 +116,18 @@ def _parser() -> argparse.ArgumentParser:
     tr.add_argument("--config", help="YAML with register:, fatmap: and transfer: sections")
     tr.add_argument("--mesh-step", type=float, default=2.0,
                     help="grid step (mm) of the built-in reference's structure meshes")
+    va = sub.add_parser("validate", help="compare a transfer's structures with a reference "
+                                         "segmentation: report.html, metrics CSV and JSON")
+    va.add_argument("result", help="a 'mri-anatomy transfer' output folder")
+    va.add_argument("--labels", required=True, help="the reference segmentation (label map)")
+    va.add_argument("--map", required=True,
+                    help="name map YAML: structure -> label ids or names "
+                         "(sample_configs/validate_map_*.yaml)")
+    va.add_argument("--image", help="scan to draw the contours on (default: the transfer's "
+                                    "recorded input when it exists)")
+    va.add_argument("--convention", choices=["radiological", "neurological"],
+                    default="radiological", help="slice display convention")
+    va.add_argument("--out", required=True, help="output folder")
     return parser
 
 
@@ -272,6 +284,16 @@ def _phantom(args, argv) -> int:
     return 0
 
 
+def _validate(args, argv) -> int:
+    from .validate import validate_result
+
+    files = validate_result(args.result, args.labels, args.map, args.out,
+                            image_path=args.image, convention=args.convention,
+                            command=["mri-anatomy", *argv])
+    print(f"wrote {files['report']}")
+    return 0
+
+
 def _demo(args, argv) -> int:
     from .demo import DemoParams, run_demo
 
@@ -288,7 +310,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = _parser()
     args = parser.parse_args(argv)
-    commands = {"demo": _demo, "phantom": _phantom, "fatmap": _fatmap, "transfer": _transfer}
+    commands = {"demo": _demo, "phantom": _phantom, "fatmap": _fatmap, "transfer": _transfer,
+                "validate": _validate}
     try:
         return commands[args.command](args, argv)
     except InputError as exc:

@@ -211,12 +211,18 @@ def surface_samples(surface: Surface, step_mm: float) -> tuple[NDArray, NDArray,
     return np.vstack(pts), np.concatenate(faces), np.vstack(barys)
 
 
-def voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int]) -> NDArray[np.bool_]:
+def voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int], *,
+             centres: bool = False) -> NDArray[np.bool_]:
     """Voxels of a grid inside a closed surface (or touched by it): the surface is sampled
     finer than the voxels, its voxels marked (and closed over one voxel), and the enclosed
     cavities filled. A surface with a hole (a mesh not quite watertight) leaks in 3-D; then
     each slice is filled in 2-D along each axis and a voxel is inside when two of the three
-    say so."""
+    say so.
+
+    With ``centres`` a voxel the surface touches is kept only when its centre lies inside
+    (on the inner side of the closest point's normal, interpolated from the vertex normals):
+    the voxelisation a label map or an overlap measure wants, with the mesh's volume; without
+    it the result is conservative (every touched voxel), as a solver's domain wants."""
     from scipy import ndimage
 
     affine = np.asarray(affine, float)
@@ -227,12 +233,14 @@ def voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int]) -> 
     ok = np.all((ijk >= 0) & (ijk < shape), axis=1)
     if not ok.any():
         return out
-    # work in the surface's box (two voxels of margin), not on the whole grid
-    lo = np.maximum(ijk[ok].min(0) - 2, 0)
-    hi = np.minimum(ijk[ok].max(0) + 3, shape)
+    # work in the surface's own box (two voxels of margin), not on the whole grid, and beyond
+    # the grid where the surface leaves it: a structure cut by the field of view is filled
+    # whole, then cropped
+    lo = ijk.min(0) - 2
+    hi = ijk.max(0) + 3
     box = tuple(int(h - l) for l, h in zip(lo, hi))
     shell = np.zeros(box, dtype=bool)
-    shell[tuple((ijk[ok] - lo).T)] = True
+    shell[tuple((ijk - lo).T)] = True
     shell = ndimage.binary_closing(shell, iterations=1) | shell
     filled = ndimage.binary_fill_holes(shell)
     if filled.sum() < 1.5 * shell.sum():
@@ -242,5 +250,27 @@ def voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int]) -> 
             votes += np.moveaxis(np.stack([ndimage.binary_fill_holes(s) for s in moved]), 0,
                                  axis)
         filled = (votes >= 2) | shell
-    out[tuple(slice(int(l), int(h)) for l, h in zip(lo, hi))] = filled
+    # the part of the box on the grid
+    g_lo = np.maximum(lo, 0)
+    g_hi = np.minimum(hi, shape)
+    inner = tuple(slice(int(a - l), int(b - l)) for a, b, l in zip(g_lo, g_hi, lo))
+    filled, shell = filled[inner], shell[inner]
+    if centres:
+        filled &= ~_outside_centres(surface, shell, g_lo, affine)
+    out[tuple(slice(int(a), int(b)) for a, b in zip(g_lo, g_hi))] = filled
+    return out
+
+
+def _outside_centres(surface: Surface, shell: NDArray, lo: NDArray, affine: NDArray
+                     ) -> NDArray[np.bool_]:
+    """Of the ``shell`` voxels (a box whose first voxel is ``lo`` on the grid of ``affine``),
+    those whose centre lies outside ``surface``."""
+    idx = np.argwhere(shell)
+    centre = (idx + lo) @ affine[:3, :3].T + affine[:3, 3]
+    cp = closest_points(surface, centre)
+    normals = surface.vertex_normals()
+    n = np.einsum("nk,nkc->nc", cp.bary, normals[surface.faces[cp.face]])
+    outward = 1.0 if surface.volume_mm3() >= 0 else -1.0
+    out = np.zeros(shell.shape, dtype=bool)
+    out[tuple(idx.T)] = outward * np.einsum("nc,nc->n", centre - cp.points, n) > 0
     return out

@@ -248,7 +248,7 @@ def label_volume(structures, affine, shape) -> LabelVolume:
         sid = int(s.label) if s.label else next_id
         if not s.label:
             next_id += 1
-        inside = voxelize(s.mesh, affine, shape)
+        inside = voxelize(s.mesh, affine, shape, centres=True)
         if inside.any():
             data[inside] = sid
             names[sid] = s.name

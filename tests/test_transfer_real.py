@@ -79,8 +79,9 @@ def test_transfer_beats_the_initial_alignment_on_pelvic_bones_organs_and_muscles
         gold = truth(target_names)
         mesh = ref.structure(name).mesh
         before = voxelize(mesh.with_points(_affine_apply(init, mesh.points_ras_mm)),
-                          image.affine, image.shape)
-        after = voxelize(result.anatomy.structure(name).mesh, image.affine, image.shape)
+                          image.affine, image.shape, centres=True)
+        after = voxelize(result.anatomy.structure(name).mesh, image.affine, image.shape,
+                         centres=True)
         rows.append((name, compare_masks(before, gold, spacing),
                      compare_masks(after, gold, spacing)))
     print(f"\n{'structure':26s} Dice init -> transfer   ASSD mm init -> transfer")

@@ -1,0 +1,190 @@
+"""Validation: mesh sections on slices, label contours on the same world planes, name maps,
+per-slice metrics and the ``validate`` command, on spheres with known answers."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from mri_anatomy.io import save_labels, save_surface, save_volume
+from mri_anatomy.mesh_ops import voxelize
+from mri_anatomy.surface import Surface
+from mri_anatomy.validate import (load_name_map, mesh_section, per_slice_metrics,
+                                  plot_montage, validate_result)
+from mri_anatomy.viz.slices import make_plane, sample_plane
+from mri_anatomy.volume import LabelVolume, Volume
+
+
+def sphere(centre, radius) -> Surface:
+    s = trimesh.creation.icosphere(subdivisions=4, radius=radius)
+    return Surface(s.vertices + np.asarray(centre, float), s.faces)
+
+
+def oblique_affine(spacing=(1.2, 1.5, 2.5), angle=0.35, origin=(-60.0, -50.0, -40.0)):
+    c, s = np.cos(angle), np.sin(angle)
+    rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]) @ \
+        np.array([[1, 0, 0], [0, np.cos(0.2), -np.sin(0.2)], [0, np.sin(0.2), np.cos(0.2)]])
+    a = np.eye(4)
+    a[:3, :3] = rot * np.asarray(spacing)
+    a[:3, 3] = origin
+    return a
+
+
+def ball_labels(affine, shape, balls):
+    """A label map holding balls ``{id: (name, centre, radius)}`` drawn by voxel centres."""
+    ijk = np.indices(shape).reshape(3, -1).T
+    ras = ijk @ affine[:3, :3].T + affine[:3, 3]
+    data = np.zeros(int(np.prod(shape)), np.int16)
+    for i, (_, c, r) in balls.items():
+        data[np.linalg.norm(ras - c, axis=1) <= r] = i
+    return LabelVolume(data.reshape(shape), affine, {0: "background",
+                                                     **{i: b[0] for i, b in balls.items()}})
+
+
+def test_a_sphere_is_cut_in_a_circle_of_the_right_radius():
+    mesh = sphere((5.0, -3.0, 12.0), 20.0)
+    vol = Volume(np.zeros((40, 40, 30), np.float32), oblique_affine())
+    for view, axis in (("axial", 2), ("coronal", 1), ("sagittal", 0)):
+        offset = 8.0
+        position = (5.0, -3.0, 12.0)[axis] + offset
+        plane = make_plane(vol, view, position_mm=position)
+        seg = mesh_section(mesh, plane)
+        centre2d = np.array([(5.0, -3.0, 12.0)[plane.u_axis], (5.0, -3.0, 12.0)[plane.v_axis]])
+        r = np.linalg.norm(seg.reshape(-1, 2) - centre2d, axis=1)
+        np.testing.assert_allclose(r, np.sqrt(20.0 ** 2 - offset ** 2), rtol=0.01)
+    assert len(mesh_section(mesh, make_plane(vol, "axial", position_mm=40.0))) == 0
+
+
+def test_mesh_contours_lie_on_the_label_boundary_of_an_oblique_anisotropic_grid():
+    affine = oblique_affine()
+    shape = (90, 80, 40)
+    centre = np.array([0.0, 5.0, 8.0])
+    labels = ball_labels(affine, shape, {1: ("liver", centre, 22.0)})
+    mesh = sphere(centre, 22.0)
+    plane = make_plane(labels, "axial", position_mm=centre[2] + 5.0, pixel_mm=0.5)
+    seg = mesh_section(mesh, plane).reshape(-1, 2)
+    middle = np.array([centre[plane.u_axis], centre[plane.v_axis]])
+    lab = sample_plane(labels, plane, order=0)
+
+    def label_at(points2d):
+        cols = np.interp(points2d[:, 0], plane.u_mm[::np.sign(plane.u_mm[-1] - plane.u_mm[0])
+                                                    .astype(int)], np.arange(len(plane.u_mm))
+                         [::np.sign(plane.u_mm[-1] - plane.u_mm[0]).astype(int)])
+        rows = np.interp(points2d[:, 1], plane.v_mm[::-1], np.arange(len(plane.v_mm))[::-1])
+        return lab[np.rint(rows).astype(int), np.rint(cols).astype(int)]
+
+    radial = (seg - middle) / np.linalg.norm(seg - middle, axis=1, keepdims=True)
+    step = 2.0 * max(np.linalg.norm(affine[:3, :3], axis=0))  # two of the largest voxels
+    assert (label_at(seg - step * radial) == 1).mean() > 0.99   # just inside: the label
+    assert (label_at(seg + step * radial) == 0).mean() > 0.99   # just outside: none
+
+
+def test_voxelising_by_centres_keeps_the_volume():
+    affine = oblique_affine(spacing=(2.0, 2.0, 3.0))
+    mesh = sphere((0.0, 5.0, 8.0), 15.0)
+    vol = np.prod([2.0, 2.0, 3.0])
+    centres = voxelize(mesh, affine, (90, 80, 40), centres=True).sum() * vol
+    touched = voxelize(mesh, affine, (90, 80, 40)).sum() * vol
+    assert centres == pytest.approx(mesh.volume_mm3(), rel=0.04)
+    assert touched > 1.3 * mesh.volume_mm3()      # the conservative one is larger
+
+
+def test_per_slice_metrics_find_the_drifting_slices():
+    affine = np.diag([1.0, 1.0, 2.0, 1.0])
+    a = np.zeros((30, 30, 20), bool)
+    a[5:25, 5:25, 2:18] = True
+    b = a.copy()
+    b[:, :, 10:18] = np.roll(a[:, :, 10:18], 4, axis=0)     # the upper half moved 4 mm
+    rows = per_slice_metrics(a, b, affine)
+    assert len(rows["z_mm"]) == 16
+    low, high = rows["z_mm"] < 20.0, rows["z_mm"] >= 20.0
+    np.testing.assert_allclose(rows["dice"][low], 1.0)
+    np.testing.assert_allclose(rows["dice"][high], 2 * 16 * 20 / (2 * 400))
+    np.testing.assert_allclose(rows["assd_mm"][low], 0.0)
+    assert (rows["assd_mm"][high] > 1.0).all()
+
+
+@pytest.fixture
+def result_folder(tmp_path):
+    """A transfer's output folder with two spheres, one 4 mm off, and the labels they are
+    compared with, on an oblique anisotropic grid."""
+    affine = oblique_affine()
+    shape = (90, 80, 40)
+    balls = {5: ("liver", np.array([-30.0, 5.0, 18.0]), 18.0),
+             2: ("kidney_left", np.array([0.0, 25.0, 18.0]), 10.0)}
+    labels = ball_labels(affine, shape, balls)
+    save_labels(labels, tmp_path / "labels.nii.gz")
+    save_volume(Volume((labels.data > 0).astype(np.float32) * 100 + 20, affine),
+                tmp_path / "scan.nii.gz")
+    result = tmp_path / "transfer"
+    save_surface(sphere(balls[5][1], 18.0), result / "meshes" / "organ_liver.vtp")
+    save_surface(sphere(balls[2][1] + [4.0, 0, 0], 10.0), result / "meshes" / "organ_kidney_L.vtp")
+    (result / "transfer.json").write_text(json.dumps({"provenance": {"inputs": [
+        {"path": str(tmp_path / "scan.nii.gz")}]}}))
+    (tmp_path / "map.yaml").write_text("structures:\n  organ_liver: [liver]\n"
+                                       "  organ_kidney_L: [2]\n  organ_spleen: [1]\n")
+    return tmp_path
+
+
+def test_validate_writes_a_report_with_honest_metrics(result_folder):
+    from mri_anatomy.cli import main
+
+    out = result_folder / "report"
+    assert main(["validate", str(result_folder / "transfer"), "--labels",
+                 str(result_folder / "labels.nii.gz"), "--map", str(result_folder / "map.yaml"),
+                 "--out", str(out)]) == 0
+    record = json.loads((out / "metrics.json").read_text())
+    liver, kidney = record["structures"]["organ_liver"], record["structures"]["organ_kidney_L"]
+    assert liver["dice"] > 0.95 and liver["assd_mm"] < 1.0
+    # a 10 mm ball 4 mm off: Dice of two offset spheres, distances about the offset
+    r, d = 10.0, 4.0
+    lens = np.pi * (4 * r + d) * (2 * r - d) ** 2 / 12
+    assert kidney["dice"] == pytest.approx(lens / (4 / 3 * np.pi * r ** 3), abs=0.05)
+    assert 1.5 < kidney["assd_mm"] < 4.0 and kidney["hd95_mm"] == pytest.approx(d, abs=1.5)
+    assert "organ_spleen" not in record["structures"]           # no mesh: not compared
+    assert record["provenance"]["inputs"][0]["sha256"]
+    csv = (out / "metrics.csv").read_text().splitlines()
+    assert csv[0].startswith("structure,dice") and len(csv) == 3
+    per_slice = (out / "per_slice.csv").read_text().splitlines()
+    assert len(per_slice) > 10
+    report = (out / "report.html").read_text()
+    assert report.count("data:image/png;base64,") == 3 and "organ_kidney_L" in report
+    for name in ("axial.png", "coronal.png", "per_slice.png"):
+        assert (out / name).stat().st_size > 10_000
+
+
+def test_validate_rejects_bad_input(result_folder, capsys):
+    from mri_anatomy.cli import main
+
+    bad = result_folder / "bad.yaml"
+    bad.write_text("structures:\n  organ_liver: [no_such_label]\n")
+    with pytest.raises(Exception, match="no label named"):
+        load_name_map(bad, LabelVolume(np.zeros((2, 2, 2), np.int16), np.eye(4),
+                                       {0: "background"}))
+    out = result_folder / "r"
+    args = ["validate", str(result_folder / "transfer"), "--labels",
+            str(result_folder / "labels.nii.gz"), "--out", str(out)]
+    assert main(args + ["--map", str(bad)]) == 2
+    assert "no_such_label" in capsys.readouterr().err
+    assert main(["validate", str(result_folder), "--labels", str(result_folder / "labels.nii.gz"),
+                 "--map", str(result_folder / "map.yaml"), "--out", str(out)]) == 2
+    assert "transfer.json" in capsys.readouterr().err
+    assert not (out / "metrics.json").exists()
+
+
+def test_montage_draws_the_legend_and_both_kinds_of_contour(result_folder):
+    import matplotlib.pyplot as plt
+
+    from mri_anatomy.io import load_labels
+
+    labels = load_labels(result_folder / "labels.nii.gz")
+    fig = plot_montage(Volume(labels.data.astype(np.float32), labels.affine), "axial", n=4,
+                       meshes={"organ_liver": sphere((-30.0, 5.0, 18.0), 18.0)}, labels=labels,
+                       convention="neurological")
+    legend = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert "organ" in legend and "reconstruction (solid)" in legend
+    assert "neurological" in fig._suptitle.get_text()
+    plt.close(fig)
