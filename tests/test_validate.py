@@ -13,7 +13,7 @@ from mri_anatomy.io import save_labels, save_surface, save_volume
 from mri_anatomy.mesh_ops import voxelize
 from mri_anatomy.surface import Surface
 from mri_anatomy.validate import (load_name_map, mesh_section, per_slice_metrics,
-                                  plot_montage, validate_result)
+                                  plot_montage)
 from mri_anatomy.viz.slices import make_plane, sample_plane
 from mri_anatomy.volume import LabelVolume, Volume
 
