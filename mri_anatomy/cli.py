@@ -128,6 +128,16 @@ def _parser() -> argparse.ArgumentParser:
     va.add_argument("--convention", choices=["radiological", "neurological"],
                     default="radiological", help="slice display convention")
     va.add_argument("--out", required=True, help="output folder")
+    fe = sub.add_parser("fat-edit", help="make a fat map from a few numbers per bone (bounded "
+                                         "biharmonic weights from the bones)")
+    fe.add_argument("target", help="a 'mri-anatomy transfer' output folder (its registered "
+                                   "skin and bones), or a skin mesh (RAS mm)")
+    fe.add_argument("--reference", default="phantom",
+                    help="for a skin mesh: 'phantom' (default) or a reference folder/config")
+    fe.add_argument("--params", required=True,
+                    help="editor YAML (sample_configs/fat_editor_*.yaml)")
+    fe.add_argument("--texture-size", type=int, help="fat map texels per side")
+    fe.add_argument("--out", required=True, help="output folder")
     return parser
 
 
@@ -294,6 +304,15 @@ def _validate(args, argv) -> int:
     return 0
 
 
+def _fat_edit(args, argv) -> int:
+    from .fat_editor import run_fat_edit
+
+    files = run_fat_edit(args.target, args.params, args.out, reference=args.reference,
+                         texture_size=args.texture_size, command=["mri-anatomy", *argv])
+    print(f"wrote {files['fatmap']} and {files['png']}")
+    return 0
+
+
 def _demo(args, argv) -> int:
     from .demo import DemoParams, run_demo
 
@@ -311,7 +330,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
     commands = {"demo": _demo, "phantom": _phantom, "fatmap": _fatmap, "transfer": _transfer,
-                "validate": _validate}
+                "validate": _validate, "fat-edit": _fat_edit}
     try:
         return commands[args.command](args, argv)
     except InputError as exc:
