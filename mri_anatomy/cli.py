@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from pathlib import Path
 
 from . import __version__
 from .errors import InputError
@@ -138,6 +139,17 @@ def _parser() -> argparse.ArgumentParser:
                     help="editor YAML (sample_configs/fat_editor_*.yaml)")
     fe.add_argument("--texture-size", type=int, help="fat map texels per side")
     fe.add_argument("--out", required=True, help="output folder")
+    ba = sub.add_parser("batch", help="fat maps of a cohort (BIDS dataset or CSV manifest) on "
+                                      "dask.distributed, in a BIDS-derivatives layout")
+    ba.add_argument("input", help="a BIDS dataset folder or a CSV manifest (subject, scan, "
+                                  "optional contrast, session, labels)")
+    ba.add_argument("--out", required=True, help="derivatives folder")
+    ba.add_argument("--scheduler", help="address of a running dask scheduler (default: a "
+                                        "local cluster)")
+    ba.add_argument("--workers", type=int, default=2, help="local cluster workers (default 2)")
+    ba.add_argument("--config", help="YAML with segment: (SegmentParams) and forest: "
+                                     "(ForestParams) sections")
+    ba.add_argument("--force", action="store_true", help="redo subjects already complete")
     return parser
 
 
@@ -313,6 +325,32 @@ def _fat_edit(args, argv) -> int:
     return 0
 
 
+def _batch(args, argv) -> int:
+    from .batch import run_batch
+    from .config import load_config, section_to
+    from .pipeline import FatmapParams
+    from .segment import SegmentParams
+    from .thickness import ForestParams
+
+    if args.workers < 1:
+        raise ValueError(f"--workers must be at least 1, got {args.workers}")
+    config = load_config(args.config, sections=("segment", "forest")) if args.config else {}
+    source = args.config or "batch"
+    params = FatmapParams(
+        segment=section_to(SegmentParams, dict(config.get("segment", {})), source=source,
+                           section="segment"),
+        forest=section_to(ForestParams, dict(config.get("forest", {})), source=source,
+                          section="forest"))
+    rows = run_batch(args.input, args.out, params, scheduler=args.scheduler,
+                     workers=args.workers, force=args.force)
+    failed = [r for r in rows if r["status"] == "failed"]
+    print(f"{len(rows)} subjects: {len(rows) - len(failed)} done, {len(failed)} failed; "
+          f"summary in {Path(args.out) / 'summary.tsv'}")
+    for r in failed:
+        print(f"  sub-{r['subject']}: {r['error']}", file=sys.stderr)
+    return 1 if failed else 0
+
+
 def _demo(args, argv) -> int:
     from .demo import DemoParams, run_demo
 
@@ -330,7 +368,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
     commands = {"demo": _demo, "phantom": _phantom, "fatmap": _fatmap, "transfer": _transfer,
-                "validate": _validate, "fat-edit": _fat_edit}
+                "validate": _validate, "fat-edit": _fat_edit,
+                "batch": _batch}
     try:
         return commands[args.command](args, argv)
     except InputError as exc:

@@ -182,8 +182,13 @@ def load_fatmap(path: str | os.PathLike) -> FatMap:
             if str(z.get("format", "")) != FORMAT:
                 raise InputError(path, f"not an mri_anatomy fat map (format "
                                        f"{str(z.get('format', 'missing'))!r})")
+            convention = str(z["uv_convention"])
+            if convention != UV_CONVENTION:
+                raise InputError(path, f"its (u,v) convention is {convention!r}, not this "
+                                       f"toolkit's ({UV_CONVENTION!r}): its texels would be "
+                                       f"read at the wrong places")
             return FatMap(z["texture_mm"], z["coverage"], reference=str(z["reference"]),
-                          uv_convention=str(z["uv_convention"]),
+                          uv_convention=convention,
                           provenance=json.loads(str(z["provenance"])))
     except (zipfile.BadZipFile, OSError, ValueError, KeyError) as exc:
         if isinstance(exc, InputError):

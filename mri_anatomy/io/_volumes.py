@@ -177,22 +177,49 @@ def _pick_volume(path: Path, data: NDArray, volume: int | None) -> NDArray:
     raise InputError(path, f"image is {data.ndim}-D {data.shape}; expected 3-D")
 
 
+def _check_memory(path: Path, shape, dtype) -> None:
+    """Refuse up front a volume whose voxels would not fit in this machine's memory (a
+    corrupt header's dimensions, or a scan too large), instead of being killed reading it."""
+    try:
+        need = float(np.prod([int(n) for n in shape], dtype=np.float64)) * \
+            max(np.dtype(dtype).itemsize, 4)  # read as float32 at least
+    except (TypeError, ValueError) as exc:
+        raise InputError(path, f"the header's dimensions or data type are not valid "
+                               f"({exc})") from None
+    total = _memory_bytes()
+    if total and need > 0.8 * total:
+        raise InputError(path, f"its {'x'.join(map(str, shape))} voxels need about "
+                               f"{need / 2 ** 30:.1f} GiB, more than this machine's memory "
+                               f"({total / 2 ** 30:.1f} GiB) allows")
+
+
+def _memory_bytes() -> int | None:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # pragma: no cover - not POSIX
+        return None
+
+
 def _read_nifti(path: Path) -> tuple[NDArray, NDArray, bool]:
     import nibabel as nib
     from nibabel.filebasedimages import ImageFileError
+    from nibabel.spatialimages import HeaderDataError
 
     try:
         img = nib.load(path)
     except ImageFileError as exc:
         raise InputError(path, f"not a NIfTI image ({exc})") from None
-    except (OSError, EOFError, zlib.error, gzip.BadGzipFile, ValueError) as exc:
+    except (OSError, EOFError, zlib.error, gzip.BadGzipFile, ValueError, HeaderDataError,
+            OverflowError, TypeError) as exc:
         raise InputError(path, f"cannot read the header; the file is corrupt or not NIfTI "
                                f"({type(exc).__name__}: {exc})") from None
     if not isinstance(img, (nib.Nifti1Image, nib.Nifti2Image)):
         raise InputError(path, f"not a NIfTI image (nibabel read it as {type(img).__name__})")
+    _check_memory(path, img.shape, img.get_data_dtype())
     try:
         data = np.asanyarray(img.dataobj)
-    except (OSError, EOFError, zlib.error, gzip.BadGzipFile, ValueError) as exc:
+    except (OSError, EOFError, zlib.error, gzip.BadGzipFile, ValueError, HeaderDataError,
+            OverflowError, TypeError, MemoryError) as exc:
         raise InputError(path, f"the voxel data cannot be read; the file is truncated or corrupt "
                                f"({type(exc).__name__}: {exc})") from None
     if isinstance(data, np.memmap):

@@ -1,0 +1,277 @@
+"""Cohorts: per-subject fat maps over a BIDS dataset or a CSV manifest, one task per subject on
+dask.distributed (a local cluster by default, an existing scheduler when given its address), so
+one command scales from a laptop to a cluster.
+
+Output, in a BIDS-derivatives layout::
+
+    DERIVATIVES/
+      dataset_description.json        (DatasetType "derivative", GeneratedBy mri_anatomy)
+      sub-XX/[ses-YY/]anat/           one subject's fat map (``mri-anatomy fatmap``'s files;
+                                      ``fatmap.json`` written last, with provenance)
+      summary.tsv, summary.json       every subject: status, error, fat thickness by body
+                                      region, seconds, input checksum
+
+Faults. A bad scan fails its own task: the error is recorded in the summary and the others
+finish. A subject is complete when its ``fatmap.json`` records the same input checksum and the
+same parameters as this run; a rerun skips it, and redoes one that is partial (files are
+written through a temporary folder and the record comes last, so a killed task leaves no
+record). The summary is rewritten (atomically) after every subject, so killing the batch loses
+nothing already written.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import re
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from .errors import InputError, MissingInputError
+
+__all__ = ["BatchSubject", "read_cohort", "run_batch", "run_subject"]
+
+#: BIDS suffix -> the segmentation's contrast
+BIDS_SUFFIXES = {"T1w": "t1", "CT": "ct", "ct": "ct"}
+SUMMARY_COLUMNS = ("subject", "session", "status", "error", "seconds", "scan", "contrast",
+                   "sha256", "median_mm", "p10_mm", "p90_mm", "anterior_median_mm",
+                   "posterior_median_mm", "right_median_mm", "left_median_mm",
+                   "inferior_median_mm", "middle_median_mm", "superior_median_mm",
+                   "fat_volume_ml")
+
+
+@dataclass(frozen=True)
+class BatchSubject:
+    """One scan of a cohort."""
+
+    subject: str
+    scan: str
+    contrast: str = "t1"
+    session: str | None = None
+    labels: str | None = None
+
+    @property
+    def folder(self) -> str:
+        """Its folder in the derivatives (``sub-XX[/ses-YY]/anat``)."""
+        parts = [f"sub-{self.subject}"]
+        if self.session:
+            parts.append(f"ses-{self.session}")
+        return "/".join(parts + ["anat"])
+
+
+def read_cohort(path: str | os.PathLike) -> list[BatchSubject]:
+    """Subjects of a BIDS dataset folder (``sub-*/[ses-*/]anat/*_T1w.nii[.gz]`` and
+    ``*_CT.nii[.gz]``) or a CSV manifest with columns ``subject``, ``scan`` and optionally
+    ``contrast`` (t1, ct, fat; default t1), ``session`` and ``labels`` (paths relative to the
+    manifest's folder)."""
+    path = Path(path)
+    if not path.exists():
+        raise MissingInputError(path)
+    if path.is_dir():
+        return _read_bids(path)
+    try:
+        rows = list(csv.DictReader(io.StringIO(path.read_text(encoding="utf-8"))))
+    except (OSError, UnicodeDecodeError, csv.Error) as err:
+        raise InputError(path, f"not a readable CSV manifest: {err}") from err
+    if not rows or not {"subject", "scan"} <= set(rows[0]):
+        raise InputError(path, "a manifest needs a header with the columns 'subject' and "
+                               "'scan' (and optionally 'contrast', 'session', 'labels')")
+    out, seen = [], set()
+    for n, row in enumerate(rows, start=2):
+        sid = (row.get("subject") or "").strip().removeprefix("sub-")
+        if not re.fullmatch(r"[A-Za-z0-9]+", sid):
+            raise InputError(path, f"line {n}: subject {row.get('subject')!r} must be letters "
+                                   f"and digits (a BIDS label)")
+        session = (row.get("session") or "").strip().removeprefix("ses-") or None
+        if (sid, session) in seen:
+            raise InputError(path, f"line {n}: subject {sid!r} appears twice")
+        seen.add((sid, session))
+        contrast = (row.get("contrast") or "t1").strip().lower()
+        if contrast not in ("t1", "ct", "fat"):
+            raise InputError(path, f"line {n}: contrast must be t1, ct or fat, got {contrast!r}")
+        scan = (row.get("scan") or "").strip()
+        if not scan:
+            raise InputError(path, f"line {n}: no scan path")
+        labels = (row.get("labels") or "").strip() or None
+        out.append(BatchSubject(sid, str((path.parent / scan).resolve()), contrast, session,
+                                str((path.parent / labels).resolve()) if labels else None))
+    return out
+
+
+def _read_bids(root: Path) -> list[BatchSubject]:
+    out = []
+    for scan in sorted(root.glob("sub-*/**/anat/*.nii*")):
+        m = re.fullmatch(r"sub-([A-Za-z0-9]+)(?:_ses-([A-Za-z0-9]+))?.*_([A-Za-z0-9]+)\.nii(\.gz)?",
+                         scan.name)
+        if not m or m.group(3) not in BIDS_SUFFIXES:
+            continue
+        out.append(BatchSubject(m.group(1), str(scan.resolve()), BIDS_SUFFIXES[m.group(3)],
+                                m.group(2)))
+    if not out:
+        raise InputError(root, "no BIDS scans found (sub-*/[ses-*/]anat/*_T1w.nii.gz or "
+                               "*_CT.nii.gz)")
+    return out
+
+
+# =============================================================================================
+# one subject
+# =============================================================================================
+def _params_record(params) -> dict:
+    from .provenance import _plain
+
+    return json.loads(json.dumps(_plain(params), default=str))
+
+
+def is_complete(folder: Path, sha256: str, params) -> bool:
+    """Whether ``folder`` holds a finished fat map of this input (checksum) made with these
+    parameters."""
+    record = folder / "fatmap.json"
+    if not record.exists():
+        return False
+    try:
+        prov = json.loads(record.read_text())["provenance"]
+    except (OSError, ValueError, KeyError):
+        return False
+    sums = [i.get("sha256") for i in prov.get("inputs", [])]
+    return bool(sums) and sums[0] == sha256 and prov.get("parameters") == _params_record(params)
+
+
+def _subject_params(subject: BatchSubject, params):
+    import dataclasses
+
+    return dataclasses.replace(params, segment=dataclasses.replace(params.segment,
+                                                                   contrast=subject.contrast))
+
+
+def run_subject(subject: BatchSubject, out_root: str, params, *, force: bool = False) -> dict:
+    """Fat map of one subject into its derivatives folder; never raises: returns a summary row
+    (status ``ok``, ``skipped`` when already complete, or ``failed`` with the error)."""
+    from .provenance import checksum
+
+    t0 = time.perf_counter()
+    params = _subject_params(subject, params)
+    folder = Path(out_root) / subject.folder
+    row = {"subject": subject.subject, "session": subject.session or "", "scan": subject.scan,
+           "contrast": subject.contrast}
+    try:
+        row["sha256"] = checksum(subject.scan)
+        if not force and is_complete(folder, row["sha256"], params):
+            row.update(status="skipped", error="", **_stats_row(folder))
+            row["seconds"] = round(time.perf_counter() - t0, 2)
+            return row
+        _one_fatmap(subject, folder, params)
+        row.update(status="ok", error="", **_stats_row(folder))
+    except Exception as err:  # noqa: BLE001 — a bad subject fails alone, with its reason
+        row.update(status="failed", error=f"{type(err).__name__}: {err}")
+    row["seconds"] = round(time.perf_counter() - t0, 2)
+    return row
+
+
+def _one_fatmap(subject: BatchSubject, folder: Path, params) -> None:
+    from .io import load_volume
+    from .pipeline import fatmap, write_fatmap
+
+    import shutil
+
+    for stale in folder.glob(".partial-*"):   # what a killed run left half-written
+        shutil.rmtree(stale, ignore_errors=True)
+    image = load_volume(subject.scan)
+    result = fatmap(image, params=params)
+    write_fatmap(result, folder, image=image, inputs=[subject.scan],
+                 command=["mri-anatomy", "batch"], title=f"sub-{subject.subject}")
+
+
+def _stats_row(folder: Path) -> dict:
+    s = json.loads((folder / "fatmap.json").read_text())["summary"]
+    out = {"fat_volume_ml": round(s.get("fat_volume_ml", float("nan")), 1)}
+    o = s.get("overall", {})
+    for key in ("median_mm", "p10_mm", "p90_mm"):
+        out[key] = o.get(key)
+    for group in ("by_side", "by_height"):
+        for name, st in s.get(group, {}).items():
+            out[f"{name}_median_mm"] = st.get("median_mm")
+    return out
+
+
+# =============================================================================================
+# the cohort
+# =============================================================================================
+def _write_summary(out: Path, rows: list[dict]) -> None:
+    from .io import write_json, write_text
+
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=SUMMARY_COLUMNS, delimiter="\t", extrasaction="ignore",
+                       lineterminator="\n")
+    w.writeheader()
+    for r in sorted(rows, key=lambda r: (r["subject"], r.get("session", ""))):
+        w.writerow({k: ("n/a" if r.get(k) is None else r.get(k)) for k in SUMMARY_COLUMNS})
+    write_text(out / "summary.tsv", buf.getvalue())
+    counts = {s: sum(r["status"] == s for r in rows) for s in ("ok", "skipped", "failed")}
+    write_json(out / "summary.json", {"subjects": rows, "counts": counts})
+
+
+def _dataset_description(out: Path, source: Path) -> None:
+    from . import __version__
+    from .io import write_json
+
+    write_json(out / "dataset_description.json", {
+        "Name": "mri_anatomy fat maps", "BIDSVersion": "1.9.0", "DatasetType": "derivative",
+        "GeneratedBy": [{"Name": "mri_anatomy", "Version": __version__,
+                         "Description": "subcutaneous fat thickness (forest of shortest paths)"}],
+        "SourceDatasets": [{"URL": source.resolve().as_uri()}]})
+
+
+def run_batch(input_path: str | os.PathLike, out_dir: str | os.PathLike, params=None, *,
+              scheduler: str | None = None, workers: int = 2, force: bool = False,
+              progress=sys.stderr) -> list[dict]:
+    """Run every subject of ``input_path`` (:func:`read_cohort`) as one task on a dask
+    cluster, writing the derivatives and the summary; returns the summary rows."""
+    from distributed import Client, LocalCluster, as_completed
+
+    from .pipeline import FatmapParams
+
+    params = params or FatmapParams()
+    subjects = read_cohort(input_path)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    _dataset_description(out, Path(input_path))
+    cluster = None
+    if scheduler:
+        client = Client(scheduler)
+    else:
+        cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
+                               dashboard_address=None)
+        client = Client(cluster)
+    rows: list[dict] = []
+    t0 = time.perf_counter()
+    try:
+        futures = {client.submit(run_subject, s, str(out), params, force=force,
+                                 key=f"fatmap-{s.subject}-{s.session or ''}-{time.time_ns()}",
+                                 pure=False): s for s in subjects}
+        for future in as_completed(futures):
+            s = futures[future]
+            try:
+                row = future.result()
+            except Exception as err:  # noqa: BLE001 — a worker died under this subject
+                row = {"subject": s.subject, "session": s.session or "", "scan": s.scan,
+                       "contrast": s.contrast, "status": "failed",
+                       "error": f"worker lost: {type(err).__name__}: {err}"}
+            rows.append(row)
+            _write_summary(out, rows)
+            if progress is not None:
+                done = len(rows)
+                bar = "#" * int(30 * done / len(subjects))
+                print(f"\r[{bar:<30s}] {done}/{len(subjects)} sub-{row['subject']} "
+                      f"{row['status']} ({time.perf_counter() - t0:.0f} s)", end="",
+                      file=progress, flush=True)
+        if progress is not None:
+            print(file=progress)
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    return rows

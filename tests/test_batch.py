@@ -1,0 +1,104 @@
+"""Cohorts on a local dask cluster of two workers: phantom subjects in a BIDS dataset with one
+corrupt scan among them; a rerun skips what is complete; a batch killed mid-way resumes."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from mri_anatomy.batch import read_cohort
+from mri_anatomy.cli import main
+from mri_anatomy.errors import InputError
+from mri_anatomy.io import save_volume
+from mri_anatomy.phantom import PhantomParams, ScanParams, make_subject
+
+
+@pytest.fixture(scope="module")
+def bids(tmp_path_factory):
+    root = tmp_path_factory.mktemp("bids")
+    (root / "dataset_description.json").write_text(json.dumps({"Name": "phantoms",
+                                                               "BIDSVersion": "1.9.0"}))
+    for i, preset in enumerate(("android", "gynoid", "obese"), start=1):
+        subject = make_subject(PhantomParams.preset(preset, arms=False),
+                               ScanParams(contrast="t1", shape=(64, 48, 30),
+                                          spacing_mm=(6.0, 6.0, 8.0), region="abdomen",
+                                          seed=i))
+        save_volume(subject.image, root / f"sub-0{i}" / "anat" / f"sub-0{i}_T1w.nii.gz")
+    bad = root / "sub-04" / "anat" / "sub-04_T1w.nii.gz"
+    bad.parent.mkdir(parents=True)
+    good = (root / "sub-01" / "anat" / "sub-01_T1w.nii.gz").read_bytes()
+    bad.write_bytes(good[: len(good) // 3])               # a truncated download
+    return root
+
+
+def summary(folder: Path) -> dict:
+    with open(folder / "summary.tsv") as f:
+        return {r["subject"]: r for r in csv.DictReader(f, delimiter="\t")}
+
+
+def test_a_bad_scan_fails_alone_and_a_rerun_skips_the_complete(bids, tmp_path):
+    out = tmp_path / "derivatives"
+    assert main(["batch", str(bids), "--out", str(out), "--workers", "2"]) == 1
+    rows = summary(out)
+    assert set(rows) == {"01", "02", "03", "04"}
+    assert [rows[s]["status"] for s in ("01", "02", "03")] == ["ok"] * 3
+    assert rows["04"]["status"] == "failed" and "sub-04_T1w.nii.gz" in rows["04"]["error"]
+    assert float(rows["03"]["median_mm"]) > float(rows["01"]["median_mm"])   # obese > android
+    for s in ("01", "02", "03"):
+        assert (out / f"sub-{s}" / "anat" / "fatmap.json").exists()
+    assert not (out / "sub-04" / "anat" / "fatmap.json").exists()
+    description = json.loads((out / "dataset_description.json").read_text())
+    assert description["DatasetType"] == "derivative"
+    stamp = (out / "sub-01" / "anat" / "fatmap.json").stat().st_mtime_ns
+    assert main(["batch", str(bids), "--out", str(out), "--workers", "2"]) == 1
+    rows = summary(out)
+    assert [rows[s]["status"] for s in ("01", "02", "03")] == ["skipped"] * 3
+    assert (out / "sub-01" / "anat" / "fatmap.json").stat().st_mtime_ns == stamp
+
+
+def test_a_killed_batch_resumes(bids, tmp_path):
+    out = tmp_path / "derivatives"
+    proc = subprocess.Popen([sys.executable, "-m", "mri_anatomy.cli", "batch", str(bids),
+                             "--out", str(out), "--workers", "1"], start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 300
+        while time.time() < deadline and not list(out.glob("sub-*/anat/fatmap.json")):
+            time.sleep(0.2)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    done = sorted(p.parts[-3] for p in out.glob("sub-*/anat/fatmap.json"))
+    assert 1 <= len(done) < 3, done                       # killed mid-way
+    assert main(["batch", str(bids), "--out", str(out), "--workers", "2"]) == 1
+    rows = summary(out)
+    for s in ("01", "02", "03"):
+        expected = "skipped" if f"sub-{s}" in done else "ok"
+        assert rows[s]["status"] == expected, (s, rows[s])
+    assert not list(out.glob("sub-*/anat/.partial-*"))    # nothing half-written is left
+
+
+def test_manifests(tmp_path, bids):
+    m = tmp_path / "cohort.csv"
+    m.write_text(f"subject,scan,contrast\nA1,{bids}/sub-01/anat/sub-01_T1w.nii.gz,t1\n"
+                 f"B2,{bids}/sub-02/anat/sub-02_T1w.nii.gz,\n")
+    subjects = read_cohort(m)
+    assert [s.subject for s in subjects] == ["A1", "B2"]
+    assert subjects[1].contrast == "t1" and subjects[0].folder == "sub-A1/anat"
+    for text, message in [("id,path\nA,x.nii\n", "header"),
+                          ("subject,scan\nA_1,x.nii\n", "letters"),
+                          ("subject,scan,contrast\nA,x.nii,pet\n", "contrast"),
+                          ("subject,scan\nA,x.nii\nA,y.nii\n", "twice")]:
+        m.write_text(text)
+        with pytest.raises(InputError, match=message):
+            read_cohort(m)
+    with pytest.raises(InputError, match="no BIDS scans"):
+        read_cohort(tmp_path)
