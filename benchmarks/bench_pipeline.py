@@ -7,7 +7,8 @@ registration, fat map, transfer (erosion, the two fields, bones, warp).
 The first grid is the paper's 64x171x31 (width x height x depth) as a scan of the whole body
 (x, y = depth, z = height); the second a trunk scan. The reference (the built-in lean phantom
 with every structure's mesh) is built once, before the clock starts, as a user's cached
-reference would be. Subjects start from landmark pairs (as the paper starts by hand). Prints
+reference would be. Subjects start from landmark pairs (as the paper starts by hand); the
+interpolation grid follows the scan (`grid_for_spacing`: its voxel size, 4 mm at finest). Prints
 seconds per stage and in all; asserts nothing. The paper: about five minutes in all.
 """
 
@@ -23,7 +24,7 @@ def main(argv=None):
     from mri_anatomy.reference import phantom_reference
     from mri_anatomy.register import RegisterParams
     from mri_anatomy.segment import SegmentParams
-    from mri_anatomy.transfer import transfer
+    from mri_anatomy.transfer import TransferParams, grid_for_spacing, transfer
 
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -50,7 +51,8 @@ def main(argv=None):
                                                          register=register),
                      reference=reference)
         t1 = time.perf_counter()
-        result = transfer(reference, fat.registration, fat.fatmap)
+        result = transfer(reference, fat.registration, fat.fatmap,
+                          TransferParams(grid_mm=grid_for_spacing(subject.image.spacing)))
         t2 = time.perf_counter()
         stages = {**{k.replace("_s", ""): v for k, v in fat.timings.items()},
                   **{k.replace("_s", ""): v for k, v in result.timings.items()}}

@@ -211,6 +211,14 @@ def _transfer(args, argv) -> int:
         image, fat = None, None
     else:
         image = load_volume(target)
+        if "grid_mm" not in config.get("transfer", {}):
+            # the fields need no finer grid than the scan's voxels
+            import dataclasses
+
+            from .transfer import grid_for_spacing
+
+            params = dataclasses.replace(params, transfer=dataclasses.replace(
+                params.transfer, grid_mm=grid_for_spacing(image.spacing)))
         fat = fatmap(image, params=params.fatmap, reference=reference)
         registration, fm = fat.registration, fat.fatmap
         if args.fatmap:

@@ -36,7 +36,7 @@ from .surface import Surface
 from .volume import Volume
 
 __all__ = ["TransferParams", "TransferResult", "erode_skin", "final_field", "fit_bones",
-           "skin_field", "transfer", "warp_anatomy"]
+           "grid_for_spacing", "skin_field", "transfer", "warp_anatomy"]
 
 
 @dataclass(frozen=True)
@@ -99,6 +99,13 @@ class TransferParams:
         if self.reference_fat not in ("lean", "gap"):
             raise ValueError(f"reference_fat must be 'lean' or 'gap', got "
                              f"{self.reference_fat!r}")
+
+
+def grid_for_spacing(spacing, *, finest_mm: float = 4.0) -> float:
+    """The interpolation grid for a scan of this voxel spacing: its finest voxel size, but
+    no finer than ``finest_mm`` (the fields are smooth; a coarse scan gains nothing from a grid
+    finer than its voxels, and the cost grows as the cube of the ratio)."""
+    return float(max(finest_mm, min(float(s) for s in spacing)))
 
 
 # =============================================================================================

@@ -436,6 +436,19 @@ def validate_result(result_dir: str | os.PathLike, labels_path: str | os.PathLik
         "per_slice": plot_per_slice(slices, title="Dice and surface distance by slice height"),
     }
     pngs = {k: _png(f) for k, f in figs.items()}
+    try:  # a 3-D view of the reconstruction, off screen; the report stands without it
+        from PIL import Image
+
+        from .viz.render3d import render_surfaces
+
+        rgb = render_surfaces({n: m for n, (m, _) in meshes.items()},
+                              classes={n: c for n, (_, c) in meshes.items()},
+                              window_size=(700, 800), title="reconstruction, anterior view")
+        buf = io.BytesIO()
+        Image.fromarray(rgb).save(buf, format="PNG")
+        pngs["render3d"] = buf.getvalue()
+    except Exception:  # noqa: BLE001 — no OpenGL here: no 3-D view, said in the report
+        pass
     columns = ["dice", "assd_mm", "hd95_mm", "volume_ml", "reference_volume_ml",
                "volume_difference_ml", "volume_difference_rel"]
     csv = ["structure," + ",".join(columns)]
@@ -499,5 +512,7 @@ convention; solid contours: reconstruction, dashed: reference labels.</p>
 <h2>Slice by slice</h2>{img("per_slice", "per-slice Dice and surface distance")}
 <h2>Axial slices</h2>{img("axial", "axial overlays")}
 <h2>Coronal slices</h2>{img("coronal", "coronal overlays")}
+<h2>3-D view</h2>{img("render3d", "3-D view") if "render3d" in pngs else
+                  "<p>(not rendered: no off-screen OpenGL on this machine)</p>"}
 </body></html>
 """

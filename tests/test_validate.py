@@ -151,7 +151,7 @@ def test_validate_writes_a_report_with_honest_metrics(result_folder):
     per_slice = (out / "per_slice.csv").read_text().splitlines()
     assert len(per_slice) > 10
     report = (out / "report.html").read_text()
-    assert report.count("data:image/png;base64,") == 3 and "organ_kidney_L" in report
+    assert report.count("data:image/png;base64,") >= 3 and "organ_kidney_L" in report
     for name in ("axial.png", "coronal.png", "per_slice.png"):
         assert (out / name).stat().st_size > 10_000
 
