@@ -228,16 +228,18 @@ def _cluster_fit(rest: NDArray, target: NDArray, weight: NDArray, member: NDArra
     """Weighted rigid fit per cluster: ``rest`` (P, 3) -> ``target`` (P, 3) with pair
     weights, pairs belonging to clusters ``member`` (P, K) with weights ``member_w``.
     Returns the clusters' rest centroids, rotations and target centroids."""
+    import scipy.sparse as sp
+
     wk = member_w * weight[:, None]
     flat_c, flat_w = member.ravel(), wk.ravel()
-    tot = np.bincount(flat_c, flat_w, minlength=n_clusters)
+    pair = np.repeat(np.arange(len(rest)), member.shape[1])
+    # per-cluster weighted sums of per-pair values, as one sparse product
+    sums = sp.csr_matrix((flat_w, (flat_c, pair)), shape=(n_clusters, len(rest)))
+    tot = np.asarray(sums.sum(axis=1)).ravel()
     safe = np.maximum(tot, 1e-12)
 
-    def csum(values):  # per-cluster weighted sum of per-pair values
-        v = np.repeat(values, member.shape[1], axis=0).reshape(len(values) * member.shape[1],
-                                                                -1)
-        return np.stack([np.bincount(flat_c, flat_w * v[:, j], minlength=n_clusters)
-                         for j in range(v.shape[1])], 1)
+    def csum(values):
+        return np.asarray(sums @ values)
 
     m_rest = csum(rest) / safe[:, None]
     m_tgt = csum(target) / safe[:, None]
