@@ -190,24 +190,16 @@ def _transfer(args, argv) -> int:
     params = TransferPipelineParams(
         FatmapParams(segment=SegmentParams(contrast=args.contrast), register=register,
                      texture_size=size), tparams)
-    t0 = time.perf_counter()
-    reference = resolve_reference(args.reference, structures=True, step_mm=args.mesh_step)
-    print(f"{reference} in {time.perf_counter() - t0:.1f} s")
-    if not reference.structures:
-        raise InputError(args.reference, "the reference holds no structures to transfer")
     inputs = [args.target] + ([args.fatmap] if args.fatmap else []) + \
         ([args.reference] if args.reference != "phantom" else [])
+    # the inputs are read (and refused when bad) before the reference is built
     target = Path(args.target)
-    if suffix_of(target) in SURFACE_SUFFIXES:
+    is_mesh = suffix_of(target) in SURFACE_SUFFIXES
+    if is_mesh:
         if not args.fatmap:
             raise InputError(target, "a skin mesh target needs --fatmap (its fat thickness "
                                      "in the reference's (u,v) space)")
         skin = load_surface(target)
-        fm = load_fatmap(args.fatmap)
-        if fm.reference != reference.name:
-            raise InputError(args.fatmap, f"was baked on reference {fm.reference!r}, not "
-                                          f"{reference.name!r}")
-        registration = register_skin(reference, skin, register)
         image, fat = None, None
     else:
         image = load_volume(target)
@@ -219,10 +211,21 @@ def _transfer(args, argv) -> int:
 
             params = dataclasses.replace(params, transfer=dataclasses.replace(
                 params.transfer, grid_mm=grid_for_spacing(image.spacing)))
+    fm = load_fatmap(args.fatmap) if args.fatmap else None
+    t0 = time.perf_counter()
+    reference = resolve_reference(args.reference, structures=True, step_mm=args.mesh_step)
+    print(f"{reference} in {time.perf_counter() - t0:.1f} s")
+    if not reference.structures:
+        raise InputError(args.reference, "the reference holds no structures to transfer")
+    if fm is not None and fm.reference != reference.name:
+        raise InputError(args.fatmap, f"was baked on reference {fm.reference!r}, not "
+                                      f"{reference.name!r}")
+    if is_mesh:
+        registration = register_skin(reference, skin, register)
+    else:
         fat = fatmap(image, params=params.fatmap, reference=reference)
-        registration, fm = fat.registration, fat.fatmap
-        if args.fatmap:
-            fm = load_fatmap(args.fatmap)
+        registration = fat.registration
+        fm = fm if fm is not None else fat.fatmap
     result = transfer(reference, registration, fm, params.transfer)
     files = write_transfer(reference, result, args.out, image=image, fat=fat, params=params,
                            inputs=inputs, command=["mri-anatomy", *argv])

@@ -102,3 +102,19 @@ def test_manifests(tmp_path, bids):
             read_cohort(m)
     with pytest.raises(InputError, match="no BIDS scans"):
         read_cohort(tmp_path)
+
+
+@pytest.mark.data
+def test_real_scans_in_a_manifest(tmp_path):
+    from .conftest import data_path
+
+    ct = data_path("scans", "ct_abdomen_small", "ct.nii.gz")
+    mr = data_path("scans", "mr_lumbar_partial_fov", "mr.nii.gz")
+    manifest = tmp_path / "real.csv"
+    manifest.write_text(f"subject,scan,contrast\nctabdomen,{ct},ct\nmrlumbar,{mr},fat\n")
+    out = tmp_path / "derivatives"
+    assert main(["batch", str(manifest), "--out", str(out), "--workers", "2"]) == 0
+    rows = summary(out)
+    assert rows["ctabdomen"]["status"] == rows["mrlumbar"]["status"] == "ok"
+    assert 2.0 < float(rows["mrlumbar"]["median_mm"]) < 60.0
+    assert (out / "sub-ctabdomen" / "anat" / "thickness_mm.nii.gz").exists()
