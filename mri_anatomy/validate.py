@@ -40,7 +40,7 @@ from .errors import InputError, MissingInputError
 from .metrics import compare_masks, voxel_spacing
 from .surface import Surface
 from .tissue_classes import CLASS_COLORS, tissue_class_of
-from .viz.slices import VIEWS, make_plane, plot_slice
+from .viz.slices import VIEWS, display_window, make_plane, panel_grid, plot_slice
 from .volume import LabelVolume, Volume
 
 __all__ = ["compare_labels", "load_name_map", "mesh_section", "per_slice_metrics",
@@ -172,7 +172,6 @@ def plot_montage(volume: Volume, view: str = "axial", *, n: int = 9, positions=N
                  title: str | None = None):
     """A figure of ``n`` slices of ``view`` evenly through the reconstruction's extent (the
     meshes' when given, else the volume's), or at ``positions`` (mm), with a legend."""
-    import matplotlib.pyplot as plt
 
     if view not in VIEWS:
         raise ValueError(f"view must be one of {VIEWS}, got {view!r}")
@@ -181,18 +180,13 @@ def plot_montage(volume: Volume, view: str = "axial", *, n: int = 9, positions=N
         pts = np.vstack([s.points_ras_mm for s, _ in m.values()]) if m else None
         positions = _positions(volume, view, n, pts)
     positions = list(positions)
-    nrows = int(np.ceil(len(positions) / ncols))
-    fig, axes = plt.subplots(nrows, ncols, figsize=(panel_size[0] * ncols + 2.2,
-                                                    panel_size[1] * nrows),
-                             constrained_layout=True, squeeze=False)
-    sample = np.asarray(volume.data, dtype=np.float32)[::2, ::2, ::2]
-    window = (float(np.percentile(sample, 0.5)), float(np.percentile(sample, 99.5)))
+    fig, axes = panel_grid(len(positions), ncols=ncols, panel_size=panel_size,
+                           legend_width=2.2)
+    window = display_window(volume)
     drawn = set()
-    for ax, pos in zip(axes.ravel(), positions):
+    for ax, pos in zip(axes, positions):
         drawn |= plot_overlay(ax, volume, view, position_mm=pos, meshes=m, labels=labels,
                               label_ids=label_ids, convention=convention, window=window)
-    for ax in axes.ravel()[len(positions):]:
-        ax.set_visible(False)
     _legend(fig, drawn, meshes=bool(m), labels=labels is not None)
     side = "patient's right on the left" if convention == "radiological" else \
         "patient's right on the right"
@@ -217,8 +211,7 @@ def slice_viewer(volume: Volume, view: str = "axial", *, meshes=None,
     corners = volume.corners_ras()
     lo, hi = float(corners[:, axis].min()), float(corners[:, axis].max())
     step = float(min(volume.spacing))
-    sample = np.asarray(volume.data, dtype=np.float32)[::2, ::2, ::2]
-    window = (float(np.percentile(sample, 0.5)), float(np.percentile(sample, 99.5)))
+    window = display_window(volume)
     out = widgets.Output()
 
     def show(position_mm):

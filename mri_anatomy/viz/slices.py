@@ -162,30 +162,43 @@ def plot_slice(ax, volume: Volume, view: str, *, labels: LabelVolume | None = No
     return drawn
 
 
+def display_window(volume: Volume) -> tuple[float, float]:
+    """The grey-level window a volume is shown with: its 0.5th to 99.5th percentiles (of every
+    second voxel along each axis)."""
+    sample = np.asarray(volume.data, dtype=np.float32)[::2, ::2, ::2]
+    return float(np.percentile(sample, 0.5)), float(np.percentile(sample, 99.5))
+
+
+def panel_grid(n: int, *, ncols: int = 3, panel_size=(5.2, 5.2), legend_width: float = 1.8):
+    """A figure of ``n`` panels in rows of ``ncols`` (the unused ones hidden), room on the
+    right for a legend or colour bar: ``(fig, axes)``, axes a flat array of ``n``."""
+    import matplotlib.pyplot as plt
+
+    nrows = int(np.ceil(n / ncols))
+    fig, axes = plt.subplots(nrows, ncols, figsize=(panel_size[0] * ncols + legend_width,
+                                                    panel_size[1] * nrows),
+                             constrained_layout=True, squeeze=False)
+    for ax in axes.ravel()[n:]:
+        ax.set_visible(False)
+    return fig, axes.ravel()[:n]
+
+
 def plot_views(volume: Volume, views, *, labels: LabelVolume | None = None,
                convention: str = "radiological", classes: dict[str, str] | None = None,
                title: str | None = None, window=None, ncols: int = 3, panel_size=(5.2, 5.2),
                label_ids=None):
     """A figure of several views, ``views`` being ``(view, position_mm)`` pairs (position
     ``None``: the volume's centre), with a legend of the tissue classes drawn."""
-    import matplotlib.pyplot as plt
     from matplotlib.lines import Line2D
 
     views = list(views)
-    nrows = int(np.ceil(len(views) / ncols))
-    fig, axes = plt.subplots(nrows, ncols, figsize=(panel_size[0] * ncols + 1.8,
-                                                    panel_size[1] * nrows),
-                             constrained_layout=True, squeeze=False)
-    if window is None:
-        finite = np.asarray(volume.data, dtype=np.float32)[::2, ::2, ::2]
-        window = (float(np.percentile(finite, 0.5)), float(np.percentile(finite, 99.5)))
+    fig, axes = panel_grid(len(views), ncols=ncols, panel_size=panel_size)
+    window = window or display_window(volume)
     drawn = set()
-    for ax, (view, pos) in zip(axes.ravel(), views):
+    for ax, (view, pos) in zip(axes, views):
         drawn |= plot_slice(ax, volume, view, labels=labels, position_mm=pos,
                             convention=convention, classes=classes, window=window,
                             label_ids=label_ids)
-    for ax in axes.ravel()[len(views):]:
-        ax.set_visible(False)
     if drawn:
         handles = [Line2D([], [], color=CLASS_COLORS[c], lw=2.5, label=c)
                    for c in CLASS_COLORS if c in drawn]
@@ -225,8 +238,6 @@ def plot_thickness(volume: Volume, labels: LabelVolume, forest, *, views=None,
     """Slices with the subcutaneous fat coloured by the thickness under the skin (mm): each fat
     voxel takes the colour of its tree's root. Axial views at a quarter, half and three
     quarters of the scanned height, a coronal and a sagittal view through the centre."""
-    import matplotlib.pyplot as plt
-
     overlay = Volume(thickness_overlay(forest, volume.shape), volume.affine)
     corners = volume.corners_ras()
     lo, hi = corners.min(0), corners.max(0)
@@ -236,24 +247,17 @@ def plot_thickness(volume: Volume, labels: LabelVolume, forest, *, views=None,
             [("coronal", mid[1]), ("sagittal", mid[0])]
     values = forest.thickness_mm[forest.thickness_mm > 0]
     top = vmax or (float(np.percentile(values, 99)) if values.size else 1.0)
-    ncols = 3
-    nrows = int(np.ceil(len(views) / ncols))
-    fig, axes = plt.subplots(nrows, ncols, figsize=(panel_size[0] * ncols + 1.5,
-                                                    panel_size[1] * nrows),
-                             constrained_layout=True, squeeze=False)
-    sample = np.asarray(volume.data, dtype=np.float32)[::2, ::2, ::2]
-    window = (float(np.percentile(sample, 0.5)), float(np.percentile(sample, 99.5)))
+    fig, axes = panel_grid(len(views), panel_size=panel_size, legend_width=1.5)
+    window = display_window(volume)
     image = None
-    for ax, (view, pos) in zip(axes.ravel(), views):
+    for ax, (view, pos) in zip(axes, views):
         plot_slice(ax, volume, view, position_mm=pos, convention=convention, window=window)
         plane = make_plane(volume, view, position_mm=pos, convention=convention)
         colour = sample_plane(overlay, plane, order=0, cval=-1.0)
         image = ax.imshow(np.ma.masked_less(colour, 0.0), cmap="plasma", vmin=0, vmax=top,
                           extent=plane.extent, interpolation="nearest", alpha=0.85)
-    for ax in axes.ravel()[len(views):]:
-        ax.set_visible(False)
     if image is not None:
-        bar = fig.colorbar(image, ax=axes.ravel().tolist(), shrink=0.8)
+        bar = fig.colorbar(image, ax=list(axes), shrink=0.8)
         bar.set_label("subcutaneous fat thickness under the skin (mm)")
     fig.suptitle(f"{title} - {convention} convention")
     return fig
