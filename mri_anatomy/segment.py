@@ -195,14 +195,18 @@ def _close(mask: np.ndarray, radius_mm: float, sampling) -> np.ndarray:
 
 def _cavity(soft: np.ndarray, affine, radius_mm: float) -> np.ndarray:
     """Inside the muscle wall: soft tissue closed over gaps up to ``2 x radius_mm`` in each
-    axial slice, holes filled. Fat in here is not subcutaneous (visceral, intermuscular)."""
+    axial slice, holes filled. Fat in here is not subcutaneous (visceral, intermuscular).
+    Slice by slice (2-D distance maps), so the memory is a slice's, not the volume's."""
     if radius_mm <= 0 or not soft.any():
         return np.zeros(soft.shape, dtype=bool)
     axis = _slice_axis(affine)
-    # a huge spacing across the slices makes the distance maps work slice by slice
-    sampling = voxel_sizes(affine).copy()
-    sampling[axis] = 1e6
-    return _fill_slices(_close(soft, radius_mm, sampling), axis)
+    sampling = np.delete(voxel_sizes(affine), axis)
+    out = np.zeros(soft.shape, dtype=bool)
+    src, dst = np.moveaxis(soft, axis, 0), np.moveaxis(out, axis, 0)
+    for k in range(src.shape[0]):
+        if src[k].any():
+            dst[k] = ndimage.binary_fill_holes(_close(src[k], radius_mm, sampling))
+    return out
 
 
 def _fill_slices(mask: np.ndarray, axis: int) -> np.ndarray:
@@ -261,21 +265,55 @@ def beyond_view(body: np.ndarray, *, margin_voxels: int = 3) -> np.ndarray:
 def skin_shell(body: np.ndarray, affine, skin_mm: float,
                beyond: np.ndarray | None = None) -> np.ndarray:
     """The outer ``skin_mm`` of the body. Where the body reaches the edge of the image (or a
-    strip ``beyond`` the view) it is taken to continue, so cut faces get no skin."""
+    strip ``beyond`` the view) it is taken to continue, so cut faces get no skin.
+
+    The depth of a body voxel is its distance to the nearest voxel outside the body (the
+    Euclidean distance transform, through the spacing). The nearest outside voxel always
+    touches the body, so the distances are taken from a KD-tree over those voxels, and only
+    on the band of body voxels that can lie within the skin (and their neighbours, for the
+    map's gradient): the same values as a full distance map and its gradient, which needed
+    some 60 bytes a voxel, in about 20.
+    """
+    from scipy.spatial import cKDTree
+
     spacing = voxel_sizes(affine)
     padded = np.pad(body if beyond is None else body | beyond, 1, mode="edge")
-    distance = ndimage.distance_transform_edt(padded, sampling=spacing)
-    depth = distance[1:-1, 1:-1, 1:-1]
-    near = body & (depth <= skin_mm + spacing.max())
-    # the body's edge lies between the outermost voxel centres and the air's: on average half
-    # a lattice step outside them, the step being the largest projection of a voxel edge on the
-    # surface's normal (a voxel edge for an axis-aligned surface, less for an oblique one)
-    grad = np.stack(np.gradient(distance, *spacing))[:, 1:-1, 1:-1, 1:-1][:, near]
-    unit = grad / np.maximum(np.linalg.norm(grad, axis=0), 1e-9)
-    axes = np.asarray(affine, dtype=float)[:3, :3] / spacing
-    step = np.max(np.abs(unit.T @ axes) * spacing, axis=1)
+    reach = skin_mm + spacing.max()
+    # a voxel more than k 26-neighbour steps from the outside is more than `reach` mm deep
+    steps = int(np.ceil(reach / spacing.min())) + 1
+    cube = np.ones((3, 3, 3), dtype=bool)
+    deep = ndimage.binary_erosion(padded, structure=cube, iterations=steps, border_value=1)
+    band = padded & ~deep & np.pad(body, 1)      # body voxels (not those beyond the view)
+    del deep
+    outside = ~padded & ndimage.binary_dilation(padded, structure=cube)
     shell = np.zeros(body.shape, dtype=bool)
-    shell[near] = depth[near] - 0.5 * step <= skin_mm
+    if band.any() and outside.any():
+        tree = cKDTree(np.argwhere(outside) * spacing)
+        del outside
+        # the distance map on the band and its neighbours (0 outside the body), enough for
+        # the same central differences as a full map's gradient
+        wanted = ndimage.binary_dilation(band, structure=cube) & padded
+        distance = np.zeros(padded.shape)
+        distance[wanted] = tree.query(np.argwhere(wanted) * spacing, workers=-1)[0]
+        del wanted
+        flat = np.flatnonzero(band)
+        depth = distance.ravel()[flat]
+        near = depth <= reach
+        flat, depth = flat[near], depth[near]
+        strides = np.array(padded.strides) // padded.itemsize
+        grad = np.stack([(distance.ravel()[flat + st] - distance.ravel()[flat - st]) / (2 * h)
+                         for st, h in zip(strides, spacing)], axis=1)
+        del distance
+        # the body's edge lies between the outermost voxel centres and the air's: on average
+        # half a lattice step outside them, the step being the largest projection of a voxel
+        # edge on the surface's normal (a voxel edge for an axis-aligned surface, less for an
+        # oblique one)
+        unit = grad / np.maximum(np.linalg.norm(grad, axis=1, keepdims=True), 1e-9)
+        axes = np.asarray(affine, dtype=float)[:3, :3] / spacing
+        step = np.max(np.abs(unit @ axes) * spacing, axis=1)
+        keep = flat[depth - 0.5 * step <= skin_mm]
+        idx = np.column_stack(np.unravel_index(keep, padded.shape)) - 1
+        shell[tuple(idx.T)] = True
     outermost = body & ~ndimage.binary_erosion(padded, iterations=1)[1:-1, 1:-1, 1:-1]
     return shell | outermost
 
@@ -370,11 +408,33 @@ def _assemble(body, skin, fat, soft, affine, params) -> np.ndarray:
     labels[skin] = SKIN
     inner = labels == INNER_BODY
     if inner.any():
-        spacing = voxel_sizes(affine)
-        padded = np.pad(inner, 1, mode="edge")
-        depth = ndimage.distance_transform_edt(padded, sampling=spacing)[1:-1, 1:-1, 1:-1]
-        labels[inner & soft & (depth <= params.muscle_depth_mm)] = MUSCLE
+        shallow = _within_depth(inner, voxel_sizes(affine), params.muscle_depth_mm,
+                                _slice_axis(affine))
+        labels[shallow & soft] = MUSCLE
     return labels
+
+
+def _within_depth(mask: np.ndarray, spacing, limit_mm: float, axis: int,
+                  slab: int = 24) -> np.ndarray:
+    """The voxels of ``mask`` at most ``limit_mm`` from a voxel outside it (the image's border
+    does not count as outside), by distance maps over slabs of ``slab`` slices along ``axis``
+    with enough overlap that every distance up to the limit is exact: the memory of a slab,
+    not of the volume."""
+    spacing = np.asarray(spacing, float)
+    overlap = int(np.ceil(limit_mm / spacing[axis])) + 1
+    m = np.moveaxis(mask, axis, 0)
+    sampling = np.concatenate([[spacing[axis]], np.delete(spacing, axis)])
+    out = np.zeros(m.shape, dtype=bool)
+    for start in range(0, m.shape[0], slab):
+        stop = min(start + slab, m.shape[0])
+        lo, hi = max(0, start - overlap), min(m.shape[0], stop + overlap)
+        part = m[lo:hi]
+        if not part[start - lo:stop - lo].any():
+            continue
+        depth = ndimage.distance_transform_edt(np.pad(part, 1, mode="edge"),
+                                               sampling=sampling)[1:-1, 1:-1, 1:-1]
+        out[start:stop] = part[start - lo:stop - lo] & (depth[start - lo:stop - lo] <= limit_mm)
+    return np.moveaxis(out, 0, axis)
 
 
 # --------------------------------------------------------------------------------------------
