@@ -40,7 +40,8 @@ from .errors import InputError, MissingInputError
 from .metrics import compare_masks, voxel_spacing
 from .surface import Surface
 from .tissue_classes import CLASS_COLORS, tissue_class_of
-from .viz.slices import VIEWS, display_window, make_plane, panel_grid, plot_slice
+from .viz.slices import (VIEWS, display_window, draw_label_contours, make_plane, panel_grid,
+                         plot_slice)
 from .volume import LabelVolume, Volume
 
 __all__ = ["compare_labels", "load_name_map", "mesh_section", "per_slice_metrics",
@@ -110,35 +111,14 @@ def plot_overlay(ax, volume: Volume, view: str = "axial", *, position_mm: float 
                        window=window, title=title)
     plane = make_plane(volume, view, position_mm=position_mm, convention=convention)
     if labels is not None:
-        drawn |= _label_contours(ax, labels, plane, label_ids, linewidth)
+        drawn |= draw_label_contours(ax, labels, plane, label_ids=label_ids,
+                                     linewidth=0.8 * linewidth, linestyle=(0, (3, 2)))
     for _, (mesh, cls) in _as_meshes(meshes).items():
         seg = mesh_section(mesh, plane)
         if len(seg):
             colour = CLASS_COLORS.get(cls, CLASS_COLORS["other"])
             ax.add_collection(LineCollection(seg, colors=colour, linewidths=linewidth))
             drawn.add(cls)
-    return drawn
-
-
-def _label_contours(ax, labels: LabelVolume, plane, label_ids, linewidth) -> set[str]:
-    from skimage.measure import find_contours
-
-    from .viz.slices import sample_plane
-
-    lab = sample_plane(labels, plane, order=0)
-    wanted = None if label_ids is None else set(int(i) for i in label_ids)
-    drawn = set()
-    for i in np.unique(lab):
-        if i == 0 or (wanted is not None and i not in wanted):
-            continue
-        cls = tissue_class_of(labels.names.get(int(i), ""))
-        colour = CLASS_COLORS.get(cls, CLASS_COLORS["other"])
-        for c in find_contours(np.pad(lab == i, 1).astype(np.float32), 0.5):
-            rows, cols = c[:, 0] - 1, c[:, 1] - 1
-            ax.plot(np.interp(cols, np.arange(len(plane.u_mm)), plane.u_mm),
-                    np.interp(rows, np.arange(len(plane.v_mm)), plane.v_mm),
-                    color=colour, lw=0.8 * linewidth, ls=(0, (3, 2)))
-        drawn.add(cls)
     return drawn
 
 

@@ -111,13 +111,35 @@ def _label_colors(labels: LabelVolume, classes: dict[str, str] | None):
     return out
 
 
+def draw_label_contours(ax, labels: LabelVolume, plane: SlicePlane, *, label_ids=None,
+                        classes: dict[str, str] | None = None, linewidth: float = 0.9,
+                        linestyle="-") -> set[str]:
+    """The contours of each label (of ``label_ids``, all by default) on a slice plane, in the
+    colour of its tissue class; returns the classes drawn."""
+    from skimage.measure import find_contours
+
+    lab = sample_plane(labels, plane, order=0)
+    colors = _label_colors(labels, classes)
+    wanted = None if label_ids is None else {int(i) for i in label_ids}
+    u, v = plane.u_mm, plane.v_mm
+    drawn = set()
+    for i in np.unique(lab):
+        if i == 0 or i not in colors or (wanted is not None and int(i) not in wanted):
+            continue
+        cls, color = colors[i]
+        for c in find_contours(np.pad(lab == i, 1).astype(np.float32), 0.5):
+            rows, cols = c[:, 0] - 1, c[:, 1] - 1
+            ax.plot(np.interp(cols, np.arange(len(u)), u), np.interp(rows, np.arange(len(v)), v),
+                    color=color, lw=linewidth, ls=linestyle)
+        drawn.add(cls)
+    return drawn
+
+
 def plot_slice(ax, volume: Volume, view: str, *, labels: LabelVolume | None = None,
                position_mm: float | None = None, convention: str = "radiological",
                classes: dict[str, str] | None = None, window: tuple[float, float] | None = None,
                label_ids=None, linewidth: float = 0.9, title: str | None = None):
     """Draw one view on a Matplotlib axis; returns the tissue classes drawn."""
-    from skimage.measure import find_contours
-
     plane = make_plane(volume, view, position_mm=position_mm, convention=convention)
     img = sample_plane(volume, plane, order=1)
     finite = img[np.isfinite(img)]
@@ -129,22 +151,8 @@ def plot_slice(ax, volume: Volume, view: str, *, labels: LabelVolume | None = No
               extent=plane.extent, interpolation="bilinear")
     drawn = set()
     if labels is not None:
-        lab = sample_plane(labels, plane, order=0)
-        colors = _label_colors(labels, classes)
-        ids = np.unique(lab)
-        if label_ids is not None:
-            ids = [i for i in ids if i in set(label_ids)]
-        u, v = plane.u_mm, plane.v_mm
-        for i in ids:
-            if i == 0 or i not in colors:
-                continue
-            cls, color = colors[i]
-            mask = np.pad(lab == i, 1)
-            for c in find_contours(mask.astype(np.float32), 0.5):
-                rows, cols = c[:, 0] - 1, c[:, 1] - 1
-                ax.plot(np.interp(cols, np.arange(len(u)), u), np.interp(rows, np.arange(len(v)), v),
-                        color=color, lw=linewidth)
-            drawn.add(cls)
+        drawn = draw_label_contours(ax, labels, plane, label_ids=label_ids, classes=classes,
+                                    linewidth=linewidth)
     letters = plane.letters()
     style = dict(color="yellow", fontsize=11, fontweight="bold", ha="center", va="center",
                  transform=ax.transAxes)
