@@ -133,9 +133,13 @@ class SkinDeformation:
         y = _affine_apply(self.affine, points)
         if not len(self.centres):
             return y
-        weights, idx = self._weights(y)
-        moved = np.einsum("nkij,nj->nki", self.rotations[idx], y) + self.translations[idx]
-        return np.einsum("nk,nkc->nc", weights, moved)
+        out = np.empty_like(y)
+        for sl in _chunks(len(y)):  # (n, 24, 3, 3) rotations per chunk, not for every point
+            weights, idx = self._weights(y[sl])
+            moved = np.einsum("nkij,nj->nki", self.rotations[idx], y[sl]) + \
+                self.translations[idx]
+            out[sl] = np.einsum("nk,nkc->nc", weights, moved)
+        return out
 
     def rotate(self, points: NDArray, vectors: NDArray) -> NDArray:
         """Directions (normals) at ``points`` carried by the deformation, unit length."""
@@ -143,8 +147,9 @@ class SkinDeformation:
         v = np.asarray(vectors, float) @ np.linalg.inv(a)  # normals transform by A^-T
         y = _affine_apply(self.affine, points)
         if len(self.centres):
-            weights, idx = self._weights(y)
-            v = np.einsum("nk,nkij,nj->ni", weights, self.rotations[idx], v)
+            for sl in _chunks(len(y)):
+                weights, idx = self._weights(y[sl])
+                v[sl] = np.einsum("nk,nkij,nj->ni", weights, self.rotations[idx], v[sl])
         return v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
 
     def _weights(self, y: NDArray, k: int = 24) -> tuple[NDArray, NDArray]:
@@ -156,6 +161,10 @@ class SkinDeformation:
         none = w.sum(1) <= 0
         w[none, 0] = 1.0  # the nearest cluster carries points beyond every radius
         return w / w.sum(1, keepdims=True), idx
+
+
+def _chunks(n: int, size: int = 20_000):
+    return (slice(i, i + size) for i in range(0, n, size))
 
 
 def _affine_apply(m: NDArray, points: NDArray) -> NDArray:

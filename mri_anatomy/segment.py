@@ -31,7 +31,7 @@ import numpy as np
 from scipy import ndimage
 
 from .affines import voxel_sizes
-from .thickness import ForestParams, fat_forest
+from .thickness import reachable_fat
 from .tissue_classes import INNER_BODY, MUSCLE, SKIN, SUBCUTANEOUS_FAT, TISSUE_LABELS
 from .volume import LabelVolume, Volume
 
@@ -167,7 +167,7 @@ def body_mask(candidate: np.ndarray, affine, *, opening_mm: float = 3.0,
     spacing = voxel_sizes(affine)
     mask = np.asarray(candidate, dtype=bool)
     if opening_mm > 0 and opening_mm >= spacing.min():
-        mask = _open(mask, opening_mm, spacing)
+        mask = _open(mask, opening_mm, spacing, _slice_axis(affine))
     labels, n = ndimage.label(mask)
     if n == 0:
         return mask
@@ -177,10 +177,37 @@ def body_mask(candidate: np.ndarray, affine, *, opening_mm: float = 3.0,
     return _fill_holes(mask, _slice_axis(affine), frame=frame)
 
 
-def _open(mask: np.ndarray, radius_mm: float, sampling) -> np.ndarray:
-    """Morphological opening by a ball of ``radius_mm`` (exact, through distance maps)."""
-    eroded = ndimage.distance_transform_edt(mask, sampling=sampling) > radius_mm
-    return ndimage.distance_transform_edt(~eroded, sampling=sampling) <= radius_mm
+def _open(mask: np.ndarray, radius_mm: float, sampling, axis: int = 2) -> np.ndarray:
+    """Morphological opening by a ball of ``radius_mm`` (exact, through distance maps), over
+    slabs along ``axis`` that overlap by the ball's diameter: the memory of a slab."""
+    sampling = np.asarray(sampling, float)
+
+    def opening(part, part_sampling):
+        eroded = ndimage.distance_transform_edt(part, sampling=part_sampling) > radius_mm
+        return ndimage.distance_transform_edt(~eroded, sampling=part_sampling) <= radius_mm
+
+    return _by_slabs(opening, mask, sampling, axis, 2.0 * radius_mm)
+
+
+def _by_slabs(fn, mask: np.ndarray, sampling, axis: int, reach_mm: float,
+              slab: int = 24) -> np.ndarray:
+    """``fn(part, part_sampling)`` applied to slabs of ``slab`` slices along ``axis``, each
+    with ``reach_mm`` (plus a slice) of neighbours on both sides, and stitched: the same
+    result as on the whole volume for an ``fn`` whose value at a voxel depends only on the
+    voxels within ``reach_mm`` of it, at the memory of one slab."""
+    sampling = np.asarray(sampling, float)
+    overlap = int(np.ceil(reach_mm / sampling[axis])) + 1
+    m = np.moveaxis(mask, axis, 0)
+    part_sampling = np.concatenate([[sampling[axis]], np.delete(sampling, axis)])
+    out = np.zeros(m.shape, dtype=bool)
+    for start in range(0, m.shape[0], slab):
+        stop = min(start + slab, m.shape[0])
+        lo, hi = max(0, start - overlap), min(m.shape[0], stop + overlap)
+        part = m[lo:hi]
+        if not part[start - lo:stop - lo].any():
+            continue
+        out[start:stop] = fn(part, part_sampling)[start - lo:stop - lo]
+    return np.moveaxis(out, 0, axis)
 
 
 def _close(mask: np.ndarray, radius_mm: float, sampling) -> np.ndarray:
@@ -347,11 +374,34 @@ def _n4(vol: Volume, mask: np.ndarray, *, shrink: int = 6) -> np.ndarray:
     n4.SetMaximumNumberOfIterations([30, 20, 10])
     n4.Execute(image, mask_img)
     log_field = sitk.GetArrayFromImage(n4.GetLogBiasFieldAsImage(image)).transpose(2, 1, 0)
-    coords = np.meshgrid(*[np.arange(n) / f for n, f in zip(data.shape, factor)],
-                         indexing="ij", sparse=True)
-    full = ndimage.map_coordinates(log_field.astype(np.float32),
-                                   np.broadcast_arrays(*coords), order=1, mode="nearest")
-    return data / np.exp(full).astype(np.float32)
+    # the field back on the full grid: linear interpolation one axis at a time (the same as
+    # trilinear), the last axis slab by slab, so that no full-size float64 array is made
+    field = np.asarray(log_field, np.float32)
+    for axis in (0, 1):
+        field = _linear_upsample(field, axis, data.shape[axis], factor[axis])
+    out = np.empty(data.shape, np.float32)
+    slab = max(1, (1 << 22) // max(1, data.shape[1] * data.shape[2]))
+    for start in range(0, data.shape[0], slab):
+        part = _linear_upsample(field[start:start + slab], 2, data.shape[2], factor[2])
+        np.exp(part, out=part)
+        np.divide(data[start:start + slab], part, out=out[start:start + slab])
+    return out
+
+
+def _linear_upsample(values: np.ndarray, axis: int, n: int, factor: int) -> np.ndarray:
+    """Samples ``i / factor`` (i < n) of ``values`` along ``axis``, linearly interpolated,
+    clamped at the ends (``ndimage.map_coordinates(order=1, mode="nearest")`` on that axis)."""
+    last = values.shape[axis] - 1
+    x = np.minimum(np.arange(n) / factor, last)
+    lo = np.floor(x).astype(np.intp)
+    hi = np.minimum(lo + 1, last)
+    shape = [1] * values.ndim
+    shape[axis] = n
+    t = (x - lo).astype(np.float32).reshape(shape)
+    out = np.take(values, lo, axis=axis)
+    out *= 1 - t
+    out += t * np.take(values, hi, axis=axis)
+    return out
 
 
 def _mr_levels(signal: np.ndarray) -> tuple[float, float]:
@@ -385,10 +435,7 @@ def _mr_levels(signal: np.ndarray) -> tuple[float, float]:
 
 
 def _subcutaneous(skin: np.ndarray, fat: np.ndarray, affine, max_depth_mm: float) -> np.ndarray:
-    forest = fat_forest(skin, fat, affine, params=ForestParams(max_depth_mm=max_depth_mm))
-    out = np.zeros(skin.shape, dtype=bool)
-    out.flat[forest.fat_index] = True
-    return out
+    return reachable_fat(skin, fat, affine, max_depth_mm=max_depth_mm)
 
 
 def _assemble(body, skin, fat, soft, affine, params) -> np.ndarray:
@@ -414,27 +461,16 @@ def _assemble(body, skin, fat, soft, affine, params) -> np.ndarray:
     return labels
 
 
-def _within_depth(mask: np.ndarray, spacing, limit_mm: float, axis: int,
-                  slab: int = 24) -> np.ndarray:
+def _within_depth(mask: np.ndarray, spacing, limit_mm: float, axis: int) -> np.ndarray:
     """The voxels of ``mask`` at most ``limit_mm`` from a voxel outside it (the image's border
-    does not count as outside), by distance maps over slabs of ``slab`` slices along ``axis``
-    with enough overlap that every distance up to the limit is exact: the memory of a slab,
-    not of the volume."""
-    spacing = np.asarray(spacing, float)
-    overlap = int(np.ceil(limit_mm / spacing[axis])) + 1
-    m = np.moveaxis(mask, axis, 0)
-    sampling = np.concatenate([[spacing[axis]], np.delete(spacing, axis)])
-    out = np.zeros(m.shape, dtype=bool)
-    for start in range(0, m.shape[0], slab):
-        stop = min(start + slab, m.shape[0])
-        lo, hi = max(0, start - overlap), min(m.shape[0], stop + overlap)
-        part = m[lo:hi]
-        if not part[start - lo:stop - lo].any():
-            continue
+    does not count as outside), slab by slab (see :func:`_by_slabs`)."""
+
+    def shallow(part, part_sampling):
         depth = ndimage.distance_transform_edt(np.pad(part, 1, mode="edge"),
-                                               sampling=sampling)[1:-1, 1:-1, 1:-1]
-        out[start:stop] = part[start - lo:stop - lo] & (depth[start - lo:stop - lo] <= limit_mm)
-    return np.moveaxis(out, 0, axis)
+                                               sampling=part_sampling)[1:-1, 1:-1, 1:-1]
+        return part & (depth <= limit_mm)
+
+    return _by_slabs(shallow, mask, spacing, axis, limit_mm)
 
 
 # --------------------------------------------------------------------------------------------
@@ -514,10 +550,7 @@ def _segment_fat_image(vol: Volume, params: SegmentParams) -> np.ndarray:
     shell = skin_shell(body, vol.affine, params.skin_mm, beyond)
     edge = body & ~ndimage.binary_erosion(np.pad(body | beyond, 1, mode="edge"))[1:-1, 1:-1,
                                                                               1:-1]
-    dermis = fat_forest(edge, body & ~fat, vol.affine,
-                        params=ForestParams(max_depth_mm=params.dermis_mm))
-    skin = shell.copy()
-    skin.flat[dermis.fat_index] = True
+    skin = shell | reachable_fat(edge, body & ~fat, vol.affine, max_depth_mm=params.dermis_mm)
     skin &= ~fat
     return _assemble(body, skin, fat, body & ~fat, vol.affine, params)
 

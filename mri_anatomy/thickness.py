@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 from .volume import LabelVolume, Volume
 
-__all__ = ["ForestParams", "ThicknessForest", "fat_forest", "thickness_forest"]
+__all__ = ["ForestParams", "ThicknessForest", "fat_forest", "reachable_fat", "thickness_forest"]
 
 
 @dataclass(frozen=True)
@@ -75,11 +75,12 @@ class ThicknessForest:
     Attributes
     ----------
     shape, affine : the grid
-    fat_index : (F,) int64, the fat voxels reached from the skin (sorted)
-    root : (F,) int64, each fat voxel's root skin voxel
-    predecessor : (F,) int64, the previous voxel on its path (a fat voxel, or the root)
-    path_mm : (F,) float64, path length from the root along the tree
-    straight_mm : (F,) float64, straight distance to the root
+    fat_index : (F,) int32 (int64 on grids of 2**31 voxels or more), the fat voxels reached
+        from the skin (sorted)
+    root : (F,) int32 or int64, each fat voxel's root skin voxel
+    predecessor : (F,) int32 or int64, the previous voxel on its path (a fat voxel, or the root)
+    path_mm : (F,) float32, path length from the root along the tree
+    straight_mm : (F,) float32, straight distance to the root
     skin_index : (K,) int64, every skin voxel (sorted)
     thickness_mm : (K,) float64, fat thickness under each skin voxel (0 where there is none)
     rooted : (K,) bool, whether the skin voxel roots a tree of its own
@@ -88,11 +89,11 @@ class ThicknessForest:
 
     shape: tuple[int, int, int]
     affine: NDArray[np.float64]
-    fat_index: NDArray[np.int64]
-    root: NDArray[np.int64]
-    predecessor: NDArray[np.int64]
-    path_mm: NDArray[np.float64]
-    straight_mm: NDArray[np.float64]
+    fat_index: NDArray[np.integer]
+    root: NDArray[np.integer]
+    predecessor: NDArray[np.integer]
+    path_mm: NDArray[np.float32]
+    straight_mm: NDArray[np.float32]
     skin_index: NDArray[np.int64]
     thickness_mm: NDArray[np.float64]
     rooted: NDArray[np.bool_]
@@ -171,59 +172,45 @@ def _offsets(affine: NDArray) -> tuple[NDArray, NDArray]:
     return steps, lengths
 
 
-def fat_forest(skin: NDArray[np.bool_], fat: NDArray[np.bool_], affine, *,
-               params: ForestParams = ForestParams()) -> ThicknessForest:  # noqa: C901
-    """The shortest-path forest from ``skin`` voxels through ``fat`` voxels.
+def _shortest_paths(skin: NDArray[np.bool_], fat: NDArray[np.bool_], affine: NDArray,
+                    limit: float):
+    """Dijkstra from every skin voxel through the fat voxels (bucket queue, see the module).
 
-    Parameters
-    ----------
-    skin, fat : (I, J, K) bool arrays
-        Roots and the voxels paths may cross. A voxel in both counts as skin.
-    affine : (4, 4) array
-        The grid's voxel-to-RAS affine: edge lengths are ``|A @ step|`` in mm.
-    params : ForestParams
-
-    Returns
-    -------
-    ThicknessForest
+    Returns ``(skin_index, fat_all, dist, root, pred)``: the flat indices of the skin and fat
+    voxels, and per node (skin first, then fat) its distance (inf where not reached), its root
+    (position in ``skin_index``) and its predecessor (node number), both -1 for unreached fat.
+    Node numbers are int32 whenever they fit.
     """
-    skin = np.asarray(skin, dtype=bool)
-    fat = np.asarray(fat, dtype=bool) & ~skin
-    if skin.shape != fat.shape or skin.ndim != 3:
-        raise ValueError(f"skin and fat must be 3-D masks of one shape, got {skin.shape} and "
-                         f"{fat.shape}")
-    affine = np.asarray(affine, dtype=np.float64)
     shape = skin.shape
     skin_index = np.flatnonzero(skin)
     fat_all = np.flatnonzero(fat)
     n_roots, n_fat = len(skin_index), len(fat_all)
     steps, lengths = _offsets(affine)
     delta = float(lengths.min())
-    limit = np.inf if params.max_depth_mm is None else float(params.max_depth_mm)
 
     # padded grid: a one-voxel margin means no neighbour ever wraps around an edge
     padded = tuple(n + 2 for n in shape)
-    strides = np.array([padded[1] * padded[2], padded[2], 1], dtype=np.int64)
-
-    def to_padded(flat):
-        ijk = np.unravel_index(flat, shape)
-        return (ijk[0] + 1) * strides[0] + (ijk[1] + 1) * strides[1] + (ijk[2] + 1)
-
     small = int(np.prod(padded)) < 2**31 - 1 and n_roots + n_fat < 2**31 - 1
     index_type = np.int32 if small else np.int64  # halves the memory traffic of the gathers
-    node_pos = np.concatenate([to_padded(skin_index), to_padded(fat_all)]).astype(index_type)
+    strides = np.array([padded[1] * padded[2], padded[2], 1], dtype=np.int64)
+    node_pos = np.empty(n_roots + n_fat, dtype=index_type)
+    for first, flat in ((0, skin_index), (n_roots, fat_all)):
+        for sl in _chunks(len(flat)):
+            ijk = np.unravel_index(flat[sl], shape)
+            node_pos[first + sl.start:first + sl.stop] = \
+                (ijk[0] + 1) * strides[0] + (ijk[1] + 1) * strides[1] + (ijk[2] + 1)
     lookup = np.full(int(np.prod(padded)), -1, dtype=index_type)
-    lookup[node_pos[n_roots:]] = np.arange(n_roots, n_roots + n_fat)  # only fat is entered
+    lookup[node_pos[n_roots:]] = np.arange(n_roots, n_roots + n_fat, dtype=index_type)
     offsets = (steps @ strides).astype(index_type)
 
     dist = np.full(n_roots + n_fat, np.inf)
     dist[:n_roots] = 0.0
-    root = np.full(n_roots + n_fat, -1, dtype=np.int64)
-    root[:n_roots] = np.arange(n_roots)
-    pred = np.full(n_roots + n_fat, -1, dtype=np.int64)
+    root = np.full(n_roots + n_fat, -1, dtype=index_type)
+    root[:n_roots] = np.arange(n_roots, dtype=index_type)
+    pred = np.full(n_roots + n_fat, -1, dtype=index_type)
     is_open = np.zeros(n_roots + n_fat, dtype=bool)
     is_open[:n_roots] = True
-    open_nodes = np.arange(n_roots)
+    open_nodes = np.arange(n_roots, dtype=index_type)
     bucket_end = delta * (1 - 1e-9)
 
     def candidates(pos, d_band, band, chunk):
@@ -284,25 +271,80 @@ def fat_forest(skin: NDArray[np.bool_], fat: NDArray[np.bool_], affine, *,
     finally:
         if pool is not None:
             pool.shutdown()
+    return skin_index, fat_all, dist, root, pred
 
-    reached = np.flatnonzero(np.isfinite(dist[n_roots:])) + n_roots
-    fat_index = fat_all[reached - n_roots]
-    root_local = root[reached]
-    pred_local = pred[reached]
-    all_flat = np.concatenate([skin_index, fat_all])
-    pred_flat = all_flat[pred_local]
-    root_flat = skin_index[root_local]
-    path_mm = dist[reached]
-    ijk_fat = np.column_stack(np.unravel_index(fat_index, shape))
-    ijk_root = np.column_stack(np.unravel_index(root_flat, shape))
-    offset = (ijk_fat - ijk_root) @ affine[:3, :3].T
-    straight = np.sqrt(np.einsum("ij,ij->i", offset, offset))
+
+def _chunks(n: int, size: int = 1 << 21):
+    return (slice(i, min(i + size, n)) for i in range(0, n, size))
+
+
+def _masks(skin, fat, affine):
+    skin = np.asarray(skin, dtype=bool)
+    fat = np.asarray(fat, dtype=bool)
+    if skin.shape != fat.shape or skin.ndim != 3:
+        raise ValueError(f"skin and fat must be 3-D masks of one shape, got {skin.shape} and "
+                         f"{fat.shape}")
+    return skin, fat & ~skin, np.asarray(affine, dtype=np.float64)
+
+
+def reachable_fat(skin: NDArray[np.bool_], fat: NDArray[np.bool_], affine, *,
+                  max_depth_mm: float | None = None) -> NDArray[np.bool_]:
+    """The ``fat`` voxels joined to a ``skin`` voxel by a path through fat no longer than
+    ``max_depth_mm`` (the voxels :func:`fat_forest` would put in its trees), as a mask; without
+    the trees' bookkeeping, so at a fraction of the forest's memory."""
+    skin, fat, affine = _masks(skin, fat, affine)
+    limit = np.inf if max_depth_mm is None else float(max_depth_mm)
+    _, fat_all, dist, _, _ = _shortest_paths(skin, fat, affine, limit)
+    out = np.zeros(skin.shape, dtype=bool)
+    out.flat[fat_all[np.isfinite(dist[len(dist) - len(fat_all):])]] = True
+    return out
+
+
+def fat_forest(skin: NDArray[np.bool_], fat: NDArray[np.bool_], affine, *,
+               params: ForestParams = ForestParams()) -> ThicknessForest:
+    """The shortest-path forest from ``skin`` voxels through ``fat`` voxels.
+
+    Parameters
+    ----------
+    skin, fat : (I, J, K) bool arrays
+        Roots and the voxels paths may cross. A voxel in both counts as skin.
+    affine : (4, 4) array
+        The grid's voxel-to-RAS affine: edge lengths are ``|A @ step|`` in mm.
+    params : ForestParams
+
+    Returns
+    -------
+    ThicknessForest
+    """
+    skin, fat, affine = _masks(skin, fat, affine)
+    shape = skin.shape
+    limit = np.inf if params.max_depth_mm is None else float(params.max_depth_mm)
+    skin_index, fat_all, dist, root, pred = _shortest_paths(skin, fat, affine, limit)
+    n_roots = len(skin_index)
+    reached = np.flatnonzero(np.isfinite(dist[n_roots:]))
+    path_mm = dist[n_roots + reached].astype(np.float32)
+    del dist
+    root_local = root[n_roots + reached]
+    del root
+    # predecessors as flat grid indices (a skin voxel's, or a reached fat voxel's)
+    flat_type = np.int32 if root_local.dtype == np.int32 else np.int64
+    pred_node = pred[n_roots + reached]
+    del pred
+    pred_flat = np.empty(len(pred_node), flat_type)
+    from_skin = pred_node < n_roots
+    pred_flat[from_skin] = skin_index[pred_node[from_skin]]
+    pred_flat[~from_skin] = fat_all[pred_node[~from_skin] - n_roots]
+    del pred_node, from_skin
+    fat_index = fat_all[reached].astype(flat_type)
+    del fat_all, reached
+    root_flat = skin_index[root_local].astype(flat_type)
+    straight = _straight_mm(fat_index, root_flat, shape, affine)
 
     rooted = np.zeros(n_roots, dtype=bool)
     rooted[root_local] = True
     # a tree is complete when it reaches the fascia: one of its deeper voxels touches the
     # tissue under the fat (voxels high in their tree that touch non-fat meet a speck of it)
-    deepest = np.zeros(n_roots)
+    deepest = np.zeros(n_roots, np.float32)
     if len(root_local):
         np.maximum.at(deepest, root_local, straight)
     deep = np.flatnonzero(straight >= _DEEP_SHARE * deepest[root_local])
@@ -321,6 +363,18 @@ def fat_forest(skin: NDArray[np.bool_], fat: NDArray[np.bool_], affine, *,
                                      params)
     return ThicknessForest(shape, affine, fat_index, root_flat, pred_flat, path_mm, straight,
                            skin_index, thickness, rooted, params)
+
+
+def _straight_mm(fat_index, root_flat, shape, affine) -> NDArray[np.float32]:
+    """Straight distance (mm) from each fat voxel to its root, chunk by chunk."""
+    out = np.empty(len(fat_index), np.float32)
+    m = affine[:3, :3]
+    for sl in _chunks(len(fat_index)):
+        step = np.subtract(np.unravel_index(fat_index[sl], shape),
+                           np.unravel_index(root_flat[sl], shape))
+        offset = m @ step
+        out[sl] = np.sqrt(np.einsum("ij,ij->j", offset, offset))
+    return out
 
 
 #: a fascia voxel lies at least this share of its tree's depth below the root
@@ -364,16 +418,30 @@ def _to_fascia(root_local, straight, fascia, rooted, fat_index, skin_index, shap
     k = min(_K_NEAREST, len(points))
     # sliding-midpoint splits: on lattice points (ties everywhere) twice as fast to query
     tree = cKDTree(points, balanced_tree=False, compact_nodes=False)
-    dist, idx = tree.query(skin_xyz[roots], k=k, workers=-1)
+    axes = m / spacing  # unit voxel axes in world coordinates
+    for sl in _chunks(len(roots), 1 << 16):  # (n, k, 3) arrays a chunk of roots at a time
+        part = roots[sl]
+        value, found = _fascia_plane(tree, k, skin_xyz[part], points, faces, skin_xyz,
+                                     point_root, deepest[part], spacing, axes)
+        out[part[found]] = value[found]
+        measured[part[found]] = True
+    return out, measured
+
+
+def _fascia_plane(tree, k, xyz, points, faces, skin_xyz, point_root, deepest, spacing, axes):
+    """Distance from roots at ``xyz`` to the fascia plane fitted near each (see _to_fascia);
+    returns the distances and whether each root found fascia points."""
+    dist, idx = tree.query(xyz, k=k, workers=-1)
     if k == 1:
         dist, idx = dist[:, None], idx[:, None]
-    shift = skin_xyz[point_root[idx]] - skin_xyz[roots][:, None, :]
+    shift = skin_xyz[point_root[idx]] - xyz[:, None, :]
     lateral2 = np.einsum("nkc,nkc->nk", shift, shift)
+    del shift
     # faces seen from the root: the floor of the layer, not a side wall where the fat ends
-    rel = points[idx] - skin_xyz[roots][:, None, :]
+    rel = points[idx] - xyz[:, None, :]
     facing = np.einsum("nkc,nkc->nk", rel, faces[idx]) > 0.3 * dist
     ok = (lateral2 <= np.maximum(4.0 * spacing.max(), 0.5 * dist) ** 2) & facing & \
-        (dist >= _DEEP_SHARE * deepest[roots][:, None])
+        (dist >= _DEEP_SHARE * deepest[:, None])
     count = ok.sum(axis=1)
     found = count > 0
     mean = np.where(found, (dist * ok).sum(axis=1) / np.maximum(count, 1), 0.0)
@@ -388,15 +456,12 @@ def _to_fascia(root_local, straight, fascia, rooted, fat_index, skin_index, shap
     to_plane = np.abs(np.einsum("nc,nc->n", centre, normal))
     mean = np.where(planar, to_plane, mean)
     # half a voxel along the direction to the fascia, on the skin's side
-    nearest = np.where(planar[:, None], normal, points[idx[:, 0]] - skin_xyz[roots])
+    nearest = np.where(planar[:, None], normal, points[idx[:, 0]] - xyz)
     unit = nearest / np.maximum(np.linalg.norm(nearest, axis=1, keepdims=True), 1e-12)
     # voxel centres step through the layer by the largest projection of a voxel edge on its
     # normal; a root's centre lies on average half such a step above the skin-fat interface
-    axes = m / spacing  # unit voxel axes in world coordinates
     half = 0.5 * np.max(np.abs(unit @ axes) * spacing, axis=1)
-    out[roots[found]] = np.maximum(mean[found] - half[found], 0.0)
-    measured[roots[found]] = True
-    return out, measured
+    return np.maximum(mean - half, 0.0), found
 
 
 def _fascia_interface(fat_index, skin, fat, shape, affine, min_ml: float = 2.0):

@@ -6,7 +6,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from mri_anatomy import LabelVolume
-from mri_anatomy.thickness import ForestParams, fat_forest, thickness_forest
+from mri_anatomy.thickness import ForestParams, fat_forest, reachable_fat, thickness_forest
 from tests.test_volume import oblique_affine
 
 
@@ -48,7 +48,15 @@ def test_forest_is_exact_dijkstra(affine, rng):
     nodes, dist, _ = explicit_graph_forest(skin, fat, affine)
     reached = np.isfinite(dist) & fat.flat[nodes]
     np.testing.assert_array_equal(forest.fat_index, nodes[reached])
-    np.testing.assert_allclose(forest.path_mm, dist[reached], rtol=1e-9, atol=1e-9)
+    # computed in float64, stored in float32
+    np.testing.assert_allclose(forest.path_mm, dist[reached], rtol=2e-7, atol=1e-6)
+    assert forest.path_mm.dtype == np.float32 and forest.root.dtype == np.int32
+    # the reach-only pass keeps exactly the forest's voxels, with or without a depth limit
+    np.testing.assert_array_equal(np.flatnonzero(reachable_fat(skin, fat, affine)),
+                                  forest.fat_index)
+    capped = fat_forest(skin, fat, affine, params=ForestParams(max_depth_mm=4.0))
+    np.testing.assert_array_equal(
+        np.flatnonzero(reachable_fat(skin, fat, affine, max_depth_mm=4.0)), capped.fat_index)
     # a path from a fat voxel back to its root has the stated length
     voxel = int(forest.fat_index[np.argmax(forest.path_mm)])
     path = forest.path(voxel)
