@@ -199,7 +199,11 @@ def _transfer(args, argv) -> int:
         if not args.fatmap:
             raise InputError(target, "a skin mesh target needs --fatmap (its fat thickness "
                                      "in the reference's (u,v) space)")
-        skin = load_surface(target)
+        from .mesh_ops import skin_surface
+
+        skin, repairs = skin_surface(load_surface(target), target)
+        for note in repairs:
+            print(f"{target}: {note}", file=sys.stderr)
         image, fat = None, None
     else:
         image = load_volume(target)

@@ -468,11 +468,13 @@ FAT_EDIT_DONE = "fat_edit.json"
 def _target_skin_and_bones(target: Path, reference_spec: str, register_params=None):
     """The registered reference skin (with uv) and the transferred bones: from a ``mri-anatomy
     transfer`` output folder, or, for a skin mesh, by registering the reference onto it and
-    transferring its bones with no fat (the editor's fat is what is being made)."""
+    transferring its bones with no fat (the editor's fat is what is being made); and the
+    repairs made to a skin mesh (see :func:`mri_anatomy.mesh_ops.skin_surface`)."""
     from .errors import MissingInputError
     from .io import load_surface
     from .tissue_classes import tissue_class_of
 
+    repairs: list[str] = []
     if target.is_dir():
         skin_path = target / "skin_registered.vtp"
         if not (target / "transfer.json").exists() or not skin_path.exists():
@@ -491,7 +493,9 @@ def _target_skin_and_bones(target: Path, reference_spec: str, register_params=No
         from .register import register_skin
         from .transfer import transfer
 
-        mesh = load_surface(target)
+        from .mesh_ops import skin_surface
+
+        mesh, repairs = skin_surface(load_surface(target), target)
         if str(reference_spec) == "phantom":
             names = [s.name for s in PhantomBody(PhantomParams()).anatomy.structures
                      if s.tissue_class == "bone"]
@@ -510,7 +514,7 @@ def _target_skin_and_bones(target: Path, reference_spec: str, register_params=No
         raise InputError(target, "the registered skin carries no 'uv' point data")
     if not bones:
         raise InputError(target, "no bones to take as the editor's handles")
-    return skin, bones, name
+    return skin, bones, name, repairs
 
 
 @dataclass(frozen=True)
@@ -537,7 +541,11 @@ def run_fat_edit(target: str | os.PathLike, params_path: str | os.PathLike,
     weights_params = config["weights"]
     if texture_size:
         weights_params = dataclasses.replace(weights_params, texture_size=int(texture_size))
-    skin, bones, ref_name = _target_skin_and_bones(target, reference)
+    skin, bones, ref_name, repairs = _target_skin_and_bones(target, reference)
+    if repairs:
+        import warnings
+
+        warnings.warn(f"{target}: {'; '.join(repairs)}", stacklevel=2)
     handles = bone_handles(bones, groups=None if config["groups"] == "per_bone"
                            else BONE_GROUPS) + list(config["handles"])
     fw = fat_weights(skin, handles, reference=ref_name, params=weights_params)
@@ -571,7 +579,7 @@ def run_fat_edit(target: str | os.PathLike, params_path: str | os.PathLike,
         write_json(tmp / FAT_EDIT_DONE, {
             "handles": list(fw.names),
             "parameters": dict(zip(fw.names, map(float, p))), "unit": config["unit"],
-            "unused_parameters": unused,
+            "unused_parameters": unused, "target_repairs": repairs,
             "thickness_mm": {"median": float(np.median(thickness)),
                              "max": float(thickness.max())},
             "weights": fw.report,

@@ -15,7 +15,8 @@ from scipy.spatial import cKDTree
 from .surface import Surface
 from .volume import Volume
 
-__all__ = ["ClosestPoints", "boundary_vertices", "closest_points", "mask_surface", "weld"]
+__all__ = ["ClosestPoints", "boundary_edges", "boundary_vertices", "closest_points", "mask_surface",
+           "skin_surface", "weld"]
 
 
 def mask_surface(mask: Volume | NDArray, affine: NDArray | None = None, *,
@@ -79,14 +80,8 @@ def _subset_faces(surface: Surface, keep: NDArray[np.bool_]) -> Surface:
 
 def boundary_vertices(surface: Surface) -> NDArray[np.bool_]:
     """Which vertices lie on an open boundary (an edge used by one triangle only)."""
-    f = surface.faces
-    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    key = edges[:, 0] * np.int64(surface.n_points) + edges[:, 1]
-    uniq, counts = np.unique(key, return_counts=True)
-    single = uniq[counts == 1]
     out = np.zeros(surface.n_points, dtype=bool)
-    out[single // surface.n_points] = True
-    out[single % surface.n_points] = True
+    out[boundary_edges(surface).ravel()] = True
     return out
 
 
@@ -112,6 +107,89 @@ def weld(surface: Surface, *, tol_mm: float = 1e-6, by: tuple[str, ...] = ()) ->
     return Surface(pts[first], faces[ok], data)
 
 
+def skin_surface(surface: Surface, source, *, what: str = "skin mesh",
+                 min_share: float = 0.1) -> tuple[Surface, list[str]]:
+    """A loaded skin mesh made fit to register onto, or :class:`InputError` naming ``source``.
+
+    Repaired, each repair described in the notes returned: vertices at the same position
+    merged (a triangle soup), duplicate triangles dropped, pieces with less than ``min_share``
+    of the largest piece's area dropped, and the winding reversed when the normals point
+    inward (negative volume about the centroid). Accepted, with a note: a skin open along the
+    edges where a field of view cut it. Refused: edges shared by more than two triangles
+    (non-manifold), neighbouring triangles wound against each other, pieces of comparable
+    size (two bodies?), no volume enclosed.
+
+    Returns the surface and the notes.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from .errors import InputError
+
+    notes: list[str] = []
+    n_in = surface.n_points
+    surface = weld(surface, tol_mm=1e-6)
+    if surface.n_points < n_in:
+        notes.append(f"merged {n_in - surface.n_points} duplicate vertices")
+    faces = surface.faces
+    _, first = np.unique(np.sort(faces, axis=1), axis=0, return_index=True)
+    if len(first) < len(faces):
+        notes.append(f"dropped {len(faces) - len(first)} duplicate triangles")
+        surface = _subset_faces(surface, np.isin(np.arange(len(faces)), first))
+        faces = surface.faces
+    if len(faces) < 4:
+        raise InputError(source, f"the {what} has {len(faces)} triangles: it encloses nothing")
+    directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    undirected, counts = np.unique(np.sort(directed, axis=1), axis=0, return_counts=True)
+    if (counts > 2).any():
+        raise InputError(source, f"the {what} is not manifold: {int((counts > 2).sum())} edges "
+                                 f"are shared by more than two triangles")
+    _, same_way = np.unique(directed, axis=0, return_counts=True)
+    if (same_way > 1).any():
+        raise InputError(source, f"the {what}'s triangles are not wound consistently: "
+                                 f"{int((same_way > 1).sum())} edges are run the same way by "
+                                 f"both their triangles")
+    n = surface.n_points
+    graph = coo_matrix((np.ones(len(undirected)), (undirected[:, 0], undirected[:, 1])),
+                       shape=(n, n))
+    n_pieces, comp = connected_components(graph, directed=False)
+    if n_pieces > 1:
+        p = surface.points_ras_mm[faces]
+        area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+        piece_area = np.bincount(comp[faces[:, 0]], weights=area, minlength=n_pieces)
+        order = np.argsort(piece_area)[::-1]
+        if piece_area[order[1]] >= min_share * piece_area[order[0]]:
+            raise InputError(source, f"the {what} has {n_pieces} disconnected pieces, the two "
+                                     f"largest of comparable area ({piece_area[order[0]]:.0f} "
+                                     f"and {piece_area[order[1]]:.0f} mm^2): give one body")
+        notes.append(f"dropped {n_pieces - 1} small disconnected pieces "
+                     f"({piece_area[order[1:]].sum():.0f} mm^2 in all)")
+        surface = _subset_faces(surface, comp[faces[:, 0]] == order[0])
+    border = len(boundary_edges(surface))
+    if border:
+        notes.append(f"open along {border} edges (a skin cut by the field of view is)")
+    # signed volume of the cone from the centroid: the enclosed volume for a closed mesh, and
+    # of the right sign for a body open where a field of view cut it
+    p = surface.points_ras_mm - surface.points_ras_mm.mean(axis=0)
+    t = p[surface.faces]
+    volume = float(np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1], t[:, 2])).sum() / 6.0)
+    scale = float(np.ptp(p, axis=0).max())
+    if not abs(volume) > 1e-6 * scale ** 3:
+        raise InputError(source, f"the {what} encloses no volume")
+    if volume < 0:
+        notes.append("reversed the triangles' winding (the normals pointed inward)")
+        surface = Surface(surface.points_ras_mm, surface.faces[:, ::-1], surface.point_data)
+    return surface, notes
+
+
+def boundary_edges(surface: Surface) -> NDArray[np.int64]:
+    """The edges (vertex pairs, sorted) that border one triangle only."""
+    f = surface.faces
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    unique, counts = np.unique(edges, axis=0, return_counts=True)
+    return unique[counts == 1]
+
+
 @dataclass(frozen=True)
 class ClosestPoints:
     """Closest points on a surface: ``points`` (N, 3), ``face`` (N,), barycentric weights of
@@ -131,7 +209,7 @@ class ClosestPoints:
 
 
 def closest_points(surface: Surface, queries: NDArray, *, k: int = 12,
-                   chunk: int = 200_000) -> ClosestPoints:
+                   chunk: int = 20_000) -> ClosestPoints:
     """Exact closest point on ``surface`` to each query, among the ``k`` triangles whose
     centroids are nearest (exact wherever triangles are smaller than the distance to them, as
     on the meshes of this toolkit)."""
