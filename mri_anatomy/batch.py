@@ -8,12 +8,23 @@ Output, in a BIDS-derivatives layout::
       dataset_description.json        (DatasetType "derivative", GeneratedBy mri_anatomy)
       sub-XX/[ses-YY/]anat/           one subject's fat map (``mri-anatomy fatmap``'s files;
                                       ``fatmap.json`` written last, with provenance)
+        transfer/                     with ``transfer``: the reference anatomy transferred
+                                      into the subject (``mri-anatomy transfer``'s files)
+        validation/                   with a labels map and a name map: the transfer against
+                                      the subject's labels (``mri-anatomy validate``'s files)
       summary.tsv, summary.json       every subject: status, error, fat thickness by body
-                                      region, seconds, input checksum
+                                      region, registration distance, the transfer's
+                                      foldovers and structures outside the skin, Dice and
+                                      surface distance against the labels, seconds, checksum
+
+A subject's labels may lie on another grid than its scan (another voxel size, orientation or
+crop): they are compared in world coordinates. Labels that do not overlap the scan (another
+subject's?) fail that subject, naming both files.
 
 Faults. A bad scan fails its own task: the error is recorded in the summary and the others
-finish. A subject is complete when its ``fatmap.json`` records the same input checksum and the
-same parameters as this run; a rerun skips it, and redoes one that is partial (files are
+finish. A subject is complete when its records (``fatmap.json``, and ``transfer.json`` and
+``metrics.json`` when asked for) hold the same input checksums and the same parameters as this
+run; a rerun skips it, and redoes one that is partial (files are
 written through a temporary folder and the record comes last, so a killed task leaves no
 record). The summary is rewritten (atomically) after every subject, so killing the batch loses
 nothing already written.
@@ -33,7 +44,7 @@ from pathlib import Path
 
 from .errors import InputError, MissingInputError
 
-__all__ = ["BatchSubject", "read_cohort", "run_batch", "run_subject"]
+__all__ = ["BatchParams", "BatchSubject", "read_cohort", "run_batch", "run_subject"]
 
 #: BIDS suffix -> the segmentation's contrast
 BIDS_SUFFIXES = {"T1w": "t1", "CT": "ct", "ct": "ct"}
@@ -41,7 +52,39 @@ SUMMARY_COLUMNS = ("subject", "session", "status", "error", "seconds", "scan", "
                    "sha256", "median_mm", "p10_mm", "p90_mm", "anterior_median_mm",
                    "posterior_median_mm", "right_median_mm", "left_median_mm",
                    "inferior_median_mm", "middle_median_mm", "superior_median_mm",
-                   "fat_volume_ml")
+                   "fat_volume_ml", "registration_mm", "foldover_voxels", "jacobian_min",
+                   "structures_outside_skin", "mean_dice", "mean_assd_mm", "labels")
+
+
+@dataclass(frozen=True)
+class BatchParams:
+    """What a batch does to each subject.
+
+    Parameters
+    ----------
+    fatmap : FatmapParams
+        The fat-map stage (its segmentation contrast is set per subject).
+    transfer : TransferParams or None
+        Also transfer the reference into every subject (None: fat maps only).
+    reference : str
+        The reference for the transfer: ``"phantom"`` or a reference folder / config.
+    name_map : str or None
+        With ``transfer``: a name map (``mri-anatomy validate --map``) to compare the transfer
+        with each subject's labels, for the subjects that have them.
+    """
+
+    fatmap: object = None
+    transfer: object = None
+    reference: str = "phantom"
+    name_map: str | None = None
+
+    def __post_init__(self):
+        from .pipeline import FatmapParams
+
+        if self.fatmap is None:
+            object.__setattr__(self, "fatmap", FatmapParams())
+        if self.name_map is not None and self.transfer is None:
+            raise ValueError("name_map (validation against labels) needs transfer")
 
 
 @dataclass(frozen=True)
@@ -126,44 +169,68 @@ def _params_record(params) -> dict:
     return json.loads(json.dumps(_plain(params), default=str))
 
 
-def is_complete(folder: Path, sha256: str, params) -> bool:
-    """Whether ``folder`` holds a finished fat map of this input (checksum) made with these
-    parameters."""
-    record = folder / "fatmap.json"
+def _recorded(record: Path, sha256s: list[str], params=None) -> bool:
+    """Whether ``record`` (a JSON file with provenance) was made from inputs with these
+    checksums, in this order (and with these parameters)."""
     if not record.exists():
         return False
     try:
         prov = json.loads(record.read_text())["provenance"]
-    except (OSError, ValueError, KeyError):
+    except (OSError, ValueError, KeyError, TypeError):
         return False
     sums = [i.get("sha256") for i in prov.get("inputs", [])]
-    return bool(sums) and sums[0] == sha256 and prov.get("parameters") == _params_record(params)
+    return sums[:len(sha256s)] == list(sha256s) and \
+        (params is None or prov.get("parameters") == _params_record(params))
 
 
-def _subject_params(subject: BatchSubject, params):
+def is_complete(folder: Path, sha256: str, params) -> bool:
+    """Whether ``folder`` holds a finished fat map of this input (checksum) made with these
+    parameters."""
+    return _recorded(folder / "fatmap.json", [sha256], params)
+
+
+def _subject_params(subject: BatchSubject, params: BatchParams) -> BatchParams:
     import dataclasses
 
-    return dataclasses.replace(params, segment=dataclasses.replace(params.segment,
-                                                                   contrast=subject.contrast))
+    fatmap = dataclasses.replace(params.fatmap, segment=dataclasses.replace(
+        params.fatmap.segment, contrast=subject.contrast))
+    return dataclasses.replace(params, fatmap=fatmap)
+
+
+def _transfer_params(params: BatchParams):
+    from .pipeline import TransferPipelineParams
+
+    return TransferPipelineParams(params.fatmap, params.transfer)
 
 
 def run_subject(subject: BatchSubject, out_root: str, params, *, force: bool = False) -> dict:
-    """Fat map of one subject into its derivatives folder; never raises: returns a summary row
-    (status ``ok``, ``skipped`` when already complete, or ``failed`` with the error)."""
+    """Fat map (and, when asked, transfer and validation) of one subject into its derivatives
+    folder; never raises: returns a summary row (status ``ok``, ``skipped`` when already
+    complete, or ``failed`` with the error)."""
     from .provenance import checksum
 
     t0 = time.perf_counter()
+    if not isinstance(params, BatchParams):
+        params = BatchParams(fatmap=params)
     params = _subject_params(subject, params)
     folder = Path(out_root) / subject.folder
     row = {"subject": subject.subject, "session": subject.session or "", "scan": subject.scan,
-           "contrast": subject.contrast}
+           "contrast": subject.contrast, "labels": subject.labels or ""}
     try:
         row["sha256"] = checksum(subject.scan)
-        if not force and is_complete(folder, row["sha256"], params):
+        validate = params.name_map is not None and subject.labels is not None
+        done = not force and is_complete(folder, row["sha256"], params.fatmap)
+        if params.transfer is not None:
+            done = done and _recorded(folder / "transfer" / "transfer.json", [row["sha256"]],
+                                      _transfer_params(params))
+        if validate:
+            done = done and _recorded(folder / "validation" / "metrics.json",
+                                      [checksum(subject.labels), checksum(params.name_map)])
+        if done:
             row.update(status="skipped", error="", **_stats_row(folder))
             row["seconds"] = round(time.perf_counter() - t0, 2)
             return row
-        _one_fatmap(subject, folder, params)
+        _one_subject(subject, folder, params, validate=validate)
         row.update(status="ok", error="", **_stats_row(folder))
     except Exception as err:  # noqa: BLE001 — a bad subject fails alone, with its reason
         row.update(status="failed", error=f"{type(err).__name__}: {err}")
@@ -171,18 +238,52 @@ def run_subject(subject: BatchSubject, out_root: str, params, *, force: bool = F
     return row
 
 
-def _one_fatmap(subject: BatchSubject, folder: Path, params) -> None:
-    from .io import load_volume
-    from .pipeline import fatmap, write_fatmap
+_REFERENCES: dict = {}
 
+
+def _reference(spec: str):
+    """The transfer's reference, built once per worker process."""
+    from .pipeline import resolve_reference
+
+    if spec not in _REFERENCES:
+        _REFERENCES[spec] = resolve_reference(spec, structures=True)
+    return _REFERENCES[spec]
+
+
+def _one_subject(subject: BatchSubject, folder: Path, params: BatchParams, *,
+                 validate: bool) -> None:
     import shutil
 
-    for stale in folder.glob(".partial-*"):   # what a killed run left half-written
+    from .io import load_labels, load_volume
+    from .pipeline import fatmap, write_fatmap, write_transfer
+
+    for stale in folder.rglob(".partial-*"):   # what a killed run left half-written
         shutil.rmtree(stale, ignore_errors=True)
     image = load_volume(subject.scan)
-    result = fatmap(image, params=params)
-    write_fatmap(result, folder, image=image, inputs=[subject.scan],
-                 command=["mri-anatomy", "batch"], title=f"sub-{subject.subject}")
+    if subject.labels:  # refused before the work, when they cannot be this scan's
+        from .validate import check_overlap
+
+        check_overlap(load_labels(subject.labels), image, subject.labels, subject.scan)
+    command = ["mri-anatomy", "batch"]
+    if params.transfer is None:
+        result = fatmap(image, params=params.fatmap)
+        write_fatmap(result, folder, image=image, inputs=[subject.scan], command=command,
+                     title=f"sub-{subject.subject}")
+        return
+    from .transfer import transfer
+
+    reference = _reference(params.reference)
+    result = fatmap(image, params=params.fatmap, reference=reference)
+    write_fatmap(result, folder, image=image, inputs=[subject.scan], command=command,
+                 title=f"sub-{subject.subject}")
+    moved = transfer(reference, result.registration, result.fatmap, params.transfer)
+    write_transfer(reference, moved, folder / "transfer", image=image, fat=result,
+                   params=_transfer_params(params), inputs=[subject.scan], command=command)
+    if validate:
+        from .validate import validate_result
+
+        validate_result(folder / "transfer", subject.labels, params.name_map,
+                        folder / "validation", image_path=subject.scan, command=command)
 
 
 def _stats_row(folder: Path) -> dict:
@@ -194,7 +295,25 @@ def _stats_row(folder: Path) -> dict:
     for group in ("by_side", "by_height"):
         for name, st in s.get(group, {}).items():
             out[f"{name}_median_mm"] = st.get("median_mm")
+    if "registration" in s:
+        out["registration_mm"] = _round(s["registration"].get("mean_distance_mm"))
+    record = folder / "transfer" / "transfer.json"
+    if record.exists():
+        d = json.loads(record.read_text())["diagnostics"]
+        fold = d.get("foldovers", {})
+        out["foldover_voxels"] = fold.get("nonpositive_voxels")
+        out["jacobian_min"] = _round(fold.get("jacobian_min"))
+        out["structures_outside_skin"] = len(d.get("structures_outside_skin", {}))
+    record = folder / "validation" / "metrics.json"
+    if record.exists():
+        m = json.loads(record.read_text())
+        out["mean_dice"] = _round(m.get("mean", {}).get("dice"))
+        out["mean_assd_mm"] = _round(m.get("mean", {}).get("assd_mm"))
     return out
+
+
+def _round(value, digits: int = 3):
+    return None if value is None else round(float(value), digits)
 
 
 # =============================================================================================
@@ -232,9 +351,7 @@ def run_batch(input_path: str | os.PathLike, out_dir: str | os.PathLike, params=
     cluster, writing the derivatives and the summary; returns the summary rows."""
     from distributed import Client, LocalCluster, as_completed
 
-    from .pipeline import FatmapParams
-
-    params = params or FatmapParams()
+    params = params if isinstance(params, BatchParams) else BatchParams(fatmap=params)
     subjects = read_cohort(input_path)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

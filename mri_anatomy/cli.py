@@ -147,8 +147,18 @@ def _parser() -> argparse.ArgumentParser:
     ba.add_argument("--scheduler", help="address of a running dask scheduler (default: a "
                                         "local cluster)")
     ba.add_argument("--workers", type=int, default=2, help="local cluster workers (default 2)")
-    ba.add_argument("--config", help="YAML with segment: (SegmentParams) and forest: "
-                                     "(ForestParams) sections")
+    ba.add_argument("--config", help="YAML with segment: (SegmentParams), forest: "
+                                     "(ForestParams), register:, fatmap: (texture_size) and "
+                                     "transfer: sections")
+    ba.add_argument("--transfer", action="store_true",
+                    help="also register the reference and transfer its anatomy into every "
+                         "subject (sub-XX/anat/transfer/)")
+    ba.add_argument("--reference", default="phantom",
+                    help="the reference for --transfer: 'phantom' (built in) or a reference "
+                         "folder or config")
+    ba.add_argument("--map", dest="name_map",
+                    help="with --transfer: a name map (as for validate) to compare each "
+                         "transfer with the subject's labels (the manifest's labels column)")
     ba.add_argument("--force", action="store_true", help="redo subjects already complete")
     return parser
 
@@ -341,21 +351,36 @@ def _fat_edit(args, argv) -> int:
 
 
 def _batch(args, argv) -> int:
-    from .batch import run_batch
+    from .batch import BatchParams, run_batch
     from .config import load_config, section_to
     from .pipeline import FatmapParams
     from .segment import SegmentParams
     from .thickness import ForestParams
+    from .transfer import TransferParams
 
     if args.workers < 1:
         raise ValueError(f"--workers must be at least 1, got {args.workers}")
-    config = load_config(args.config, sections=("segment", "forest")) if args.config else {}
+    if args.name_map and not args.transfer:
+        raise ValueError("--map compares transfers with labels: it needs --transfer")
+    config = load_config(args.config, sections=("segment", "forest", "register", "fatmap",
+                                                "transfer")) if args.config else {}
     source = args.config or "batch"
-    params = FatmapParams(
+    extra = set(config.get("fatmap", {})) - {"texture_size"}
+    if extra:
+        raise InputError(source, f"fatmap: unknown keys {sorted(extra)} (known: texture_size)")
+    fatmap = FatmapParams(
+        texture_size=int(config.get("fatmap", {}).get("texture_size", 512)),
         segment=section_to(SegmentParams, dict(config.get("segment", {})), source=source,
                            section="segment"),
         forest=section_to(ForestParams, dict(config.get("forest", {})), source=source,
-                          section="forest"))
+                          section="forest"),
+        register=_register_params(config, args))
+    transfer = section_to(TransferParams, dict(config.get("transfer", {})), source=source,
+                          section="transfer") if args.transfer else None
+    if args.name_map:  # a bad map is refused now, not once per subject
+        load_config(args.name_map, sections=("structures", "labels"))
+    params = BatchParams(fatmap, transfer, reference=args.reference,
+                         name_map=str(Path(args.name_map).resolve()) if args.name_map else None)
     rows = run_batch(args.input, args.out, params, scheduler=args.scheduler,
                      workers=args.workers, force=args.force)
     failed = [r for r in rows if r["status"] == "failed"]

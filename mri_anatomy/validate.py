@@ -44,7 +44,7 @@ from .viz.slices import (VIEWS, display_window, draw_label_contours, make_plane,
                          plot_slice)
 from .volume import LabelVolume, Volume
 
-__all__ = ["compare_labels", "load_name_map", "mesh_section", "per_slice_metrics",
+__all__ = ["check_overlap", "compare_labels", "load_name_map", "mesh_section", "per_slice_metrics",
            "plot_montage", "plot_overlay", "plot_per_slice", "slice_viewer", "validate_result"]
 
 _FIXED = {"axial": 2, "coronal": 1, "sagittal": 0}
@@ -345,6 +345,30 @@ def _fmt(v) -> str:
         (f"{v:.3f}" if isinstance(v, float) else str(v))
 
 
+def check_overlap(labels: LabelVolume, image: Volume, labels_source, image_source, *,
+                  min_share: float = 0.5) -> float:
+    """Refuse labels that cannot be this image's: their grids may differ (voxel size,
+    orientation, crop: everything here compares in world coordinates), but at least
+    ``min_share`` of the labelled voxels must lie within the image's field of view. Returns
+    that share; raises :class:`InputError` naming both files."""
+    flat = np.flatnonzero(labels.data)
+    if not flat.size:
+        raise InputError(labels_source, "holds no labelled voxel")
+    flat = flat[:: max(1, flat.size // 200_000)]
+    ijk = np.column_stack(np.unravel_index(flat, labels.shape)).astype(float)
+    world = ijk @ labels.affine[:3, :3].T + labels.affine[:3, 3]
+    inv = np.linalg.inv(image.affine)
+    inside = np.all(np.abs(world @ inv[:3, :3].T + inv[:3, 3] - (np.asarray(image.shape[:3])
+                                                                 - 1) / 2)
+                    <= np.asarray(image.shape[:3]) / 2, axis=1)
+    share = float(inside.mean())
+    if share < min_share:
+        raise InputError(labels_source, f"only {100 * share:.0f}% of its labelled voxels lie "
+                                        f"in the field of view of {image_source}: labels of "
+                                        f"another scan, or another coordinate frame?")
+    return share
+
+
 def validate_result(result_dir: str | os.PathLike, labels_path: str | os.PathLike,
                     map_path: str | os.PathLike, out_dir: str | os.PathLike, *,
                     image_path: str | os.PathLike | None = None,
@@ -394,8 +418,10 @@ def validate_result(result_dir: str | os.PathLike, labels_path: str | os.PathLik
         if c and Path(c).exists():
             try:
                 image = load_volume(c)
+                check_overlap(labels, image, labels_path, c)
                 break
             except InputError:
+                image = None
                 if image_path:
                     raise
     backdrop = image if image is not None and image.data.ndim == 3 else \

@@ -118,3 +118,70 @@ def test_real_scans_in_a_manifest(tmp_path):
     assert rows["ctabdomen"]["status"] == rows["mrlumbar"]["status"] == "ok"
     assert 2.0 < float(rows["mrlumbar"]["median_mm"]) < 60.0
     assert (out / "sub-ctabdomen" / "anat" / "thickness_mm.nii.gz").exists()
+
+
+def test_batch_transfers_and_validates_against_labels_on_another_grid(tmp_path):
+    """--transfer with a manifest's labels: each subject's transfer is compared with labels
+    stored on another grid (LPS, twice the slice spacing, cropped) as with the scan's own;
+    labels of another place fail their subject, naming the file."""
+    import numpy as np
+
+    from mri_anatomy.io import load_labels, save_labels
+    from mri_anatomy.reference import phantom_reference
+    from mri_anatomy.validate import validate_result
+    from mri_anatomy.volume import LabelVolume, reorient
+
+    names = ["vertebrae_L3", "vertebrae_L4", "kidney_left", "kidney_right"]
+    ref_dir = phantom_reference(structures=names, step_mm=3.0).save(tmp_path / "reference")
+    rows = ["subject,scan,contrast,labels"]
+    for i, preset in enumerate(("gynoid", "obese", "android"), start=1):
+        subject = make_subject(PhantomParams.preset(preset, arms=False),
+                               ScanParams(contrast="ct", shape=(110, 80, 40),
+                                          spacing_mm=(4.0, 4.0, 4.0), region="abdomen", seed=i))
+        save_volume(subject.image, tmp_path / f"s{i}.nii.gz")
+        save_labels(subject.labels, tmp_path / f"s{i}_same.nii.gz")
+        other = reorient(subject.labels, "LPS")
+        affine = other.affine @ np.diag([1.0, 1.0, 2.0, 1.0])
+        affine[:3, 3] = other.affine[:3, :3] @ [5, 5, 0] + other.affine[:3, 3]
+        other = LabelVolume(other.data[5:-5, 5:-5, ::2], affine, other.names)
+        if i == 3:  # someone else's labels: a metre away
+            other = LabelVolume(other.data, other.affine + np.diag([0, 0, 0, 0])
+                                + np.pad(np.array([[0], [0], [1000.0]]), ((0, 1), (3, 0))),
+                                other.names)
+        save_labels(other, tmp_path / f"s{i}_labels.nii.gz")
+        rows.append(f"{i:02d},s{i}.nii.gz,ct,s{i}_labels.nii.gz")
+    manifest = tmp_path / "cohort.csv"
+    manifest.write_text("\n".join(rows) + "\n")
+    name_map = tmp_path / "map.yaml"
+    name_map.write_text("structures:\n" + "".join(f"  {n}: [{n}]\n" for n in names))
+    config = tmp_path / "c.yaml"
+    config.write_text("register:\n  init: identity\nfatmap:\n  texture_size: 128\n"
+                      "transfer:\n  grid_mm: 5.0\n")
+    out = tmp_path / "derivatives"
+    args = ["batch", str(manifest), "--out", str(out), "--workers", "2", "--transfer",
+            "--reference", str(ref_dir), "--map", str(name_map), "--config", str(config)]
+    assert main(args) == 1
+    rows = summary(out)
+    assert rows["03"]["status"] == "failed" and "s3_labels.nii.gz" in rows["03"]["error"] \
+        and "field of view" in rows["03"]["error"]
+    assert not (out / "sub-03" / "anat" / "transfer" / "transfer.json").exists()
+    for s in ("01", "02"):
+        row = rows[s]
+        assert row["status"] == "ok", row["error"]
+        assert int(row["foldover_voxels"]) == 0 and float(row["registration_mm"]) < 3.0
+        assert float(row["mean_dice"]) > 0.5 and float(row["mean_assd_mm"]) < 8.0
+        folder = out / f"sub-{s}" / "anat"
+        # the same transfer against the labels on the scan's own grid: the same figures
+        same = validate_result(folder / "transfer", tmp_path / f"s{int(s)}_same.nii.gz",
+                               name_map, tmp_path / f"v{s}")
+        mean = json.loads(same["record"].read_text())["mean"]
+        assert abs(mean["dice"] - float(row["mean_dice"])) < 0.05
+        assert abs(mean["assd_mm"] - float(row["mean_assd_mm"])) < 1.0
+        assert load_labels(tmp_path / f"s{int(s)}_labels.nii.gz").shape != (110, 80, 40)
+    # a rerun skips the two complete subjects (fat map, transfer and validation recorded)
+    stamp = (out / "sub-01" / "anat" / "transfer" / "transfer.json").stat().st_mtime_ns
+    assert main(args) == 1
+    rows = summary(out)
+    assert rows["01"]["status"] == rows["02"]["status"] == "skipped"
+    assert (out / "sub-01" / "anat" / "transfer" / "transfer.json").stat().st_mtime_ns == stamp
+    assert main(["batch", str(manifest), "--out", str(out), "--map", str(name_map)]) == 2
