@@ -118,6 +118,11 @@ def main(argv=None) -> None:
           f"({', '.join(f'{k} {v:.0f} s' for k, v in summary.get('timings', {}).items())})")
     print(f"peak resident memory of the fat map: {peak:.0f} MB = {peak / 1024:.2f} GB "
           f"({peak * 2 ** 20 / voxels:.0f} B/voxel; {peak / scan_mb:.1f}x the float32 scan)")
+    from mri_anatomy.pipeline import check_fatmap_memory
+
+    estimate = check_fatmap_memory(shape, "scan", limit_bytes=2 ** 62) / 2 ** 20
+    print(f"the commands' up-front estimate (pipeline.check_fatmap_memory): {estimate:.0f} MB "
+          f"({estimate / peak:.2f}x the measured peak)")
     print("stage peaks (MB, sampled):")
     for name, mb in stages[:12]:
         print(f"  {mb:8.0f}  {name}")

@@ -255,11 +255,12 @@ def _one_subject(subject: BatchSubject, folder: Path, params: BatchParams, *,
     import shutil
 
     from .io import load_labels, load_volume
-    from .pipeline import fatmap, write_fatmap, write_transfer
+    from .pipeline import check_fatmap_memory, fatmap, write_fatmap, write_transfer
 
     for stale in folder.rglob(".partial-*"):   # what a killed run left half-written
         shutil.rmtree(stale, ignore_errors=True)
     image = load_volume(subject.scan)
+    check_fatmap_memory(image.shape, subject.scan)
     if subject.labels:  # refused before the work, when they cannot be this scan's
         from .validate import check_overlap
 

@@ -185,8 +185,8 @@ def _transfer(args, argv) -> int:
     from .fatmap import load_fatmap
     from .io import SURFACE_SUFFIXES, load_surface, load_volume
     from .io._atomic import suffix_of
-    from .pipeline import (FatmapParams, TransferPipelineParams, fatmap, resolve_reference,
-                           write_transfer)
+    from .pipeline import (FatmapParams, TransferPipelineParams, check_fatmap_memory, fatmap,
+                           resolve_reference, write_transfer)
     from .register import register_skin
     from .segment import SegmentParams
     from .transfer import TransferParams, transfer
@@ -217,6 +217,7 @@ def _transfer(args, argv) -> int:
         image, fat = None, None
     else:
         image = load_volume(target)
+        check_fatmap_memory(image.shape, target)
         if "grid_mm" not in config.get("transfer", {}):
             # the fields need no finer grid than the scan's voxels
             import dataclasses
@@ -251,7 +252,7 @@ def _transfer(args, argv) -> int:
 
 def _fatmap(args, argv) -> int:
     from .io import load_volume
-    from .pipeline import FatmapParams, fatmap, write_fatmap
+    from .pipeline import FatmapParams, check_fatmap_memory, fatmap, write_fatmap
     from .segment import SegmentParams
 
     from .config import load_config
@@ -266,6 +267,7 @@ def _fatmap(args, argv) -> int:
                                                 bias_correction=args.bias_correction),
                           register=register, texture_size=int(size))
     image = load_volume(args.scan, volume=args.volume)
+    check_fatmap_memory(image.shape, args.scan)
     reference = resolve_reference(args.reference) if args.reference else None
     inputs = [args.scan]
     if args.contrast == "dixon":

@@ -29,7 +29,7 @@ from .thickness import ForestParams, ThicknessForest, thickness_forest
 from .transfer import TransferParams
 from .volume import LabelVolume, Volume
 
-__all__ = ["FatmapParams", "FatmapResult", "fatmap", "resolve_reference", "thickness_summary",
+__all__ = ["FatmapParams", "FatmapResult", "check_fatmap_memory", "fatmap", "resolve_reference", "thickness_summary",
            "write_fatmap"]
 
 FATMAP_DONE = "fatmap.json"
@@ -61,6 +61,43 @@ class FatmapResult:
     fatmap: FatMap | None = None
     reference_name: str | None = None
     skin: Surface | None = None
+
+
+#: peak resident memory of the fat map per voxel of the scan, with the registration and the
+#: (u,v) bake (``benchmarks/bench_memory.py``: 28 B/voxel on a 512x512x400 whole-body scan, 2.8
+#: GB), with a margin; plus what the interpreter and the libraries hold
+FATMAP_BYTES_PER_VOXEL = 34
+FATMAP_BASE_BYTES = 600 * 2 ** 20
+
+
+def check_fatmap_memory(shape, source, *, limit_bytes: int | None = None) -> int:
+    """Refuse up front a scan whose fat map would not fit in memory (``limit_bytes``; default
+    80 % of this machine's, or of a dask worker's limit when run as a task), instead of
+    being killed part way. Returns the estimate (bytes); raises InputError naming ``source``."""
+    from .errors import InputError
+    from .io._volumes import _memory_bytes
+
+    voxels = float(np.prod([int(n) for n in shape[:3]], dtype=np.float64))
+    need = int(FATMAP_BASE_BYTES + FATMAP_BYTES_PER_VOXEL * voxels)
+    where = "this machine"
+    if limit_bytes is None:
+        try:
+            from distributed import get_worker
+
+            worker_limit = get_worker().memory_manager.memory_limit
+        except (ImportError, ValueError, AttributeError):
+            worker_limit = None
+        if worker_limit:
+            limit_bytes, where = int(0.8 * worker_limit), "this dask worker"
+        else:
+            total = _memory_bytes()
+            limit_bytes = int(0.8 * total) if total else None
+    if limit_bytes and need > limit_bytes:
+        raise InputError(source, f"a fat map of its {'x'.join(str(int(n)) for n in shape[:3])} "
+                                 f"voxels needs about {need / 2 ** 30:.1f} GiB, more than "
+                                 f"{where} allows ({limit_bytes / 2 ** 30:.1f} GiB); crop it "
+                                 f"or resample it to coarser voxels")
+    return need
 
 
 def fatmap(image: Volume | Mapping[str, Volume], *, params: FatmapParams = FatmapParams(),

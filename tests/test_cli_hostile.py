@@ -56,3 +56,26 @@ def test_hostile_input_gives_a_clear_error(junk, capsys, command):
     for record in ("fatmap.json", "transfer.json", "metrics.json", "fat_edit.json",
                    "summary.tsv"):
         assert not (out / record).exists()
+
+
+@pytest.mark.parametrize("command", ["fatmap", "transfer"])
+def test_a_scan_too_large_for_memory_is_refused_up_front(tmp_path, capsys, monkeypatch, command):
+    """The fat map's memory is estimated from the scan's size before any work (on a machine
+    given 600 MiB here), and the scan named; nothing is written."""
+    import mri_anatomy.io._volumes as volumes
+    from mri_anatomy.io import save_volume
+    from mri_anatomy.pipeline import FATMAP_BYTES_PER_VOXEL, check_fatmap_memory
+    from mri_anatomy.volume import Volume
+
+    scan = tmp_path / "big.nii"
+    save_volume(Volume(np.zeros((64, 64, 64), np.float32), np.eye(4)), scan)
+    monkeypatch.setattr(volumes, "_memory_bytes", lambda: 600 * 2 ** 20)
+    out = tmp_path / "out"
+    assert main([command, str(scan), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "big.nii: a fat map of its 64x64x64 voxels needs about" in err and "GiB" in err
+    assert not out.exists() or not any(out.iterdir())
+    # the estimate grows with the voxels, and a limit above it lets the scan through
+    need = check_fatmap_memory((64, 64, 64), "x", limit_bytes=2 ** 40)
+    assert check_fatmap_memory((128, 64, 64), "x", limit_bytes=2 ** 40) - need == \
+        FATMAP_BYTES_PER_VOXEL * 64 ** 3
