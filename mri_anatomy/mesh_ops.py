@@ -246,38 +246,46 @@ def _point_triangle(p: NDArray, tri: NDArray) -> tuple[NDArray, NDArray]:
     vb = d5 * d2 - d1 * d6
     vc = d1 * d4 - d3 * d2
     eps = 1e-30
-    # inside the face
+
+    def ratio(num, den):
+        return num / np.where(np.abs(den) > eps, den, eps)
+
+    # the point as a + v ab + w ac: inside the face, then the edge regions, then the vertex
+    # regions (later assignments win, as in Ericson's order)
     denom = va + vb + vc
-    v = vb / np.where(np.abs(denom) > eps, denom, eps)
-    w = vc / np.where(np.abs(denom) > eps, denom, eps)
-    bary = np.stack([1 - v - w, v, w], -1)
-    # edge regions, then vertex regions (later assignments win, as in Ericson's order)
-    t_ab = d1 / np.where(np.abs(d1 - d3) > eps, d1 - d3, eps)
-    t_ac = d2 / np.where(np.abs(d2 - d6) > eps, d2 - d6, eps)
-    t_bc = (d4 - d3) / np.where(np.abs((d4 - d3) + (d5 - d6)) > eps, (d4 - d3) + (d5 - d6), eps)
-    regions = [
-        ((vc <= 0) & (d1 >= 0) & (d3 <= 0), np.stack([1 - t_ab, t_ab, 0 * t_ab], -1)),
-        ((vb <= 0) & (d2 >= 0) & (d6 <= 0), np.stack([1 - t_ac, 0 * t_ac, t_ac], -1)),
-        ((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0), np.stack([0 * t_bc, 1 - t_bc, t_bc], -1)),
-        ((d1 <= 0) & (d2 <= 0), np.broadcast_to([1.0, 0, 0], bary.shape)),
-        ((d3 >= 0) & (d4 <= d3), np.broadcast_to([0, 1.0, 0], bary.shape)),
-        ((d6 >= 0) & (d5 <= d6), np.broadcast_to([0, 0, 1.0], bary.shape)),
-    ]
-    for cond, value in regions:
-        bary = np.where(cond[..., None], value, bary)
-    point = (bary[..., :, None] * tri).sum(-2)
-    return point, bary
+    v, w = ratio(vb, denom), ratio(vc, denom)
+    t_ab, t_ac = ratio(d1, d1 - d3), ratio(d2, d2 - d6)
+    t_bc = ratio(d4 - d3, (d4 - d3) + (d5 - d6))
+    zero, one = np.zeros_like(v), np.ones_like(v)
+    for cond, vv, ww in (((vc <= 0) & (d1 >= 0) & (d3 <= 0), t_ab, zero),
+                         ((vb <= 0) & (d2 >= 0) & (d6 <= 0), zero, t_ac),
+                         ((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0), 1 - t_bc, t_bc),
+                         ((d1 <= 0) & (d2 <= 0), zero, zero),
+                         ((d3 >= 0) & (d4 <= d3), one, zero),
+                         ((d6 >= 0) & (d5 <= d6), zero, one)):
+        v = np.where(cond, vv, v)
+        w = np.where(cond, ww, w)
+    point = a + v[..., None] * ab + w[..., None] * ac
+    return point, np.stack([1 - v - w, v, w], -1)
 
 
 def surface_samples(surface: Surface, step_mm: float) -> tuple[NDArray, NDArray, NDArray]:
     """Points on every triangle no farther apart than about ``step_mm``: positions, their
-    triangle and barycentric weights."""
+    triangle and barycentric weights. A triangle whose edges are all shorter than the step is
+    sampled at its corners, and a vertex shared by such triangles once."""
     tri = surface.points_ras_mm[surface.faces]
     longest = np.max(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2), axis=1)
     subdiv = np.maximum(1, np.ceil(longest / step_mm)).astype(np.int64)
     pts, faces, barys = [], [], []
     for n in np.unique(subdiv):
         sel = np.flatnonzero(subdiv == n)
+        if n == 1:  # triangles smaller than the step: their corners, each vertex once
+            corners = surface.faces[sel].ravel()
+            vertex, first = np.unique(corners, return_index=True)
+            pts.append(surface.points_ras_mm[vertex])
+            faces.append(sel[first // 3])
+            barys.append(np.eye(3)[first % 3])
+            continue
         i, j = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
         keep = i + j <= n
         b = np.column_stack([i[keep], j[keep]]) / n

@@ -72,6 +72,9 @@ class RegisterParams:
         Subject points this close to an open border of its skin do not attract.
     affine_regularisation : float
         Pull of the global affine towards the similarity (0: free affine).
+    converged_mm : float
+        A global fit whose step moves the controls less than this (RMS) has converged: the
+        similarity steps give way to the affine ones, and those end.
     """
 
     init: str = "auto"
@@ -89,6 +92,7 @@ class RegisterParams:
     border_mm: float = 6.0
     affine_regularisation: float = 0.05
     search_scales: tuple = (0.88, 0.94, 1.0, 1.06, 1.12)
+    converged_mm: float = 0.05
 
     def __post_init__(self):
         if self.init not in INIT_METHODS:
@@ -108,6 +112,9 @@ class RegisterParams:
         for name in ("control_spacing_mm", "max_distance_mm", "border_mm"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive")
+        if not self.converged_mm >= 0:
+            raise ValueError(f"converged_mm must be >= 0 (0: run every step), got "
+                             f"{self.converged_mm!r}")
 
 
 # =============================================================================================
@@ -133,13 +140,8 @@ class SkinDeformation:
         y = _affine_apply(self.affine, points)
         if not len(self.centres):
             return y
-        out = np.empty_like(y)
-        for sl in _chunks(len(y)):  # (n, 24, 3, 3) rotations per chunk, not for every point
-            weights, idx = self._weights(y[sl])
-            moved = np.einsum("nkij,nj->nki", self.rotations[idx], y[sl]) + \
-                self.translations[idx]
-            out[sl] = np.einsum("nk,nkc->nc", weights, moved)
-        return out
+        blend = _blend_matrix(*self._weights(y), len(self.centres))
+        return _blended_apply(blend, self.rotations, self.translations, y)
 
     def rotate(self, points: NDArray, vectors: NDArray) -> NDArray:
         """Directions (normals) at ``points`` carried by the deformation, unit length."""
@@ -147,9 +149,8 @@ class SkinDeformation:
         v = np.asarray(vectors, float) @ np.linalg.inv(a)  # normals transform by A^-T
         y = _affine_apply(self.affine, points)
         if len(self.centres):
-            for sl in _chunks(len(y)):
-                weights, idx = self._weights(y[sl])
-                v[sl] = np.einsum("nk,nkij,nj->ni", weights, self.rotations[idx], v[sl])
+            blend = _blend_matrix(*self._weights(y), len(self.centres))
+            v = _blended_apply(blend, self.rotations, None, v)
         return v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
 
     def _weights(self, y: NDArray, k: int = 24) -> tuple[NDArray, NDArray]:
@@ -163,8 +164,24 @@ class SkinDeformation:
         return w / w.sum(1, keepdims=True), idx
 
 
-def _chunks(n: int, size: int = 20_000):
-    return (slice(i, i + size) for i in range(0, n, size))
+def _blend_matrix(weights: NDArray, idx: NDArray, n_clusters: int):
+    """The blend weights (N, K) of clusters ``idx`` (N, K) as a sparse (N, clusters) matrix."""
+    import scipy.sparse as sp
+
+    k = weights.shape[1]
+    return sp.csr_matrix((weights.ravel(), idx.ravel(), np.arange(0, len(weights) * k + 1, k)),
+                         shape=(len(weights), n_clusters))
+
+
+def _blended_apply(blend, rotations: NDArray, translations: NDArray | None,
+                   x: NDArray) -> NDArray:
+    """``sum_c w_c (R_c x + t_c)`` for each point: the blended rotation ``sum_c w_c R_c`` (one
+    sparse product) applied to ``x``, plus the blended translation."""
+    rot = np.asarray(blend @ rotations.reshape(len(rotations), 9)).reshape(-1, 3, 3)
+    out = np.einsum("nij,nj->ni", rot, x)
+    if translations is not None:
+        out += np.asarray(blend @ translations)
+    return out
 
 
 def _affine_apply(m: NDArray, points: NDArray) -> NDArray:
@@ -240,10 +257,11 @@ def _cluster_fit(rest: NDArray, target: NDArray, weight: NDArray, member: NDArra
     import scipy.sparse as sp
 
     wk = member_w * weight[:, None]
-    flat_c, flat_w = member.ravel(), wk.ravel()
-    pair = np.repeat(np.arange(len(rest)), member.shape[1])
-    # per-cluster weighted sums of per-pair values, as one sparse product
-    sums = sp.csr_matrix((flat_w, (flat_c, pair)), shape=(n_clusters, len(rest)))
+    # per-cluster weighted sums of per-pair values, as one sparse product (the pair x cluster
+    # matrix built row by row as it is stored, then read transposed)
+    k = member.shape[1]
+    sums = sp.csr_matrix((wk.ravel(), member.ravel(), np.arange(0, len(rest) * k + 1, k)),
+                         shape=(len(rest), n_clusters)).T
     tot = np.asarray(sums.sum(axis=1)).ravel()
     safe = np.maximum(tot, 1e-12)
 
@@ -486,7 +504,9 @@ def register_skin(reference, subject: Surface, params: RegisterParams | None = N
     hold = params.hold_axis if params.hold_axis is not None else method != "moments"
     m = init
     gate = params.max_distance_mm
-    for it in range(params.similarity_iterations + params.affine_iterations):
+    steps = ["similarity"] * params.similarity_iterations + ["affine"] * params.affine_iterations
+    it = 0
+    while it < len(steps):
         p = _affine_apply(m, x0)
         n = SkinDeformation(m).rotate(x0, n0)
         i, tgt, dist = _pairs(subj, p, n, params, gate)
@@ -494,12 +514,20 @@ def register_skin(reference, subject: Surface, params: RegisterParams | None = N
             break
         gate = _gate(dist, params, floor)
         w = np.ones(len(i))
-        if it < params.similarity_iterations:
+        if steps[it] == "similarity":
             m = _similarity(x0[i], tgt)
         else:
             m = _affine_fit(x0[i], tgt, w, m, params.affine_regularisation)
         if hold:
             m = _hold_axis(m, x0[i], tgt, w, superior, init)
+        # converged: the controls moved less than params.converged_mm (RMS); on to the next
+        # kind of fit
+        moved = np.sqrt(np.mean(np.sum((_affine_apply(m, x0) - p) ** 2, axis=1)))
+        if moved < params.converged_mm:
+            it = steps.index("affine") if steps[it] == "similarity" and "affine" in steps \
+                else len(steps)
+        else:
+            it += 1
     timings["global"] = time.perf_counter() - t0 - timings["init"]
 
     # --- shape matching with decreasing cluster radius ----------------------------------------
@@ -517,6 +545,7 @@ def register_skin(reference, subject: Surface, params: RegisterParams | None = N
         blend_w = member_w.copy()
         blend_w[blend_w.sum(1) <= 0, 0] = 1.0
         blend_w /= blend_w.sum(1, keepdims=True)
+        blend = _blend_matrix(blend_w, member, len(centres))
         for _ in range(params.iterations_per_radius):
             i, tgt, dist = _pairs(subj, p, n, params, gate)
             gate = _gate(dist, params, floor_sm)
@@ -530,9 +559,8 @@ def register_skin(reference, subject: Surface, params: RegisterParams | None = N
             m_rest, rot, m_tgt = _cluster_fit(rest, target, weight, mem, mem_w, len(centres))
             shift = m_tgt - np.einsum("cij,cj->ci", rot, m_rest)
             # the clusters act on the rest positions y0, whose weights are known
-            p = np.einsum("nk,nkc->nc", blend_w,
-                          np.einsum("nkij,nj->nki", rot[member], y0) + shift[member])
-            n = np.einsum("nk,nkij,nj->ni", blend_w, rot[member], ny0)
+            p = _blended_apply(blend, rot, shift, y0)
+            n = _blended_apply(blend, rot, None, ny0)
             n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
         deformation = SkinDeformation(m, centres, rot, shift, radius)
     timings["shape_matching"] = time.perf_counter() - t0 - timings["init"] - timings["global"]
