@@ -64,7 +64,8 @@ class HarmonicParams:
 @dataclass(frozen=True, repr=False)
 class HarmonicResult:
     """The filled values (the grid's shape, plus the components axis when given) and how the
-    solve went: iterations, the estimated error, the final relative residual, timings."""
+    solve went: iterations, the estimated error, the final relative residual, timings, and
+    the domain voxels no fixed voxel reaches (``unreached``: left as given)."""
 
     values: NDArray
     iterations: int
@@ -73,6 +74,7 @@ class HarmonicResult:
     unknowns: int
     levels: int
     seconds: dict = field(default_factory=dict)
+    unreached: int = 0
 
     def __repr__(self) -> str:
         return (f"HarmonicResult({self.unknowns} unknowns, {self.iterations} iterations, "
@@ -232,6 +234,20 @@ def harmonic_fill(values: NDArray, fixed: NDArray[np.bool_], domain: NDArray[np.
     unknown = domain & ~fixed
     if not fixed.any():
         raise ValueError("no fixed voxels: a harmonic fill needs boundary values")
+    # a piece of the domain that touches no fixed voxel has no harmonic value (its system is
+    # singular): it keeps the values given, and is counted
+    from scipy import ndimage
+
+    pieces, _ = ndimage.label(unknown | fixed)  # face neighbours, as the Laplacian couples
+    reached = np.zeros(int(pieces.max()) + 1, dtype=bool)
+    reached[np.unique(pieces[fixed])] = True
+    reached[0] = False
+    cut_off = unknown & ~reached[pieces]
+    del pieces
+    unreached = int(cut_off.sum())
+    if unreached:
+        unknown &= ~cut_off
+    del cut_off
     a, idx, boundary = laplacian(unknown, unknown | fixed, spacing)
     n = len(idx)
     flat = values.reshape(-1, comps)
@@ -281,4 +297,4 @@ def harmonic_fill(values: NDArray, fixed: NDArray[np.bool_], domain: NDArray[np.
     t_end = time.perf_counter()
     return HarmonicResult(out, it, estimate, float(history[-1] / norm_b), n, hier.levels,
                           {"setup": t_setup - t0, "hierarchy": t_hier - t_setup,
-                           "solve": t_end - t_hier})
+                           "solve": t_end - t_hier}, unreached)

@@ -294,6 +294,7 @@ def skin_field(reference: ReferenceAnatomy, eroded_target: Surface, params: Tran
     fld = DisplacementField(Volume(values_all.astype(np.float32), grid.affine), domain)
     report = {"unknowns": res.unknowns, "iterations": res.iterations,
               "error_estimate_mm": res.error_estimate, "seconds": sum(res.seconds.values()),
+              "unreached_voxels": res.unreached,
               "grid_shape": list(grid.shape), "grid_mm": params.grid_mm,
               "fixed_voxels": int(fixed.sum()), "domain_voxels": int(domain.sum())}
     return fld, report, (grid, fixed & domain, fixed_values, domain)
@@ -425,7 +426,8 @@ def final_field(reference: ReferenceAnatomy, skin_grid: tuple, bone_affines: dic
     res = harmonic_fill(values, fixed, domain, (params.grid_mm,) * 3, params=params.harmonic,
                         initial=None if initial is None else initial.displacement.data)
     report = {"unknowns": res.unknowns, "iterations": res.iterations,
-              "error_estimate_mm": res.error_estimate, "seconds": sum(res.seconds.values())}
+              "error_estimate_mm": res.error_estimate, "seconds": sum(res.seconds.values()),
+              "unreached_voxels": res.unreached}
     filled, repair = _release_folds(res.values, values, fixed, domain, grid, params)
     report["repair"] = repair
     fld = DisplacementField(Volume(_extend(filled, domain).astype(np.float32), grid.affine),

@@ -66,3 +66,27 @@ def test_bad_input():
         harmonic_fill(np.zeros(shape), _box(shape), np.ones(shape, bool), (1, 0, 1))
     with pytest.raises(ValueError, match="grid"):
         harmonic_fill(np.zeros((8, 8, 9)), _box(shape), np.ones(shape, bool), (1, 1, 1))
+
+
+def test_a_piece_of_the_domain_no_fixed_voxel_reaches_is_left_as_given():
+    """Such a piece has no harmonic value (its system is singular): it keeps the values it
+    was given and is counted, and the rest is solved as without it."""
+    from mri_anatomy.interpolate import harmonic_fill
+
+    shape = (12, 10, 8)
+    fixed = np.zeros(shape, bool)
+    fixed[0] = True
+    values = np.zeros(shape)
+    values[0] = 5.0
+    domain = np.zeros(shape, bool)
+    domain[:6] = True
+    alone = np.zeros(shape, bool)
+    alone[9:11, 4:6, 3:5] = True   # 8 voxels, two voxels away from the rest
+    alone[11, 0, 0] = True         # and an isolated one
+    values[alone] = -7.0
+    with_piece = harmonic_fill(values, fixed, domain | alone, (1.0, 1.0, 1.0))
+    without = harmonic_fill(values, fixed, domain, (1.0, 1.0, 1.0))
+    assert with_piece.unreached == 9 and without.unreached == 0
+    assert np.all(with_piece.values[alone] == -7.0)
+    np.testing.assert_allclose(with_piece.values[domain], without.values[domain], atol=1e-6)
+    np.testing.assert_allclose(with_piece.values[domain], 5.0, atol=0.01)
