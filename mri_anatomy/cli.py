@@ -70,7 +70,7 @@ def _parser() -> argparse.ArgumentParser:
     ph.add_argument("--spacing", type=_triple(float),
                     help="voxel size in mm, e.g. 1,1,3 (default: fit the region to the shape)")
     ph.add_argument("--region", help="field of view: whole, trunk (default), thorax, abdomen, "
-                                     "pelvis, lumbar, head")
+                                     "pelvis, lumbar, thighs, head")
     ph.add_argument("--axcodes", help="voxel axis directions (default RAS)")
     ph.add_argument("--noise", type=float, help="noise level (default 0.02)")
     ph.add_argument("--bias", type=float, help="MRI bias field amplitude (default 0.2)")
