@@ -26,25 +26,33 @@ def mean_surface_distance(a, b) -> float:
                   + closest_points(a, b.points_ras_mm).distance.mean())
 
 
-@pytest.fixture(scope="module")
-def case():
-    reference = phantom_reference(structures=BONES + ORGANS)
-    params = PhantomParams.preset("gynoid", arms=False, shift_mm=(10.0, -5.0, 15.0))
-    subject = make_subject(params, ScanParams(contrast="t1", shape=(200, 140, 160),
-                                              spacing_mm=(VOXEL,) * 3, region="abdomen"))
+def phantom_case(names, *, shape, voxel, region, landmarks=LANDMARKS,
+                 shift_mm=(10.0, -5.0, 15.0), preset="gynoid"):
+    """A phantom subject (``preset``, moved by ``shift_mm``) scanned over ``region``, the
+    lean reference's ``names`` transferred into it with and without the per-bone fit, from a
+    landmark start: (reference, subject, registration, result, plain, true meshes)."""
+    reference = phantom_reference(structures=list(names))
+    params = PhantomParams.preset(preset, arms=False, shift_mm=shift_mm)
+    subject = make_subject(params, ScanParams(contrast="t1", shape=shape,
+                                              spacing_mm=(voxel,) * 3, region=region))
     skin = mask_surface(subject.labels.data > 0, subject.affine)
     ref_marks = PhantomBody(PhantomParams()).landmarks()
     marks = subject.body.landmarks()
     reg = register_skin(reference, skin, RegisterParams(
-        init="landmarks", landmarks_reference=tuple(tuple(ref_marks[n]) for n in LANDMARKS),
-        landmarks_subject=tuple(tuple(marks[n]) for n in LANDMARKS)))
+        init="landmarks", landmarks_reference=tuple(tuple(ref_marks[n]) for n in landmarks),
+        landmarks_subject=tuple(tuple(marks[n]) for n in landmarks)))
     forest = thickness_forest(subject.tissue_labels())
     uv = correspondence(reg, forest.skin_points_ras()).uv
     fatmap = bake_fatmap(uv, forest.thickness_mm, reference=reference.name)
     result = transfer(reference, reg, fatmap)
     plain = transfer(reference, reg, fatmap, TransferParams(register_bones=False))
-    truth = {name: structure_mesh(subject.body, name, step_mm=VOXEL) for name in BONES + ORGANS}
+    truth = {name: structure_mesh(subject.body, name, step_mm=voxel) for name in names}
     return reference, subject, reg, result, plain, truth
+
+
+@pytest.fixture(scope="module")
+def case():
+    return phantom_case(BONES + ORGANS, shape=(200, 140, 160), voxel=VOXEL, region="abdomen")
 
 
 def test_every_structure_is_transferred_inside_the_body_without_foldovers(case):

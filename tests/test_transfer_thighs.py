@@ -7,16 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mri_anatomy.fatmap import bake_fatmap
-from mri_anatomy.mesh_ops import mask_surface
-from mri_anatomy.phantom import PhantomBody, PhantomParams, ScanParams, make_subject
-from mri_anatomy.phantom import structure_mesh
-from mri_anatomy.reference import phantom_reference
-from mri_anatomy.register import RegisterParams, correspondence, register_skin
-from mri_anatomy.thickness import thickness_forest
-from mri_anatomy.transfer import TransferParams, transfer
-
-from .test_transfer import mean_surface_distance
+from .test_transfer import mean_surface_distance, phantom_case
 
 VOXEL = 3.0
 BONES = ["femur_left", "femur_right", "hip_left", "hip_right"]
@@ -55,22 +46,9 @@ def test_shaft_bending_of_a_straight_cylinder_is_zero_and_of_a_bent_one_is_not()
 
 @pytest.fixture(scope="module")
 def thighs():
-    reference = phantom_reference(structures=BONES)
-    params = PhantomParams.preset("gynoid", arms=False, shift_mm=(6.0, -4.0, 10.0))
-    subject = make_subject(params, ScanParams(contrast="t1", shape=(150, 100, 180),
-                                              spacing_mm=(VOXEL,) * 3, region="thighs"))
-    skin = mask_surface(subject.labels.data > 0, subject.affine)
-    ref_marks = PhantomBody(PhantomParams()).landmarks()
-    marks = subject.body.landmarks()
-    reg = register_skin(reference, skin, RegisterParams(
-        init="landmarks", landmarks_reference=tuple(tuple(ref_marks[n]) for n in LANDMARKS),
-        landmarks_subject=tuple(tuple(marks[n]) for n in LANDMARKS)))
-    forest = thickness_forest(subject.tissue_labels())
-    uv = correspondence(reg, forest.skin_points_ras()).uv
-    fatmap = bake_fatmap(uv, forest.thickness_mm, reference=reference.name)
-    result = transfer(reference, reg, fatmap)
-    plain = transfer(reference, reg, fatmap, TransferParams(register_bones=False))
-    truth = {name: structure_mesh(subject.body, name, step_mm=VOXEL) for name in BONES}
+    reference, _, _, result, plain, truth = phantom_case(
+        BONES, shape=(150, 100, 180), voxel=VOXEL, region="thighs", landmarks=LANDMARKS,
+        shift_mm=(6.0, -4.0, 10.0))
     return reference, result, plain, truth
 
 
