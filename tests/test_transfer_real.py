@@ -97,7 +97,7 @@ def test_transfer_against_the_initial_alignment_on_pelvic_bones_organs_and_muscl
     # The initial alignment places the lumbar spine, sacrum and hips on landmarks taken from
     # the label map itself: for those bones it is close to the best a 4-point fit can do, and
     # the transfer, which sees only the skin and the fat, does not beat it on the mean of all
-    # sixteen (0.411 -> 0.401 here; the sacrum is moved 8 mm forward by the flattened back of
+    # sixteen (0.411 -> 0.400 here; the sacrum is moved 8 mm forward by the flattened back of
     # a subject lying on the table). It must beat it on the organs the landmarks did not place,
     # and keep the landmarked bones near where the landmarks put them.
     organs = [r for r in rows if r[0] in ORGANS]
