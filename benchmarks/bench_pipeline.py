@@ -31,6 +31,9 @@ def main(argv=None):
     parser.add_argument("--grids", nargs="+", default=["64,31,171:whole", "256,256,200:trunk"])
     parser.add_argument("--preset", default="gynoid")
     parser.add_argument("--mesh-step", type=float, default=3.0)
+    parser.add_argument("--repeat", type=int, default=1,
+                        help="run each subject this many times; prints every run, then the "
+                             "best and the median (this machine's timings vary by 10-20 %%)")
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
     reference = phantom_reference(structures=True, step_mm=args.mesh_step)
@@ -46,22 +49,26 @@ def main(argv=None):
         register = RegisterParams(init="landmarks",
                                   landmarks_reference=tuple(tuple(ref_marks[n]) for n in names),
                                   landmarks_subject=tuple(tuple(marks[n]) for n in names))
-        t0 = time.perf_counter()
-        fat = fatmap(subject.image, params=FatmapParams(segment=SegmentParams(contrast="t1"),
-                                                         register=register),
-                     reference=reference)
-        t1 = time.perf_counter()
-        result = transfer(reference, fat.registration, fat.fatmap,
-                          TransferParams(grid_mm=grid_for_spacing(subject.image.spacing)))
-        t2 = time.perf_counter()
-        stages = {**{k.replace("_s", ""): v for k, v in fat.timings.items()},
-                  **{k.replace("_s", ""): v for k, v in result.timings.items()}}
-        spacing = "x".join(f"{s:.1f}" for s in subject.image.spacing)
-        print(f"{'x'.join(map(str, shape))} ({spacing} mm, {region}): total {t2 - t0:.1f} s "
-              f"(fat map {t1 - t0:.1f} s, transfer {t2 - t1:.1f} s); "
-              + ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
-              + f"; Jacobian min {result.diagnostics['foldovers']['jacobian_min']:.2f}")
-
+        totals = []
+        for _ in range(max(1, args.repeat)):
+            t0 = time.perf_counter()
+            fat = fatmap(subject.image, params=FatmapParams(
+                segment=SegmentParams(contrast="t1"), register=register), reference=reference)
+            t1 = time.perf_counter()
+            result = transfer(reference, fat.registration, fat.fatmap,
+                              TransferParams(grid_mm=grid_for_spacing(subject.image.spacing)))
+            t2 = time.perf_counter()
+            totals.append(t2 - t0)
+            stages = {**{k.replace("_s", ""): v for k, v in fat.timings.items()},
+                      **{k.replace("_s", ""): v for k, v in result.timings.items()}}
+            spacing = "x".join(f"{s:.1f}" for s in subject.image.spacing)
+            print(f"{'x'.join(map(str, shape))} ({spacing} mm, {region}): total {t2 - t0:.1f} s "
+                  f"(fat map {t1 - t0:.1f} s, transfer {t2 - t1:.1f} s); "
+                  + ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
+                  + f"; Jacobian min {result.diagnostics['foldovers']['jacobian_min']:.2f}")
+        if len(totals) > 1:
+            print(f"{'x'.join(map(str, shape))}: best {min(totals):.1f} s, median "
+                  f"{sorted(totals)[len(totals) // 2]:.1f} s of {len(totals)} runs")
 
 if __name__ == "__main__":
     main()

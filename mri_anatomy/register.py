@@ -590,11 +590,9 @@ def _diagnostics(deformed: Surface, subj: _Subject, params: RegisterParams) -> d
     n_sub /= np.maximum(np.linalg.norm(n_sub, axis=1, keepdims=True), 1e-12)
     facing = np.einsum("nc,nc->n", n_ref, n_sub) > params.normal_cos
     overlap = ~tri_border & facing & (fwd.distance < params.max_distance_mm)
-    # subject to reference: every subject point off the border (a fixed sample of 50 000)
-    inner = np.flatnonzero(~subj.border)
-    if len(inner) > 50_000:
-        inner = np.sort(np.random.default_rng(0).choice(inner, 50_000, replace=False))
-    back = closest_points(deformed, subj.points[inner])
+    # subject to reference: the subject points off the border that the fit used (all of
+    # them, or a fixed sample of 25 000)
+    back = closest_points(deformed, subj.points[subj.samples])
     d_f = fwd.distance[overlap]
     overlap_all = np.zeros(len(pts), dtype=bool)
     overlap_all[near[overlap]] = True
