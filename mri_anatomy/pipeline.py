@@ -29,8 +29,8 @@ from .thickness import ForestParams, ThicknessForest, thickness_forest
 from .transfer import TransferParams
 from .volume import LabelVolume, Volume
 
-__all__ = ["FatmapParams", "FatmapResult", "check_fatmap_memory", "fatmap", "resolve_reference", "thickness_summary",
-           "write_fatmap"]
+__all__ = ["FatmapParams", "FatmapResult", "check_fatmap_memory", "fatmap", "resolve_reference",
+           "thickness_summary", "write_fatmap"]
 
 FATMAP_DONE = "fatmap.json"
 
