@@ -71,12 +71,17 @@ class BatchParams:
     name_map : str or None
         With ``transfer``: a name map (``mri-anatomy validate --map``) to compare the transfer
         with each subject's labels, for the subjects that have them.
+    grid_from_scan : bool
+        Interpolate each subject's fields on a grid of its scan's voxel size
+        (:func:`mri_anatomy.transfer.grid_for_spacing`), as the transfer command does, instead
+        of ``transfer.grid_mm``.
     """
 
     fatmap: object = None
     transfer: object = None
     reference: str = "phantom"
     name_map: str | None = None
+    grid_from_scan: bool = True
 
     def __post_init__(self):
         from .pipeline import FatmapParams
@@ -197,10 +202,29 @@ def _subject_params(subject: BatchSubject, params: BatchParams) -> BatchParams:
     return dataclasses.replace(params, fatmap=fatmap)
 
 
-def _transfer_params(params: BatchParams):
+def _transfer_params(params: BatchParams, grid_mm: float | None = None):
+    """The transfer command's parameters for a subject (its grid when it is known)."""
+    import dataclasses
+
     from .pipeline import TransferPipelineParams
 
-    return TransferPipelineParams(params.fatmap, params.transfer)
+    transfer = params.transfer
+    if grid_mm is not None:
+        transfer = dataclasses.replace(transfer, grid_mm=float(grid_mm))
+    return TransferPipelineParams(params.fatmap, transfer)
+
+
+def _transfer_recorded(record: Path, sha256: str, params: BatchParams) -> bool:
+    """Whether ``record`` is this subject's transfer with these parameters; with the grid
+    taken from the scan, the recorded grid stands for it (the same scan, the same grid)."""
+    grid = None
+    if params.grid_from_scan and record.exists():
+        try:
+            grid = json.loads(record.read_text())["provenance"]["parameters"]["transfer"][
+                "grid_mm"]
+        except (OSError, ValueError, KeyError, TypeError):
+            return False
+    return _recorded(record, [sha256], _transfer_params(params, grid))
 
 
 def run_subject(subject: BatchSubject, out_root: str, params, *, force: bool = False) -> dict:
@@ -221,8 +245,8 @@ def run_subject(subject: BatchSubject, out_root: str, params, *, force: bool = F
         validate = params.name_map is not None and subject.labels is not None
         done = not force and is_complete(folder, row["sha256"], params.fatmap)
         if params.transfer is not None:
-            done = done and _recorded(folder / "transfer" / "transfer.json", [row["sha256"]],
-                                      _transfer_params(params))
+            done = done and _transfer_recorded(folder / "transfer" / "transfer.json",
+                                               row["sha256"], params)
         if validate:
             done = done and _recorded(folder / "validation" / "metrics.json",
                                       [checksum(subject.labels), checksum(params.name_map)])
@@ -271,15 +295,17 @@ def _one_subject(subject: BatchSubject, folder: Path, params: BatchParams, *,
         write_fatmap(result, folder, image=image, inputs=[subject.scan], command=command,
                      title=f"sub-{subject.subject}")
         return
-    from .transfer import transfer
+    from .transfer import grid_for_spacing, transfer
 
     reference = _reference(params.reference)
     result = fatmap(image, params=params.fatmap, reference=reference)
     write_fatmap(result, folder, image=image, inputs=[subject.scan], command=command,
                  title=f"sub-{subject.subject}")
-    moved = transfer(reference, result.registration, result.fatmap, params.transfer)
+    these = _transfer_params(params, grid_for_spacing(image.spacing) if params.grid_from_scan
+                             else None)
+    moved = transfer(reference, result.registration, result.fatmap, these.transfer)
     write_transfer(reference, moved, folder / "transfer", image=image, fat=result,
-                   params=_transfer_params(params), inputs=[subject.scan], command=command)
+                   params=these, inputs=[subject.scan], command=command)
     if validate:
         from .validate import validate_result
 

@@ -382,7 +382,8 @@ def _batch(args, argv) -> int:
     if args.name_map:  # a bad map is refused now, not once per subject
         load_config(args.name_map, sections=("structures", "labels"))
     params = BatchParams(fatmap, transfer, reference=args.reference,
-                         name_map=str(Path(args.name_map).resolve()) if args.name_map else None)
+                         name_map=str(Path(args.name_map).resolve()) if args.name_map else None,
+                         grid_from_scan="grid_mm" not in config.get("transfer", {}))
     rows = run_batch(args.input, args.out, params, scheduler=args.scheduler,
                      workers=args.workers, force=args.force)
     failed = [r for r in rows if r["status"] == "failed"]

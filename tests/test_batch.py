@@ -178,6 +178,8 @@ def test_batch_transfers_and_validates_against_labels_on_another_grid(tmp_path):
         assert abs(mean["dice"] - float(row["mean_dice"])) < 0.05
         assert abs(mean["assd_mm"] - float(row["mean_assd_mm"])) < 1.0
         assert load_labels(tmp_path / f"s{int(s)}_labels.nii.gz").shape != (110, 80, 40)
+    record = json.loads((out / "sub-01" / "anat" / "transfer" / "transfer.json").read_text())
+    assert record["provenance"]["parameters"]["transfer"]["grid_mm"] == 5.0  # as configured
     # a rerun skips the two complete subjects (fat map, transfer and validation recorded)
     stamp = (out / "sub-01" / "anat" / "transfer" / "transfer.json").stat().st_mtime_ns
     assert main(args) == 1
@@ -185,3 +187,25 @@ def test_batch_transfers_and_validates_against_labels_on_another_grid(tmp_path):
     assert rows["01"]["status"] == rows["02"]["status"] == "skipped"
     assert (out / "sub-01" / "anat" / "transfer" / "transfer.json").stat().st_mtime_ns == stamp
     assert main(["batch", str(manifest), "--out", str(out), "--map", str(name_map)]) == 2
+
+
+def test_a_transfer_on_the_scans_grid_is_complete_whatever_grid_that_was(tmp_path):
+    """With the grid taken from each scan's voxel size, the recorded grid stands for it; a
+    configured grid must match."""
+    import dataclasses
+
+    from mri_anatomy.batch import BatchParams, _params_record, _transfer_params, \
+        _transfer_recorded
+    from mri_anatomy.transfer import TransferParams
+
+    params = BatchParams(transfer=TransferParams())
+    record = tmp_path / "transfer.json"
+    record.write_text(json.dumps({"provenance": {
+        "inputs": [{"path": "s.nii.gz", "sha256": "abc"}],
+        "parameters": _params_record(_transfer_params(params, 6.0))}}))
+    assert _transfer_recorded(record, "abc", params)
+    assert not _transfer_recorded(record, "abd", params)              # another scan
+    fixed = dataclasses.replace(params, grid_from_scan=False)          # grid_mm 4 configured
+    assert not _transfer_recorded(record, "abc", fixed)
+    other = dataclasses.replace(params, transfer=TransferParams(repair_rounds=1))
+    assert not _transfer_recorded(record, "abc", other)                # other parameters
