@@ -188,3 +188,28 @@ def test_montage_draws_the_legend_and_both_kinds_of_contour(result_folder):
     assert "organ" in legend and "reconstruction (solid)" in legend
     assert "neurological" in fig._suptitle.get_text()
     plt.close(fig)
+
+
+def test_labels_on_another_grid_overlap_the_scan_and_labels_elsewhere_are_refused():
+    import numpy as np
+
+    from mri_anatomy.errors import InputError
+    from mri_anatomy.validate import check_overlap
+    from mri_anatomy.volume import LabelVolume, Volume, reorient
+
+    affine = np.diag([1.5, 1.5, 3.0, 1.0])
+    affine[:3, 3] = (-30.0, -30.0, -30.0)
+    data = np.zeros((40, 40, 20), np.uint8)
+    data[10:30, 10:30, 5:15] = 1
+    scan = Volume(np.zeros((40, 40, 20), np.float32), affine)
+    labels = LabelVolume(data, affine, {0: "background", 1: "cube"})
+    other = reorient(labels, "LPI")                       # another orientation
+    coarse = LabelVolume(other.data[::2, ::2], other.affine @ np.diag([2.0, 2.0, 1.0, 1.0]),
+                         other.names)                     # and twice the voxel size in-plane
+    assert check_overlap(coarse, scan, "labels.nii.gz", "scan.nii.gz") == 1.0
+    far = LabelVolume(coarse.data, coarse.affine + np.pad([[0], [0], [500.0]], ((0, 1), (3, 0))),
+                      coarse.names)
+    with pytest.raises(InputError, match="labels.nii.gz: only 0% .* of scan.nii.gz"):
+        check_overlap(far, scan, "labels.nii.gz", "scan.nii.gz")
+    with pytest.raises(InputError, match="no labelled voxel"):
+        check_overlap(LabelVolume(np.zeros_like(data), affine), scan, "labels.nii.gz", "s")
