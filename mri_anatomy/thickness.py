@@ -173,13 +173,14 @@ def _offsets(affine: NDArray) -> tuple[NDArray, NDArray]:
 
 
 def _shortest_paths(skin: NDArray[np.bool_], fat: NDArray[np.bool_], affine: NDArray,
-                    limit: float):
+                    limit: float, *, trees: bool = True):
     """Dijkstra from every skin voxel through the fat voxels (bucket queue, see the module).
 
     Returns ``(skin_index, fat_all, dist, root, pred)``: the flat indices of the skin and fat
     voxels, and per node (skin first, then fat) its distance (inf where not reached), its root
     (position in ``skin_index``) and its predecessor (node number), both -1 for unreached fat.
-    Node numbers are int32 whenever they fit.
+    Node numbers are int32 whenever they fit. Without ``trees`` only the distances are kept
+    (``root`` and ``pred`` are None).
     """
     shape = skin.shape
     skin_index = np.flatnonzero(skin)
@@ -205,9 +206,11 @@ def _shortest_paths(skin: NDArray[np.bool_], fat: NDArray[np.bool_], affine: NDA
 
     dist = np.full(n_roots + n_fat, np.inf)
     dist[:n_roots] = 0.0
-    root = np.full(n_roots + n_fat, -1, dtype=index_type)
-    root[:n_roots] = np.arange(n_roots, dtype=index_type)
-    pred = np.full(n_roots + n_fat, -1, dtype=index_type)
+    root = pred = None
+    if trees:
+        root = np.full(n_roots + n_fat, -1, dtype=index_type)
+        root[:n_roots] = np.arange(n_roots, dtype=index_type)
+        pred = np.full(n_roots + n_fat, -1, dtype=index_type)
     is_open = np.zeros(n_roots + n_fat, dtype=bool)
     is_open[:n_roots] = True
     open_nodes = np.arange(n_roots, dtype=index_type)
@@ -260,8 +263,9 @@ def _shortest_paths(skin: NDArray[np.bool_], fat: NDArray[np.bool_], affine: NDA
                 better = cand < dist[tgt]  # an earlier offset may have come closer since
                 tgt, cand, src = tgt[better], cand[better], src[better]
                 dist[tgt] = cand
-                root[tgt] = root[src]
-                pred[tgt] = src
+                if trees:
+                    root[tgt] = root[src]
+                    pred[tgt] = src
                 fresh = tgt[~is_open[tgt]]  # one offset never reaches a voxel twice
                 is_open[fresh] = True
                 updated.append(fresh)
@@ -294,7 +298,7 @@ def reachable_fat(skin: NDArray[np.bool_], fat: NDArray[np.bool_], affine, *,
     the trees' bookkeeping, so at a fraction of the forest's memory."""
     skin, fat, affine = _masks(skin, fat, affine)
     limit = np.inf if max_depth_mm is None else float(max_depth_mm)
-    _, fat_all, dist, _, _ = _shortest_paths(skin, fat, affine, limit)
+    _, fat_all, dist, _, _ = _shortest_paths(skin, fat, affine, limit, trees=False)
     out = np.zeros(skin.shape, dtype=bool)
     out.flat[fat_all[np.isfinite(dist[len(dist) - len(fat_all):])]] = True
     return out
