@@ -421,12 +421,13 @@ def _search(r: NDArray, s: NDArray, up: NDArray, params: RegisterParams) -> NDAr
                 band = (hr >= h_s.min() + dz) & (hr <= h_s.max() + dz)
                 if band.sum() < 50:
                     continue
-                # centre the band on the subject across the axis
-                off = s_sub.mean(0) - rs[band].mean(0)
+                # the subject moved by +shift onto the reference (reference -> subject is
+                # -shift): dz along the axis, and across it the band's centre onto the
+                # subject's
+                off = rs[band].mean(0) - s_sub.mean(0)
                 off -= (off @ up) * up
                 shift = off + dz * up
                 d, _ = tree.query(s_sub + shift, workers=-1)
-                # subject moved by +shift onto the reference: reference -> subject is -shift
                 score = np.mean(np.sort(d)[: int(0.9 * len(d))])
                 if score < best[0]:
                     best = (score, (scale, dz, shift))

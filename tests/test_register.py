@@ -141,3 +141,26 @@ def test_fat_map_bad_file_is_named(tmp_path):
     bad.write_bytes(b"not a zip")
     with pytest.raises(InputError, match="x.npz"):
         load_fatmap(bad)
+
+
+def test_search_places_a_partial_skin_moved_across_and_along_the_body(reference):
+    """A field of view from the hips to the lower chest: the reference skin's band, scaled and
+    moved across the body's axis as well as along it. The search must find where the band
+    lies, and its centre across the axis (the side it moves the subject is what it returns)."""
+    from mri_anatomy.register import initial_alignment
+
+    skin = reference.skin
+    z = skin.points_ras_mm[:, 2]
+    lo, hi = np.percentile(z, [45, 70])
+    faces = skin.faces[(z[skin.faces] >= lo).all(1) & (z[skin.faces] <= hi).all(1)]
+    used = np.unique(faces)
+    remap = np.full(skin.n_points, -1)
+    remap[used] = np.arange(len(used))
+    truth = np.diag([1.06, 1.06, 1.06, 1.0])
+    truth[:3, 3] = [25.0, -30.0, 60.0]
+    band = skin.points_ras_mm[used]
+    subject = type(skin)(band @ truth[:3, :3].T + truth[:3, 3], remap[faces])
+    m, method = initial_alignment(skin, subject, RegisterParams(init="auto"))
+    assert method == "search"
+    err = np.linalg.norm(band @ m[:3, :3].T + m[:3, 3] - subject.points_ras_mm, axis=1)
+    assert np.mean(err) < 8.0, np.mean(err)

@@ -1,6 +1,10 @@
 """Cross-subject transfer on real data: the BodyParts3D male into the CT torso of
 ../shared/data/scans/ct_torso (skin and fat from its CT, a field of view from the thighs to the
-lower chest), compared with the scan's TotalSegmentator label map."""
+lower chest and cut at both flanks), compared with the scan's TotalSegmentator label map.
+
+Two starts: the registration's own (``init="auto"``, a search along the body axis, since the
+field of view is partial) and one from landmarks a user would place (here the centroids of four
+bones taken from the label map itself)."""
 
 from __future__ import annotations
 
@@ -33,7 +37,7 @@ LANDMARKS = [(["bone_vert_lumbar"], PAIRS["bone_vert_lumbar"]), (["bone_sacrum"]
 
 
 @pytest.fixture(scope="module")
-def torso():
+def scan():
     import mri_anatomy as ma
     from mri_anatomy.pipeline import FatmapParams, fatmap
     from mri_anatomy.reference import load_reference
@@ -58,23 +62,24 @@ def torso():
     marks_ref = tuple(tuple(centroid_ref(r)) for r, _ in LANDMARKS)
     marks_tgt = tuple(tuple(labels.ijk_to_ras(np.argwhere(truth(t))).mean(0))
                       for _, t in LANDMARKS)
-    fm = fatmap(image, reference=ref, params=FatmapParams(
-        segment=SegmentParams(contrast="ct"),
-        register=RegisterParams(init="landmarks", landmarks_reference=marks_ref,
-                                landmarks_subject=marks_tgt)))
-    result = transfer(ref, fm.registration, fm.fatmap)
-    return ref, image, fm, result, truth
+    register = {"auto": RegisterParams(init="auto"),
+                "landmarks": RegisterParams(init="landmarks", landmarks_reference=marks_ref,
+                                            landmarks_subject=marks_tgt)}
+
+    def run(init):
+        fm = fatmap(image, reference=ref, params=FatmapParams(
+            segment=SegmentParams(contrast="ct"), register=register[init]))
+        return fm, transfer(ref, fm.registration, fm.fatmap)
+
+    return ref, image, truth, run
 
 
-ORGANS = ("organ_kidney_L", "organ_kidney_R", "organ_liver", "organ_spleen")
-
-
-def test_transfer_against_the_initial_alignment_on_pelvic_bones_organs_and_muscles(torso):
+def _rows(ref, image, truth, fm, result):
+    """Per structure of PAIRS: (name, metrics of the initial alignment, of the transfer)."""
     from mri_anatomy.mesh_ops import voxelize
     from mri_anatomy.metrics import compare_masks, voxel_spacing
     from mri_anatomy.register import _affine_apply
 
-    ref, image, fm, result, truth = torso
     init = np.asarray(fm.registration.diagnostics["initial_transform"])
     spacing = voxel_spacing(image.affine)
     rows = []
@@ -87,16 +92,48 @@ def test_transfer_against_the_initial_alignment_on_pelvic_bones_organs_and_muscl
                          centres=True)
         rows.append((name, compare_masks(before, gold, spacing),
                      compare_masks(after, gold, spacing)))
-    print(f"\n{'structure':26s} Dice init -> transfer   ASSD mm init -> transfer")
+    print(f"\ninit={fm.registration.diagnostics['init']}")
+    print(f"{'structure':26s} Dice init -> transfer   ASSD mm init -> transfer")
     for name, b, a in rows:
         print(f"{name:26s} {b['dice']:.3f} -> {a['dice']:.3f}        "
               f"{b['assd_mm']:6.1f} -> {a['assd_mm']:6.1f}")
+    # ASSD over the structures both place somewhere (a structure outside the field of view
+    # has none); Dice over all sixteen
+    both = [r for r in rows if np.isfinite(r[1]["assd_mm"]) and np.isfinite(r[2]["assd_mm"])]
     dice_b, dice_a = (np.mean([r[i]["dice"] for r in rows]) for i in (1, 2))
-    assd_b, assd_a = (np.mean([r[i]["assd_mm"] for r in rows]) for i in (1, 2))
+    assd_b, assd_a = (np.mean([r[i]["assd_mm"] for r in both]) for i in (1, 2))
     print(f"{'mean':26s} {dice_b:.3f} -> {dice_a:.3f}        {assd_b:6.1f} -> {assd_a:6.1f}")
-    # The initial alignment places the lumbar spine, sacrum and hips on landmarks taken from
-    # the label map itself: for those bones it is close to the best a 4-point fit can do, and
-    # the transfer, which sees only the skin and the fat, does not beat it on the mean of all
+    return rows, (dice_b, dice_a), (assd_b, assd_a)
+
+
+ORGANS = ("organ_kidney_L", "organ_kidney_R", "organ_liver", "organ_spleen")
+
+
+def test_transfer_beats_its_initial_alignment(scan):
+    """The issue's criterion, from the registration's own start (no label map used): the
+    transfer beats the initial alignment alone on the mean Dice of the sixteen, and on their
+    mean surface distance."""
+    ref, image, truth, run = scan
+    fm, result = run("auto")
+    assert fm.registration.diagnostics["init"] == "search"
+    rows, (dice_b, dice_a), (assd_b, assd_a) = _rows(ref, image, truth, fm, result)
+    # measured: Dice 0.172 -> 0.202, ASSD 19.9 -> 17.7 mm. The skin alone places the reference
+    # about 20 mm too high and 6 % too large (hips' centroid 198 against 176 mm): an obese
+    # subject's skin is larger than its skeleton; the landmark start below shows what a
+    # better start gives
+    assert dice_a > dice_b + 0.015
+    assert assd_a < assd_b - 0.5
+    assert result.anatomy.names == ref.names
+    assert result.diagnostics["foldovers"]["nonpositive_share"] < 1e-3
+
+
+def test_transfer_from_landmarks_on_pelvic_bones_organs_and_muscles(scan):
+    ref, image, truth, run = scan
+    fm, result = run("landmarks")
+    rows, (dice_b, dice_a), _ = _rows(ref, image, truth, fm, result)
+    # The landmarks place the lumbar spine, sacrum and hips on centroids taken from the label
+    # map itself: for those bones it is close to the best a 4-point fit can do, and the
+    # transfer, which sees only the skin and the fat, does not beat it on the mean of all
     # sixteen (0.411 -> 0.400 here; the sacrum is moved 8 mm forward by the flattened back of
     # a subject lying on the table). It must beat it on the organs the landmarks did not place,
     # and keep the landmarked bones near where the landmarks put them.
