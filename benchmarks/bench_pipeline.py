@@ -2,7 +2,7 @@
 registration, fat map, transfer (erosion, the two fields, bones, warp).
 
     python benchmarks/bench_pipeline.py                       # 64x31x171 whole body, 256x256x200
-    python benchmarks/bench_pipeline.py --grids 64,31,171
+    python benchmarks/bench_pipeline.py --grids 64,31,171:whole --repeat 5  # the first, 5 times
 
 The first grid is the paper's 64x171x31 (width x height x depth) as a scan of the whole body
 (x, y = depth, z = height); the second a trunk scan. The reference (the built-in lean phantom

@@ -303,7 +303,8 @@ def _one_subject(subject: BatchSubject, folder: Path, params: BatchParams, *,
                  title=f"sub-{subject.subject}")
     these = _transfer_params(params, grid_for_spacing(image.spacing) if params.grid_from_scan
                              else None)
-    moved = transfer(reference, result.registration, result.fatmap, these.transfer)
+    moved = transfer(reference, result.registration, result.fatmap, these.transfer,
+                     forest=result.forest)
     write_transfer(reference, moved, folder / "transfer", image=image, fat=result,
                    params=these, inputs=[subject.scan], command=command)
     if validate:

@@ -205,6 +205,10 @@ def _transfer(args, argv) -> int:
     # the inputs are read (and refused when bad) before the reference is built
     target = Path(args.target)
     is_mesh = suffix_of(target) in SURFACE_SUFFIXES
+    if is_mesh and tparams.erosion == "forest":
+        raise InputError(args.config, "transfer: erosion: forest follows a scan's forest of "
+                                      "shortest paths; a skin mesh target has none (use "
+                                      "normals)")
     if is_mesh:
         if not args.fatmap:
             raise InputError(target, "a skin mesh target needs --fatmap (its fat thickness "
@@ -241,7 +245,8 @@ def _transfer(args, argv) -> int:
         fat = fatmap(image, params=params.fatmap, reference=reference)
         registration = fat.registration
         fm = fm if fm is not None else fat.fatmap
-    result = transfer(reference, registration, fm, params.transfer)
+    result = transfer(reference, registration, fm, params.transfer,
+                      forest=None if fat is None else fat.forest)
     files = write_transfer(reference, result, args.out, image=image, fat=fat, params=params,
                            inputs=inputs, command=["mri-anatomy", *argv])
     fold = result.diagnostics["foldovers"]

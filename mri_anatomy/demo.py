@@ -111,7 +111,7 @@ def run_demo(out_dir: str | os.PathLike, params: DemoParams = DemoParams(), *,
         check["registration_mean_distance_mm"] = \
             result.registration.diagnostics["mean_distance_mm"]
         # the reference's anatomy transferred into the subject, against its true labels
-        moved = transfer(reference, result.registration, result.fatmap)
+        moved = transfer(reference, result.registration, result.fatmap, forest=result.forest)
         timings.update({k: round(v, 3) for k, v in moved.timings.items()})
         written = write_transfer(reference, moved, tmp / "transfer", image=subject.image,
                                  fat=result)

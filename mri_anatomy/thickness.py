@@ -159,6 +159,45 @@ class ThicknessForest:
             if where >= self.n_fat or self.fat_index[where] != prev:
                 return out  # reached the root
 
+    def deepest(self) -> NDArray[np.int64]:
+        """For each skin voxel (in ``skin_index`` order), the fat voxel of its tree farthest
+        from it along the tree (flat index; -1 where it roots no tree)."""
+        pos = np.searchsorted(self.skin_index, self.root)
+        order = np.lexsort((self.path_mm, pos))
+        last = np.ones(len(order), bool)
+        last[:-1] = pos[order][1:] != pos[order][:-1]
+        out = np.full(self.n_skin, -1, np.int64)
+        out[pos[order][last]] = self.fat_index[order][last]
+        return out
+
+    def branches(self, skin_positions, *, deepest: NDArray | None = None) -> NDArray[np.int64]:
+        """The path from each of the given skin voxels (positions in ``skin_index``) to the
+        deepest voxel of its tree (:meth:`deepest`, or ``deepest`` as it returned it): flat
+        indices, root first, one row per skin voxel, padded with -1 (a row of the root alone
+        where it roots no tree)."""
+        skin_positions = np.asarray(skin_positions, np.int64)
+        cur = (self.deepest() if deepest is None else deepest)[skin_positions]
+        rows = [np.where(cur >= 0, cur, self.skin_index[skin_positions])]
+        while (cur >= 0).any():
+            live = np.flatnonzero(cur >= 0)
+            where = np.searchsorted(self.fat_index, cur[live])
+            # every voxel on a path is a fat voxel of the forest but the root that ends it
+            prev = np.full(len(cur), -1, np.int64)
+            prev[live] = self.predecessor[where]
+            rows.append(prev)
+            nxt = np.full(len(cur), -1, np.int64)
+            w = np.searchsorted(self.fat_index, prev[live])
+            inside = (w < self.n_fat) & (self.fat_index[np.minimum(w, self.n_fat - 1)]
+                                          == prev[live])
+            nxt[live[inside]] = prev[live[inside]]
+            cur = nxt
+        # each row runs leaf -> root (the root alone where there is no tree), then -1: turn
+        # its valid prefix round
+        out = np.stack(rows, axis=1)
+        n = (out >= 0).sum(axis=1)
+        src = n[:, None] - 1 - np.arange(out.shape[1])
+        return np.where(src >= 0, np.take_along_axis(out, np.maximum(src, 0), axis=1), -1)
+
     def __repr__(self) -> str:
         t = self.thickness_mm[self.thickness_mm > 0]
         stats = (f"median {np.median(t):.1f} mm, max {t.max():.1f} mm" if t.size else "no fat")

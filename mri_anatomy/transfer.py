@@ -35,8 +35,8 @@ from .reference import Plane, ReferenceAnatomy, Structure
 from .surface import Surface
 from .volume import Volume
 
-__all__ = ["TransferParams", "TransferResult", "erode_skin", "final_field", "fit_bones",
-           "grid_for_spacing", "skin_field", "transfer", "warp_anatomy"]
+__all__ = ["TransferParams", "TransferResult", "erode_along_forest", "erode_skin", "final_field",
+           "fit_bones", "grid_for_spacing", "skin_field", "transfer", "warp_anatomy"]
 
 
 @dataclass(frozen=True)
@@ -68,6 +68,14 @@ class TransferParams:
         Axial bones keep sagittal symmetry.
     repair_rounds : int
         Rounds of foldover repair on the final field (:func:`final_field`); 0 only reports.
+    erosion : {"normals", "forest"}
+        How a scan target's skin is eroded: along smoothed inward normals (:func:`erode_skin`),
+        or along its forest of shortest paths as the paper does (:func:`erode_along_forest`;
+        needs the scan's forest). Measured against the true fat/muscle boundary, the normals
+        came closer: on a gynoid phantom's pelvis (2 mm voxels) 0.63 against 1.13 mm mean
+        distance, on the CT torso of ../shared/data 4.3 against 5.1 mm (a branch is a chain
+        of voxel steps, longer than the depth it crosses). A target known by its skin mesh
+        alone has no forest: normals.
     bone_model : {"affine", "similarity"}
         The transform fitted to each bone: a general affine, as the paper does, or a
         similarity (rotation, translation, one scale), which can neither shear nor squash a
@@ -85,6 +93,7 @@ class TransferParams:
     bone_model: str = "affine"
     reference_fat: str = "lean"
     repair_rounds: int = 4
+    erosion: str = "normals"
 
     def __post_init__(self):
         if not self.grid_mm > 0:
@@ -96,6 +105,8 @@ class TransferParams:
                              f"{self.bone_model!r}")
         if self.repair_rounds < 0:
             raise ValueError(f"repair_rounds must not be negative, got {self.repair_rounds}")
+        if self.erosion not in ("normals", "forest"):
+            raise ValueError(f"erosion must be 'normals' or 'forest', got {self.erosion!r}")
         if self.reference_fat not in ("lean", "gap"):
             raise ValueError(f"reference_fat must be 'lean' or 'gap', got "
                              f"{self.reference_fat!r}")
@@ -134,28 +145,113 @@ def smoothed_normals(surface: Surface, passes: int) -> NDArray:
     return n
 
 
-def erode_skin(skin: Surface, depth_mm: NDArray, *, normal_smoothing: int = 4,
-               where: NDArray | None = None) -> tuple[Surface, dict]:
-    """Move each vertex of ``skin`` inward by ``depth_mm`` along smoothed normals.
-
-    Returns the eroded surface and a report: how many triangles turned over (their normal
-    points against the original's), the share of them, and the depth statistics; over the
-    vertices ``where`` (a mask; all by default), e.g. those on a target's skin.
-    """
+def _depths(skin: Surface, depth_mm) -> NDArray:
     depth = np.asarray(depth_mm, dtype=float).reshape(-1)
     if depth.shape != (skin.n_points,):
         raise ValueError(f"one depth per vertex: {skin.n_points} vertices, got {depth.shape}")
     if not np.isfinite(depth).all() or (depth < 0).any():
         raise ValueError("depths must be finite and not negative")
-    normals = smoothed_normals(skin, normal_smoothing)
-    eroded = skin.with_points(skin.points_ras_mm - depth[:, None] * normals)
+    return depth
+
+
+def _erosion_report(skin: Surface, eroded: Surface, depth: NDArray, where) -> dict:
+    """Triangles of the eroded skin turned over (their normal against the original's), over
+    the vertices ``where`` (all by default): their number, share, and share of the skin's
+    area (a mesh's slivers, a fraction of a millimetre across, turn over when their corners
+    move a fraction of a millimetre apart: on the phantom reference 9 % of the triangles over
+    a pelvis scan, 0.9 % of the area); and the depths there."""
     sel = np.ones(skin.n_points, bool) if where is None else np.asarray(where, bool)
     faces = sel[skin.faces].all(axis=1)
     flipped = np.einsum("ij,ij->i", skin.face_normals()[faces], eroded.face_normals()[faces]) < 0
+    corners = skin.points_ras_mm[skin.faces[faces]]
+    area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0],
+                                         corners[:, 2] - corners[:, 0]), axis=1)
     d = depth[sel] if sel.any() else depth
-    return eroded, {"folded_triangles": int(flipped.sum()),
-                    "folded_share": float(flipped.mean()) if len(flipped) else 0.0,
-                    "depth_median_mm": float(np.median(d)), "depth_max_mm": float(d.max())}
+    return {"folded_triangles": int(flipped.sum()),
+            "folded_share": float(flipped.mean()) if len(flipped) else 0.0,
+            "folded_area_share": float(area[flipped].sum() / area.sum()) if len(area) else 0.0,
+            "depth_median_mm": float(np.median(d)), "depth_max_mm": float(d.max())}
+
+
+def erode_skin(skin: Surface, depth_mm: NDArray, *, normal_smoothing: int = 4,
+               where: NDArray | None = None) -> tuple[Surface, dict]:
+    """Move each vertex of ``skin`` inward by ``depth_mm`` along smoothed normals (a target
+    known by its skin mesh alone; a scan's skin follows its forest: :func:`erode_along_forest`).
+
+    Returns the eroded surface and a report: how many triangles turned over (their normal
+    points against the original's), the share of them, and the depth statistics; over the
+    vertices ``where`` (a mask; all by default), e.g. those on a target's skin.
+    """
+    depth = _depths(skin, depth_mm)
+    normals = smoothed_normals(skin, normal_smoothing)
+    eroded = skin.with_points(skin.points_ras_mm - depth[:, None] * normals)
+    return eroded, {"method": "normals", **_erosion_report(skin, eroded, depth, where)}
+
+
+def erode_along_forest(skin: Surface, depth_mm: NDArray, forest, *, normal_smoothing: int = 4,
+                       where: NDArray | None = None, chunk: int = 20_000
+                       ) -> tuple[Surface, dict]:
+    """Move each vertex of ``skin`` inward by ``depth_mm`` following the forest of shortest
+    paths (paper, section 5): from the vertex's nearest skin voxel, along its tree's branch to
+    the deepest voxel (:meth:`~.thickness.ThicknessForest.branches`) for that arc length, and
+    on along the smoothed inward normal for what is left of the depth beyond the branch's end.
+    Vertices farther than two voxels from every skin voxel with a tree (no fat there) move
+    along the normal. The offsets are then averaged ``normal_smoothing`` times
+    over each vertex's ring, as the normals are: a branch is a chain of voxel steps.
+
+    ``forest`` is the target scan's :class:`~.thickness.ThicknessForest`, ``skin`` the
+    reference skin registered onto that scan's skin. Returns the eroded surface and the report
+    of :func:`erode_skin`, with the share of the vertices ``where`` that followed a branch.
+    """
+    from scipy.spatial import cKDTree
+
+    depth = _depths(skin, depth_mm)
+    normals = smoothed_normals(skin, normal_smoothing)
+    offsets = -depth[:, None] * normals
+    pts = skin.points_ras_mm
+    spacing = np.linalg.norm(forest.affine[:3, :3], axis=0)
+    deepest = forest.deepest()
+    # the nearest skin voxel that roots a tree (its neighbours' fat may all have gone to it)
+    rooted = np.flatnonzero(deepest >= 0)
+    found_d, k = cKDTree(forest.skin_points_ras()[rooted]).query(
+        pts, distance_upper_bound=2.0 * float(spacing.max()), workers=-1)
+    near = np.flatnonzero(np.isfinite(found_d))
+    k = np.where(np.isfinite(found_d), rooted[np.minimum(k, len(rooted) - 1)], -1)
+    followed = np.zeros(skin.n_points, bool)
+    voxels, row_of = np.unique(k[near], return_inverse=True)
+    a3, t3 = forest.affine[:3, :3], forest.affine[:3, 3]
+    for lo in range(0, len(voxels), chunk):
+        rows = forest.branches(voxels[lo:lo + chunk], deepest=deepest)
+        ok = rows >= 0
+        ijk = np.stack(np.unravel_index(np.maximum(rows, 0), forest.shape), axis=-1)
+        path = ijk @ a3.T + t3                                  # (u, L, 3)
+        seg = np.linalg.norm(np.diff(path, axis=1), axis=2) * ok[:, 1:]
+        arc = np.concatenate([np.zeros((len(rows), 1)), np.cumsum(seg, axis=1)], axis=1)
+        arc[~ok] = np.inf
+        total = np.where(ok, arc, -np.inf).max(axis=1)
+        mine = (row_of >= lo) & (row_of < lo + chunk)
+        v, r = near[mine], row_of[mine] - lo
+        has = ok[r, 1]
+        v, r = v[has], r[has]
+        a = np.minimum(depth[v], total[r])
+        # the segment [j - 1, j] of the branch that holds arc length a
+        j = np.clip((arc[r] <= a[:, None]).sum(axis=1), 1, rows.shape[1] - 1)
+        j = np.minimum(j, ok[r].sum(axis=1) - 1)
+        a0, a1 = arc[r, j - 1], arc[r, j]
+        t = np.clip((a - a0) / np.maximum(a1 - a0, 1e-12), 0.0, 1.0)[:, None]
+        at = path[r, j - 1] + t * (path[r, j] - path[r, j - 1])
+        offsets[v] = at - path[r, 0] - (depth[v] - a)[:, None] * normals[v]
+        followed[v] = True
+    if normal_smoothing > 0:
+        adj = _vertex_neighbours(skin)
+        degree = np.asarray(adj.sum(axis=1)).ravel()[:, None] + 1.0
+        for _ in range(normal_smoothing):
+            offsets = (offsets + adj @ offsets) / degree
+    eroded = skin.with_points(pts + offsets)
+    sel = np.ones(skin.n_points, bool) if where is None else np.asarray(where, bool)
+    report = {"method": "forest", **_erosion_report(skin, eroded, depth, where),
+              "followed_branch_share": float(followed[sel].mean()) if sel.any() else 0.0}
+    return eroded, report
 
 
 # =============================================================================================
@@ -528,7 +624,7 @@ class TransferResult:
 
 
 def transfer(reference: ReferenceAnatomy, registration, fatmap, params: TransferParams | None
-             = None) -> TransferResult:
+             = None, *, forest=None) -> TransferResult:
     """Transfer ``reference`` into the target its skin was registered onto.
 
     Parameters
@@ -538,15 +634,27 @@ def transfer(reference: ReferenceAnatomy, registration, fatmap, params: Transfer
         The reference skin registered onto the target skin (:func:`~.register.register_skin`).
     fatmap : FatMap
         The target's fat thickness in the reference's (u,v) space.
+    forest : ThicknessForest, optional
+        A scan target's forest of shortest paths, which the erosion follows with
+        ``params.erosion="forest"`` (:func:`erode_along_forest`); else it follows smoothed
+        inward normals (:func:`erode_skin`).
     """
     params = params or TransferParams()
+    if params.erosion == "forest" and forest is None:
+        raise ValueError("erosion='forest' needs the target scan's forest (forest=...); a "
+                         "target known by its skin mesh alone is eroded along normals")
     t = {}
     t0 = time.perf_counter()
     uv = np.asarray(reference.skin.point_data["uv"])
     depth = np.maximum(fatmap.sample(uv), 0.0) + params.skin_mm
     overlap = registration.overlap
-    eroded, erosion = erode_skin(registration.deformed, depth,
-                                 normal_smoothing=params.normal_smoothing, where=overlap)
+    if params.erosion == "forest":
+        eroded, erosion = erode_along_forest(registration.deformed, depth, forest,
+                                             normal_smoothing=params.normal_smoothing,
+                                             where=overlap)
+    else:
+        eroded, erosion = erode_skin(registration.deformed, depth,
+                                     normal_smoothing=params.normal_smoothing, where=overlap)
     t["erode_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     band = _reference_band(registration)

@@ -19,6 +19,8 @@ def junk(tmp_path):
     mesh.write_text("<VTKFile>broken")
     yaml = tmp_path / "bad.yaml"
     yaml.write_text("transfer: {grid_mm: -1}\n")
+    # asks for erosion along a forest, which a mesh target has not
+    (tmp_path / "erosion.yaml").write_text("transfer: {erosion: forest}\n")
     # a readable skin with a fin: a triangle on an edge that two others share (not manifold)
     import trimesh
 
@@ -39,6 +41,8 @@ def junk(tmp_path):
     ["validate", "{tmp}", "--labels", "{scan}", "--map", "{yaml}", "--out", "{out}"],
     ["fat-edit", "{mesh}", "--params", "{yaml}", "--out", "{out}"],
     ["transfer", "{fin}", "--fatmap", "{scan}", "--out", "{out}"],
+    ["transfer", "{fin}", "--fatmap", "{scan}", "--config", "{tmp}/erosion.yaml", "--out",
+     "{out}"],
     ["fat-edit", "{fin}", "--params", "{belly}", "--out", "{out}"],
     ["batch", "{scan}", "--out", "{out}"],
 ])
@@ -52,7 +56,8 @@ def test_hostile_input_gives_a_clear_error(junk, capsys, command):
     err = capsys.readouterr().err
     assert "error:" in err and any(n in err for n in ("scan.nii.gz", "skin.vtp", "bad.yaml",
                                                        "transfer.json", "fin.ply: the skin "
-                                                       "mesh is not manifold"))
+                                                       "mesh is not manifold",
+                                                       "erosion.yaml: transfer: erosion"))
     for record in ("fatmap.json", "transfer.json", "metrics.json", "fat_edit.json",
                    "summary.tsv"):
         assert not (out / record).exists()

@@ -67,6 +67,29 @@ def test_forest_is_exact_dijkstra(affine, rng):
     assert length == pytest.approx(forest.path_mm.max())
 
 
+def test_branches_run_from_each_root_to_the_deepest_voxel_of_its_tree(rng):
+    shape = (14, 12, 10)
+    skin = np.zeros(shape, bool)
+    skin[:, :, :2] = True
+    fat = (rng.random(shape) < 0.7) & ~skin
+    forest = fat_forest(skin, fat, oblique_affine((1.0, 1.2, 2.0)))
+    deepest = forest.deepest()
+    pos = np.searchsorted(forest.skin_index, forest.root)
+    for k in np.flatnonzero(forest.rooted)[:40]:
+        tree = forest.root == forest.skin_index[k]
+        assert forest.path_mm[np.searchsorted(forest.fat_index, deepest[k])] == \
+            forest.path_mm[tree].max()
+    assert (deepest[np.setdiff1d(np.arange(forest.n_skin), pos)] == -1).all()
+    rows = forest.branches(np.arange(forest.n_skin), deepest=deepest)
+    for k in range(forest.n_skin):
+        row = rows[k][rows[k] >= 0].tolist()
+        assert row[0] == forest.skin_index[k]
+        if deepest[k] >= 0:
+            assert row == forest.path(int(deepest[k]))[::-1]
+        else:
+            assert row == [forest.skin_index[k]]
+
+
 def slab(shape=(40, 40, 50), skin_layers=2, fat_layers=20):
     skin = np.zeros(shape, bool)
     fat = np.zeros(shape, bool)

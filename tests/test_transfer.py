@@ -113,6 +113,76 @@ def test_erosion_moves_inward_by_the_depth():
     eroded, report = erode_skin(skin, np.full(skin.n_points, 12.0))
     r = np.linalg.norm(eroded.points_ras_mm, axis=1)
     np.testing.assert_allclose(r, 88.0, atol=0.05)
-    assert report["folded_triangles"] == 0
+    assert report["folded_triangles"] == 0 and report["folded_area_share"] == 0
+    # a third of a tube's side (|angle| < 60 degrees) eroded by more than the radius passes
+    # its axis and turns over
+    angle = np.linspace(0, 2 * np.pi, 180, endpoint=False)
+    ring = np.column_stack([100 * np.cos(angle), 100 * np.sin(angle)])
+    pts = np.vstack([np.column_stack([ring, np.full(180, z)]) for z in (0.0, 50.0, 100.0)])
+    a = np.arange(180)
+    b = (a + 1) % 180
+    faces = np.vstack([np.column_stack([a + 180 * k, b + 180 * k, b + 180 * (k + 1)])
+                       for k in (0, 1)] + [np.column_stack([a + 180 * k, b + 180 * (k + 1),
+                                                            a + 180 * (k + 1)]) for k in (0, 1)])
+    tube = Surface(pts, faces)
+    strip = np.where(pts[:, 0] > 50.0, 150.0, 0.0)
+    _, report = erode_skin(tube, strip, normal_smoothing=0)
+    assert report["folded_area_share"] == pytest.approx(1 / 3, abs=0.03)
     with pytest.raises(ValueError, match="negative"):
         erode_skin(skin, np.full(skin.n_points, -1.0))
+
+
+def _plane(z: float, n: int = 24):
+    from mri_anatomy.surface import Surface
+
+    g = np.arange(n) + 3.0
+    x, y = np.meshgrid(g, g, indexing="ij")
+    pts = np.column_stack([x.ravel(), y.ravel(), np.full(x.size, z)])
+    i = np.arange(n - 1)
+    a = (i[:, None] * n + i[None, :]).ravel()
+    faces = np.concatenate([np.column_stack([a, a + n, a + 1]),
+                            np.column_stack([a + 1, a + n, a + n + 1])])
+    return Surface(pts, faces)      # normals +z: the body lies below
+
+
+def test_erosion_along_the_forest_goes_round_what_is_not_fat():
+    """A flat skin over 10 mm of fat, with a block of muscle inside the fat under part of it:
+    the fat under the block belongs to the trees of the skin beside it, reached round the
+    block. With the depth each tree measures (its longest branch, the paper's thickness),
+    erosion along the forest ends in the fat, at the deepest voxel of the vertex's tree; along
+    the normals, the depths longer than the straight 10 mm overshoot the fat."""
+    from scipy.spatial import cKDTree
+
+    from mri_anatomy.thickness import fat_forest
+    from mri_anatomy.transfer import erode_along_forest
+
+    shape = (30, 30, 34)
+    skin = np.zeros(shape, bool)
+    fat = np.zeros(shape, bool)
+    skin[:, :, 30] = True
+    fat[:, :, 20:30] = True
+    fat[11:19, :, 23:28] = False          # the block, 2 voxels below the skin
+    forest = fat_forest(skin, fat, np.eye(4))
+    plane = _plane(30.5)
+    voxel = cKDTree(forest.skin_points_ras()).query(plane.points_ras_mm)[1]
+    tree_depth = np.zeros(forest.n_skin)
+    np.maximum.at(tree_depth, np.searchsorted(forest.skin_index, forest.root), forest.path_mm)
+    depth = tree_depth[voxel] + 0.5          # the vertex lies half a voxel above its root
+    bent = depth > 12.0                      # branches round the block, longer than 10 mm
+    assert bent.sum() >= 20
+    fat_centres = np.argwhere(fat).astype(float)
+    eroded, report = erode_along_forest(plane, depth, forest, normal_smoothing=0)
+    assert report["method"] == "forest" and report["followed_branch_share"] > 0.99
+    in_fat = cKDTree(fat_centres).query(eroded.points_ras_mm - [0, 0, 0.5])[0]
+    assert in_fat.max() <= 1.0, in_fat.max()
+    straight, _ = erode_skin(plane, depth, normal_smoothing=0)
+    overshoot = cKDTree(fat_centres).query(straight.points_ras_mm[bent] - [0, 0, 0.5])[0]
+    assert overshoot.min() > 1.0
+    # without fat under it a vertex moves along its normal
+    bare = _plane(40.5)
+    moved, report = erode_along_forest(bare, np.full(bare.n_points, 3.0), forest)
+    np.testing.assert_allclose(moved.points_ras_mm[:, 2], 37.5)
+    assert report["followed_branch_share"] == 0.0
+    with pytest.raises(ValueError, match="forest"):
+        transfer(None, None, type("F", (), {"sample": lambda self, uv: np.zeros(len(uv))})(),
+                 TransferParams(erosion="forest"))
