@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 
 from .field import DisplacementField, domain_jacobian
 from .interpolate import HarmonicParams, harmonic_fill
-from .mesh_ops import surface_samples, voxelize
+from .mesh_ops import closest_points, surface_samples, voxelize
 from .reference import Plane, ReferenceAnatomy, Structure
 from .surface import Surface
 from .volume import Volume
@@ -166,10 +166,23 @@ def _erosion_report(skin: Surface, eroded: Surface, depth: NDArray, where) -> di
     corners = skin.points_ras_mm[skin.faces[faces]]
     area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0],
                                          corners[:, 2] - corners[:, 0]), axis=1)
+    # crossed: eroded vertices that came nearer to another part of the skin than their own
+    # depth (less 10 % and half a millimetre), i.e. past the skin's medial axis, where the
+    # eroded skin runs into itself (between the thighs, under an arm; a sphere eroded past its
+    # centre, which turns no triangle over)
+    # (on a fixed sample of 20 000 of them where there are more: a share is what it tells)
+    moved = np.flatnonzero(sel & (depth > 0))
+    if len(moved) > 20_000:
+        moved = np.sort(np.random.default_rng(0).choice(moved, 20_000, replace=False))
+    near = closest_points(skin, eroded.points_ras_mm[moved]).distance
+    crossed = near < 0.9 * depth[moved] - 0.5
+    share = float(crossed.mean()) * float((sel & (depth > 0)).sum()) / max(int(sel.sum()), 1) \
+        if len(moved) else 0.0
     d = depth[sel] if sel.any() else depth
     return {"folded_triangles": int(flipped.sum()),
             "folded_share": float(flipped.mean()) if len(flipped) else 0.0,
             "folded_area_share": float(area[flipped].sum() / area.sum()) if len(area) else 0.0,
+            "crossed_share": share, "crossed_checked": int(len(moved)),
             "depth_median_mm": float(np.median(d)), "depth_max_mm": float(d.max())}
 
 

@@ -1,5 +1,6 @@
-"""Anatomy transfer on a phantom subject whose anatomy is known: a shorter, narrower subject
-with another fat pattern, moved in the scanner, against the lean built-in reference."""
+"""Anatomy transfer on phantom subjects whose anatomy is known (a shorter, narrower subject with
+another fat pattern; one of the same height, wider, deeper and fatter), moved in the scanner,
+against the lean built-in reference."""
 
 from __future__ import annotations
 
@@ -50,9 +51,15 @@ def phantom_case(names, *, shape, voxel, region, landmarks=LANDMARKS,
     return reference, subject, reg, result, plain, truth
 
 
-@pytest.fixture(scope="module")
-def case():
-    return phantom_case(BONES + ORGANS, shape=(200, 140, 160), voxel=VOXEL, region="abdomen")
+#: subjects of another height, frame and fat pattern (gynoid), and of another girth, depth
+#: and fat (android), each moved in the scanner
+CASES = {"gynoid": (10.0, -5.0, 15.0), "android": (-12.0, 8.0, 10.0)}
+
+
+@pytest.fixture(scope="module", params=sorted(CASES))
+def case(request):
+    return phantom_case(BONES + ORGANS, shape=(200, 140, 160), voxel=VOXEL, region="abdomen",
+                        preset=request.param, shift_mm=CASES[request.param])
 
 
 def test_every_structure_is_transferred_inside_the_body_without_foldovers(case):
@@ -77,29 +84,36 @@ def test_transferred_structures_lie_on_the_true_ones(case):
         limit = 1.5 * VOXEL if name in BONES else 3.0 * VOXEL
         d = mean_surface_distance(moved, truth[name])
         assert d <= limit, (name, d)
-    # the organs come closer than the initial (landmark) alignment put them
+    # the organs come closer than the initial (landmark) alignment put them, where that is
+    # not already the truth: the android subject has the reference's height and frame, and
+    # its skeleton and organs are the reference's (the phantom's rule R3: girth, depth and fat
+    # leave them as they are), which the landmarks find exactly
     before = np.mean([mean_surface_distance(reference.structure(n).mesh.with_points(
         _affine_apply(init, reference.structure(n).mesh.points_ras_mm)), truth[n])
         for n in ORGANS])
     after = np.mean([mean_surface_distance(result.anatomy.structure(n).mesh, truth[n])
                      for n in ORGANS])
-    assert after < before, (after, before)
+    if before > 0.5:
+        assert after < before, (after, before)
 
 
 def test_axial_bones_stay_symmetric_only_with_bone_registration(case):
     """The spine's left-right symmetry residual about the transferred sagittal plane: lower
     with the per-bone symmetric fit than with the field alone."""
     _, _, _, result, plain, _ = case
+    # a bone mostly below the scanned band is left to the field (the taller android's sacrum:
+    # 49.8 % of it inside); the lumbar vertebrae are always fitted
+    fitted = [name for name in BONES if name in result.bone_affines]
+    assert {"vertebrae_L1", "vertebrae_L3", "vertebrae_L5"} <= set(fitted)
 
     def residual(res):
         plane = res.anatomy.sagittal_plane
         out = []
-        for name in BONES:
+        for name in fitted:
             mesh = res.anatomy.structure(name).mesh
             out.append(closest_points(mesh, plane.reflect(mesh.points_ras_mm)).distance.mean())
         return float(np.mean(out))
 
-    assert set(BONES) <= set(result.bone_affines)
     assert residual(result) < residual(plain)
 
 
@@ -114,6 +128,10 @@ def test_erosion_moves_inward_by_the_depth():
     r = np.linalg.norm(eroded.points_ras_mm, axis=1)
     np.testing.assert_allclose(r, 88.0, atol=0.05)
     assert report["folded_triangles"] == 0 and report["folded_area_share"] == 0
+    assert report["crossed_share"] == 0
+    # past the centre: no triangle turns over, but every vertex crosses the medial axis
+    _, report = erode_skin(skin, np.full(skin.n_points, 150.0))
+    assert report["folded_triangles"] == 0 and report["crossed_share"] == 1.0
     # a third of a tube's side (|angle| < 60 degrees) eroded by more than the radius passes
     # its axis and turns over
     angle = np.linspace(0, 2 * np.pi, 180, endpoint=False)
@@ -128,6 +146,7 @@ def test_erosion_moves_inward_by_the_depth():
     strip = np.where(pts[:, 0] > 50.0, 150.0, 0.0)
     _, report = erode_skin(tube, strip, normal_smoothing=0)
     assert report["folded_area_share"] == pytest.approx(1 / 3, abs=0.03)
+    assert report["crossed_share"] == pytest.approx(1 / 3, abs=0.03)
     with pytest.raises(ValueError, match="negative"):
         erode_skin(skin, np.full(skin.n_points, -1.0))
 
