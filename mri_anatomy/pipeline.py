@@ -14,6 +14,7 @@ import io
 import os
 import time
 from collections.abc import Mapping
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,7 +23,8 @@ import numpy as np
 from .fatmap import FatMap, bake_fatmap
 from .io import atomic_files, atomic_path, save_labels, save_surface, save_volume, write_json
 from .provenance import provenance
-from .register import RegisterParams, SkinRegistration, correspondence, register_skin
+from .register import (RegisterParams, SkinRegistration, control_spacing_for, correspondence,
+                       register_skin)
 from .segment import SegmentParams, segment
 from .surface import Surface
 from .thickness import ForestParams, ThicknessForest, thickness_forest
@@ -117,7 +119,11 @@ def fatmap(image: Volume | Mapping[str, Volume], *, params: FatmapParams = Fatma
     if reference is None:
         return FatmapResult(labels, forest, forest.thickness_volume(), summary, timings, params)
     skin = mask_surface(labels.data > 0, labels.affine)
-    registration = register_skin(reference, skin, params.register)
+    register = params.register
+    if register.control_spacing_mm is None:
+        register = dataclasses.replace(
+            register, control_spacing_mm=control_spacing_for(labels.spacing))
+    registration = register_skin(reference, skin, register)
     t3 = time.perf_counter()
     corr = correspondence(registration, forest.skin_points_ras())
     atlas = "segment" if "atlas_chart" in reference.skin.point_data else "own"

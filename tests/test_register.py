@@ -164,3 +164,27 @@ def test_search_places_a_partial_skin_moved_across_and_along_the_body(reference)
     assert method == "search"
     err = np.linalg.norm(band @ m[:3, :3].T + m[:3, 3] - subject.points_ras_mm, axis=1)
     assert np.mean(err) < 8.0, np.mean(err)
+
+
+def test_controls_follow_a_coarse_scan(reference):
+    """A scan of 11 mm voxels drives the reference skin by controls as far apart as its finest
+    voxel (10.5 mm here), not 8 mm; a spacing the user sets is kept."""
+    from mri_anatomy.pipeline import FatmapParams, fatmap
+    from mri_anatomy.register import control_spacing_for
+    from mri_anatomy.segment import SegmentParams
+
+    assert control_spacing_for((1.0, 1.0, 3.0)) == 8.0
+    assert control_spacing_for((11.4, 11.4, 10.5)) == 10.5
+    subject = make_subject(PhantomParams.preset("gynoid"),
+                           ScanParams(contrast="t1", shape=(64, 31, 171), region="whole"))
+    seen = {}
+    for spacing in (None, 8.0):
+        fm = fatmap(subject.image, reference=reference, params=FatmapParams(
+            segment=SegmentParams(contrast="t1"),
+            register=RegisterParams(control_spacing_mm=spacing)))
+        d = fm.registration.diagnostics
+        seen[spacing] = d["controls"]
+        assert d["control_spacing_mm"] == (min(subject.image.spacing) if spacing is None
+                                           else spacing)
+        assert d["mean_distance_mm"] < 0.2 * min(subject.image.spacing)
+    assert seen[None] < 0.7 * seen[8.0]
