@@ -52,7 +52,8 @@ SUMMARY_COLUMNS = ("subject", "session", "status", "error", "seconds", "scan", "
                    "sha256", "median_mm", "p10_mm", "p90_mm", "anterior_median_mm",
                    "posterior_median_mm", "right_median_mm", "left_median_mm",
                    "inferior_median_mm", "middle_median_mm", "superior_median_mm",
-                   "fat_volume_ml", "registration_mm", "foldover_voxels", "jacobian_min",
+                   "fat_volume_ml", "registration_mm", "eroded_folded_area",
+                   "eroded_crossed", "foldover_voxels", "jacobian_min",
                    "structures_outside_skin", "mean_dice", "mean_assd_mm", "labels")
 
 
@@ -329,6 +330,10 @@ def _stats_row(folder: Path) -> dict:
     if record.exists():
         d = json.loads(record.read_text())["diagnostics"]
         fold = d.get("foldovers", {})
+        # the eroded skin's checks: the share of its area turned over, of its vertices run
+        # past the skin's medial axis
+        out["eroded_folded_area"] = _round(d.get("erosion", {}).get("folded_area_share"), 4)
+        out["eroded_crossed"] = _round(d.get("erosion", {}).get("crossed_share"), 4)
         out["foldover_voxels"] = fold.get("nonpositive_voxels")
         out["jacobian_min"] = _round(fold.get("jacobian_min"))
         out["structures_outside_skin"] = len(d.get("structures_outside_skin", {}))

@@ -169,6 +169,8 @@ def test_batch_transfers_and_validates_against_labels_on_another_grid(tmp_path):
         row = rows[s]
         assert row["status"] == "ok", row["error"]
         assert int(row["foldover_voxels"]) == 0 and float(row["registration_mm"]) < 3.0
+        assert 0 <= float(row["eroded_folded_area"]) < 0.05
+        assert 0 <= float(row["eroded_crossed"]) < 0.05
         assert float(row["mean_dice"]) > 0.5 and float(row["mean_assd_mm"]) < 8.0
         folder = out / f"sub-{s}" / "anat"
         # the same transfer against the labels on the scan's own grid: the same figures
