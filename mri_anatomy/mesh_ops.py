@@ -154,8 +154,7 @@ def skin_surface(surface: Surface, source, *, what: str = "skin mesh",
                        shape=(n, n))
     n_pieces, comp = connected_components(graph, directed=False)
     if n_pieces > 1:
-        p = surface.points_ras_mm[faces]
-        area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+        area = Surface(surface.points_ras_mm, faces).face_areas()
         piece_area = np.bincount(comp[faces[:, 0]], weights=area, minlength=n_pieces)
         order = np.argsort(piece_area)[::-1]
         if piece_area[order[1]] >= min_share * piece_area[order[0]]:

@@ -108,10 +108,13 @@ class Surface:
         norm = np.linalg.norm(acc, axis=1, keepdims=True)
         return np.divide(acc, norm, out=np.zeros_like(acc), where=norm > 0)
 
-    def area_mm2(self) -> float:
+    def face_areas(self) -> NDArray[np.float64]:
+        """Area of each face (mm^2), shape (M,)."""
         p = self.points_ras_mm[self.faces]
-        return float(0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]),
-                                          axis=1).sum())
+        return 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+
+    def area_mm2(self) -> float:
+        return float(self.face_areas().sum())
 
     def volume_mm3(self) -> float:
         """Enclosed volume (signed; positive for a closed mesh with outward normals)."""

@@ -163,9 +163,7 @@ def _erosion_report(skin: Surface, eroded: Surface, depth: NDArray, where) -> di
     sel = np.ones(skin.n_points, bool) if where is None else np.asarray(where, bool)
     faces = sel[skin.faces].all(axis=1)
     flipped = np.einsum("ij,ij->i", skin.face_normals()[faces], eroded.face_normals()[faces]) < 0
-    corners = skin.points_ras_mm[skin.faces[faces]]
-    area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0],
-                                         corners[:, 2] - corners[:, 0]), axis=1)
+    area = skin.face_areas()[faces]
     # crossed: eroded vertices that came nearer to another part of the skin than their own
     # depth (less 10 % and half a millimetre), i.e. past the skin's medial axis, where the
     # eroded skin runs into itself (between the thighs, under an arm; a sphere eroded past its
