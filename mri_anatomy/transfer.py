@@ -167,8 +167,7 @@ def _erosion_report(skin: Surface, eroded: Surface, depth: NDArray, where) -> di
     # crossed: eroded vertices that came nearer to another part of the skin than their own
     # depth (less 10 % and half a millimetre), i.e. past the skin's medial axis, where the
     # eroded skin runs into itself (between the thighs, under an arm; a sphere eroded past its
-    # centre, which turns no triangle over)
-    # (on a fixed sample of 20 000 of them where there are more: a share is what it tells)
+    # centre, which turns no triangle over); on a fixed sample of 20 000 where there are more
     moved = np.flatnonzero(sel & (depth > 0))
     if len(moved) > 20_000:
         moved = np.sort(np.random.default_rng(0).choice(moved, 20_000, replace=False))
@@ -186,8 +185,8 @@ def _erosion_report(skin: Surface, eroded: Surface, depth: NDArray, where) -> di
 
 def erode_skin(skin: Surface, depth_mm: NDArray, *, normal_smoothing: int = 4,
                where: NDArray | None = None) -> tuple[Surface, dict]:
-    """Move each vertex of ``skin`` inward by ``depth_mm`` along smoothed normals (a target
-    known by its skin mesh alone; a scan's skin follows its forest: :func:`erode_along_forest`).
+    """Move each vertex of ``skin`` inward by ``depth_mm`` along smoothed normals (the
+    transfer's default for every target; :func:`erode_along_forest` follows a scan's forest).
 
     Returns the eroded surface and a report: how many triangles turned over (their normal
     points against the original's), the share of them, and the depth statistics; over the
@@ -203,8 +202,8 @@ def erode_along_forest(skin: Surface, depth_mm: NDArray, forest, *, normal_smoot
                        where: NDArray | None = None, chunk: int = 20_000
                        ) -> tuple[Surface, dict]:
     """Move each vertex of ``skin`` inward by ``depth_mm`` following the forest of shortest
-    paths (paper, section 5): from the vertex's nearest skin voxel, along its tree's branch to
-    the deepest voxel (:meth:`~.thickness.ThicknessForest.branches`) for that arc length, and
+    paths (paper, section 5): from the nearest skin voxel that roots a tree, along that tree's
+    branch to its deepest voxel (:meth:`~.thickness.ThicknessForest.branches`) for that arc length, and
     on along the smoothed inward normal for what is left of the depth beyond the branch's end.
     Vertices farther than two voxels from every skin voxel with a tree (no fat there) move
     along the normal. The offsets are then averaged ``normal_smoothing`` times
@@ -224,12 +223,14 @@ def erode_along_forest(skin: Surface, depth_mm: NDArray, forest, *, normal_smoot
     deepest = forest.deepest()
     # the nearest skin voxel that roots a tree (its neighbours' fat may all have gone to it)
     rooted = np.flatnonzero(deepest >= 0)
-    found_d, k = cKDTree(forest.skin_points_ras()[rooted]).query(
-        pts, distance_upper_bound=2.0 * float(spacing.max()), workers=-1)
-    near = np.flatnonzero(np.isfinite(found_d))
-    k = np.where(np.isfinite(found_d), rooted[np.minimum(k, len(rooted) - 1)], -1)
+    near, their_voxel = np.zeros(0, np.int64), np.zeros(0, np.int64)
+    if len(rooted):
+        found_d, k = cKDTree(forest.skin_points_ras()[rooted]).query(
+            pts, distance_upper_bound=2.0 * float(spacing.max()), workers=-1)
+        near = np.flatnonzero(np.isfinite(found_d))
+        their_voxel = rooted[k[near]]
     followed = np.zeros(skin.n_points, bool)
-    voxels, row_of = np.unique(k[near], return_inverse=True)
+    voxels, row_of = np.unique(their_voxel, return_inverse=True)
     a3, t3 = forest.affine[:3, :3], forest.affine[:3, 3]
     for lo in range(0, len(voxels), chunk):
         rows = forest.branches(voxels[lo:lo + chunk], deepest=deepest)

@@ -202,6 +202,11 @@ def test_erosion_along_the_forest_goes_round_what_is_not_fat():
     moved, report = erode_along_forest(bare, np.full(bare.n_points, 3.0), forest)
     np.testing.assert_allclose(moved.points_ras_mm[:, 2], 37.5)
     assert report["followed_branch_share"] == 0.0
+    # nor does any vertex of a scan without fat
+    lean = fat_forest(skin, np.zeros(shape, bool), np.eye(4))
+    moved, report = erode_along_forest(plane, np.full(plane.n_points, 3.0), lean)
+    np.testing.assert_allclose(moved.points_ras_mm[:, 2], 27.5)
+    assert report["followed_branch_share"] == 0.0
     with pytest.raises(ValueError, match="forest"):
         transfer(None, None, type("F", (), {"sample": lambda self, uv: np.zeros(len(uv))})(),
                  TransferParams(erosion="forest"))
