@@ -10,11 +10,11 @@ all.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import os
 import time
 from collections.abc import Mapping
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 

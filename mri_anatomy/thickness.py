@@ -178,19 +178,18 @@ class ThicknessForest:
         skin_positions = np.asarray(skin_positions, np.int64)
         cur = (self.deepest() if deepest is None else deepest)[skin_positions]
         rows = [np.where(cur >= 0, cur, self.skin_index[skin_positions])]
-        while (cur >= 0).any():
-            live = np.flatnonzero(cur >= 0)
-            where = np.searchsorted(self.fat_index, cur[live])
-            # every voxel on a path is a fat voxel of the forest but the root that ends it
+        # the rows still on a path, and where their current voxel lies in fat_index; every
+        # voxel on a path is a fat voxel of the forest but the root that ends it
+        live = np.flatnonzero(cur >= 0)
+        where = np.searchsorted(self.fat_index, cur[live])
+        while len(live):
             prev = np.full(len(cur), -1, np.int64)
             prev[live] = self.predecessor[where]
             rows.append(prev)
-            nxt = np.full(len(cur), -1, np.int64)
             w = np.searchsorted(self.fat_index, prev[live])
             inside = (w < self.n_fat) & (self.fat_index[np.minimum(w, self.n_fat - 1)]
                                           == prev[live])
-            nxt[live[inside]] = prev[live[inside]]
-            cur = nxt
+            live, where = live[inside], w[inside]
         # each row runs leaf -> root (the root alone where there is no tree), then -1: turn
         # its valid prefix round
         out = np.stack(rows, axis=1)

@@ -133,12 +133,13 @@ def _vertex_neighbours(surface: Surface):
     return adj
 
 
-def smoothed_normals(surface: Surface, passes: int) -> NDArray:
-    """Vertex normals averaged ``passes`` times over each vertex's ring, unit length."""
+def smoothed_normals(surface: Surface, passes: int, *, adjacency=None) -> NDArray:
+    """Vertex normals averaged ``passes`` times over each vertex's ring, unit length
+    (``adjacency``: the surface's vertex adjacency, where the caller has it)."""
     n = surface.vertex_normals()
     if passes <= 0:
         return n
-    adj = _vertex_neighbours(surface)
+    adj = _vertex_neighbours(surface) if adjacency is None else adjacency
     for _ in range(passes):
         n = n + adj @ n
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
@@ -216,7 +217,8 @@ def erode_along_forest(skin: Surface, depth_mm: NDArray, forest, *, normal_smoot
     from scipy.spatial import cKDTree
 
     depth = _depths(skin, depth_mm)
-    normals = smoothed_normals(skin, normal_smoothing)
+    adj = _vertex_neighbours(skin)
+    normals = smoothed_normals(skin, normal_smoothing, adjacency=adj)
     offsets = -depth[:, None] * normals
     pts = skin.points_ras_mm
     spacing = np.linalg.norm(forest.affine[:3, :3], axis=0)
@@ -255,7 +257,6 @@ def erode_along_forest(skin: Surface, depth_mm: NDArray, forest, *, normal_smoot
         offsets[v] = at - path[r, 0] - (depth[v] - a)[:, None] * normals[v]
         followed[v] = True
     if normal_smoothing > 0:
-        adj = _vertex_neighbours(skin)
         degree = np.asarray(adj.sum(axis=1)).ravel()[:, None] + 1.0
         for _ in range(normal_smoothing):
             offsets = (offsets + adj @ offsets) / degree
