@@ -7,9 +7,10 @@ registration, fat map, transfer (erosion, the two fields, bones, warp).
 The first grid is the paper's 64x171x31 (width x height x depth) as a scan of the whole body
 (x, y = depth, z = height); the second a trunk scan. The reference (the built-in lean phantom
 with every structure's mesh) is built once, before the clock starts, as a user's cached
-reference would be. Subjects start from landmark pairs (as the paper starts by hand); the
-interpolation grid follows the scan (`grid_for_spacing`: its voxel size, 4 mm at finest). Prints
-seconds per stage and in all; asserts nothing. The paper: about five minutes in all.
+reference would be. Subjects start from landmark pairs (as the paper starts by hand); the run is
+`mri_anatomy.pipeline.run`, whose interpolation grid follows the scan (its voxel size, 4 mm at
+finest). Prints seconds per stage and in all; asserts nothing. The paper: about five minutes in
+all.
 """
 
 from __future__ import annotations
@@ -19,12 +20,11 @@ import time
 
 
 def main(argv=None):
+    from mri_anatomy.params import PipelineParams
     from mri_anatomy.phantom import PhantomBody, PhantomParams, ScanParams, make_subject
-    from mri_anatomy.pipeline import FatmapParams, fatmap
+    from mri_anatomy.pipeline import run
     from mri_anatomy.reference import phantom_reference
     from mri_anatomy.register import RegisterParams
-    from mri_anatomy.segment import SegmentParams
-    from mri_anatomy.transfer import TransferParams, grid_for_spacing, transfer
 
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -52,20 +52,16 @@ def main(argv=None):
         totals = []
         for _ in range(max(1, args.repeat)):
             t0 = time.perf_counter()
-            fat = fatmap(subject.image, params=FatmapParams(
-                segment=SegmentParams(contrast="t1"), register=register), reference=reference)
-            t1 = time.perf_counter()
-            result = transfer(reference, fat.registration, fat.fatmap,
-                              TransferParams(grid_mm=grid_for_spacing(subject.image.spacing)))
-            t2 = time.perf_counter()
-            totals.append(t2 - t0)
-            stages = {**{k.replace("_s", ""): v for k, v in fat.timings.items()},
-                      **{k.replace("_s", ""): v for k, v in result.timings.items()}}
+            result = run(subject.image, reference=reference, contrast="t1",
+                         params=PipelineParams(register=register))
+            total = time.perf_counter() - t0
+            totals.append(total)
+            stages = {k.replace("_s", ""): v for k, v in result.timings.items()}
             spacing = "x".join(f"{s:.1f}" for s in subject.image.spacing)
-            print(f"{'x'.join(map(str, shape))} ({spacing} mm, {region}): total {t2 - t0:.1f} s "
-                  f"(fat map {t1 - t0:.1f} s, transfer {t2 - t1:.1f} s); "
+            fold = result.diagnostics["transfer"]["foldovers"]
+            print(f"{'x'.join(map(str, shape))} ({spacing} mm, {region}): total {total:.1f} s; "
                   + ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
-                  + f"; Jacobian min {result.diagnostics['foldovers']['jacobian_min']:.2f}")
+                  + f"; Jacobian min {fold['jacobian_min']:.2f}")
         if len(totals) > 1:
             print(f"{'x'.join(map(str, shape))}: best {min(totals):.1f} s, median "
                   f"{sorted(totals)[len(totals) // 2]:.1f} s of {len(totals)} runs")

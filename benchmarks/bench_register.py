@@ -34,8 +34,8 @@ def main(argv=None):
     from mri_anatomy.mesh_ops import closest_points, mask_surface
     from mri_anatomy.phantom import PhantomBody, PhantomParams, ScanParams, make_subject
     from mri_anatomy.reference import phantom_reference
-    from mri_anatomy.register import (RegisterParams, _affine_apply, _similarity,
-                                      correspondence, register_skin)
+    from mri_anatomy.affines import apply_affine, fit_similarity
+    from mri_anatomy.register import RegisterParams, correspondence, register_skin
     from mri_anatomy.surface import Surface
 
     parser = argparse.ArgumentParser(description=__doc__,
@@ -72,8 +72,8 @@ def main(argv=None):
               f"{reg.diagnostics['mean_distance_mm']:12.2f} {med:11.2f} {p90:9.2f}")
 
         # trimesh: the same initial similarity, the reference cropped to the field of view
-        init = _similarity(ref_marks, marks)
-        moved = _affine_apply(init, ref.skin.points_ras_mm)
+        init = fit_similarity(ref_marks, marks)
+        moved = apply_affine(init, ref.skin.points_ras_mm)
         lo, hi = skin.bounds_ras_mm
         inside = np.all((moved >= lo - 30) & (moved <= hi + 30), axis=1)
         faces = ref.skin.faces[inside[ref.skin.faces].all(1)]

@@ -14,6 +14,9 @@ __all__ = [
     "apply_affine",
     "axcodes",
     "check_affine",
+    "coarse_step_mm",
+    "fit_affine",
+    "fit_similarity",
     "is_oblique",
     "voxel_sizes",
 ]
@@ -74,3 +77,48 @@ def is_oblique(affine: ArrayLike, *, atol_deg: float = 0.5) -> bool:
     a = np.asarray(affine, dtype=np.float64)[:3, :3]
     cosines = np.abs(a / np.linalg.norm(a, axis=0)).max(axis=0)
     return bool(np.any(cosines < np.cos(np.deg2rad(atol_deg))))
+
+
+def coarse_step_mm(spacing: ArrayLike, *, finest_mm: float) -> float:
+    """A step for work on a scan of voxel ``spacing`` (mm) that needs no detail finer than its
+    voxels: the finest voxel size, but no finer than ``finest_mm`` (the interpolation grid of
+    a transfer, the control spacing of a registration: a coarse scan gains nothing from a
+    finer step, and the cost grows as its cube)."""
+    return float(max(float(finest_mm), min(float(s) for s in np.asarray(spacing).ravel())))
+
+
+def fit_similarity(x: ArrayLike, y: ArrayLike, weights: ArrayLike | None = None, *,
+                   scale: bool = True) -> NDArray[np.float64]:
+    """The (weighted) least-squares similarity taking points ``x`` (N, 3) onto ``y`` (N, 3):
+    a rotation, one scale (1 with ``scale=False``) and a translation, as a 4x4 matrix
+    (Umeyama 1991; a reflection is never returned)."""
+    x = np.asarray(x, np.float64)
+    y = np.asarray(y, np.float64)
+    w = np.ones(len(x)) if weights is None else np.asarray(weights, np.float64)
+    ws = w.sum()
+    mx, my = (w @ x) / ws, (w @ y) / ws
+    xc, yc = x - mx, y - my
+    cov = (yc * w[:, None]).T @ xc / ws
+    u, s, vt = np.linalg.svd(cov)
+    d = np.ones(3)
+    d[2] = np.sign(np.linalg.det(u @ vt)) or 1.0
+    r = u @ np.diag(d) @ vt
+    var = (w @ (xc ** 2).sum(1)) / ws
+    c = (s * d).sum() / var if scale else 1.0
+    m = np.eye(4)
+    m[:3, :3] = c * r
+    m[:3, 3] = my - c * r @ mx
+    return m
+
+
+def fit_affine(x: ArrayLike, y: ArrayLike) -> NDArray[np.float64]:
+    """The least-squares affine taking points ``x`` (N, d) onto ``y`` (N, d), as a
+    (d+1, d+1) matrix."""
+    x = np.asarray(x, np.float64)
+    y = np.asarray(y, np.float64)
+    d = x.shape[1]
+    xh = np.column_stack([x, np.ones(len(x))])
+    sol, *_ = np.linalg.lstsq(xh, y, rcond=None)
+    m = np.eye(d + 1)
+    m[:d, :] = sol.T
+    return m

@@ -6,11 +6,10 @@ Output, in a BIDS-derivatives layout::
 
     DERIVATIVES/
       dataset_description.json        (DatasetType "derivative", GeneratedBy mri_anatomy)
-      sub-XX/[ses-YY/]anat/           one subject's fat map (``mri-anatomy fatmap``'s files;
-                                      ``fatmap.json`` written last, with provenance)
-        transfer/                     with ``transfer``: the reference anatomy transferred
-                                      into the subject (``mri-anatomy transfer``'s files)
-        validation/                   with a labels map and a name map: the transfer against
+      sub-XX/[ses-YY/]anat/           one subject's result folder (``mri-anatomy fatmap``'s
+                                      files, or with ``transfer`` ``mri-anatomy transfer``'s:
+                                      the fat map and the reference anatomy transferred)
+      sub-XX/[ses-YY/]validation/     with a labels map and a name map: the transfer against
                                       the subject's labels (``mri-anatomy validate``'s files)
       summary.tsv, summary.json       every subject: status, error, fat thickness by body
                                       region, registration distance, the transfer's
@@ -22,27 +21,36 @@ crop): they are compared in world coordinates. Labels that do not overlap the sc
 subject's?) fail that subject, naming both files.
 
 Faults. A bad scan fails its own task: the error is recorded in the summary and the others
-finish. A subject is complete when its records (``fatmap.json``, and ``transfer.json`` and
-``metrics.json`` when asked for) hold the same input checksums and the same parameters as this
-run; a rerun skips it, and redoes one that is partial (files are
-written through a temporary folder and the record comes last, so a killed task leaves no
-record). The summary is rewritten (atomically) after every subject, so killing the batch loses
-nothing already written.
+finish. A subject is complete when its result (and its validation, when asked for) records the
+same input checksums and was asked for with the same parameters as this run; a rerun skips it
+and redoes the rest (a folder is written whole and swapped in, so a killed task leaves no
+half-written result, and what it left beside the folder is cleaned up). The summary is
+rewritten (atomically) after every subject, so killing the batch loses nothing already
+written. Each subject is one call of :func:`mri_anatomy.pipeline.run`, its result written by
+:func:`mri_anatomy.io.save_result` and read back only by :func:`mri_anatomy.io.load_result`.
 """
 
 from __future__ import annotations
 
 import csv
 import io
-import json
 import os
 import re
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
+from . import __version__
 from .errors import InputError, MissingInputError
+from .io import (check_folder, is_result_folder, load_labels, load_report, load_result,
+                 load_volume, read_record, save_report, save_result, write_json, write_text)
+from .params import PipelineParams
+from .pipeline import check_fatmap_memory, run
+from .provenance import checksum
+from .reference import get_reference
+from .validate import check_overlap, compare, load_name_map
+from .viz import comparison_figures, result_figures
 
 __all__ = ["BatchParams", "BatchSubject", "read_cohort", "run_batch", "run_subject"]
 
@@ -63,33 +71,24 @@ class BatchParams:
 
     Parameters
     ----------
-    fatmap : FatmapParams
-        The fat-map stage (its segmentation contrast is set per subject).
-    transfer : TransferParams or None
-        Also transfer the reference into every subject (None: fat maps only).
+    pipeline : PipelineParams
+        The chain's parameters (the segmentation's contrast is set per subject).
+    transfer : bool
+        Also register the reference and transfer its anatomy into every subject.
     reference : str
         The reference for the transfer: ``"phantom"`` or a reference folder / config.
     name_map : str or None
         With ``transfer``: a name map (``mri-anatomy validate --map``) to compare the transfer
         with each subject's labels, for the subjects that have them.
-    grid_from_scan : bool
-        Interpolate each subject's fields on a grid of its scan's voxel size
-        (:func:`mri_anatomy.transfer.grid_for_spacing`), as the transfer command does, instead
-        of ``transfer.grid_mm``.
     """
 
-    fatmap: object = None
-    transfer: object = None
+    pipeline: PipelineParams = field(default_factory=PipelineParams)
+    transfer: bool = False
     reference: str = "phantom"
     name_map: str | None = None
-    grid_from_scan: bool = True
 
     def __post_init__(self):
-        from .pipeline import FatmapParams
-
-        if self.fatmap is None:
-            object.__setattr__(self, "fatmap", FatmapParams())
-        if self.name_map is not None and self.transfer is None:
+        if self.name_map is not None and not self.transfer:
             raise ValueError("name_map (validation against labels) needs transfer")
 
 
@@ -169,98 +168,66 @@ def _read_bids(root: Path) -> list[BatchSubject]:
 # =============================================================================================
 # one subject
 # =============================================================================================
-def _params_record(params) -> dict:
-    from .provenance import _plain
+def _subject_params(subject: BatchSubject, params: BatchParams) -> PipelineParams:
+    return params.pipeline.updated({"segment": {"contrast": subject.contrast}},
+                                   source=subject.scan)
 
-    return json.loads(json.dumps(_plain(params), default=str))
 
-
-def _recorded(record: Path, sha256s: list[str], params=None) -> bool:
-    """Whether ``record`` (a JSON file with provenance) was made from inputs with these
-    checksums, in this order (and with these parameters)."""
-    if not record.exists():
+def _result_done(folder: Path, sha256: str, requested: PipelineParams, transfer: bool) -> bool:
+    """Whether ``folder`` holds this subject's result: made from this scan (checksum), asked
+    for with these parameters, a transfer when one is asked for."""
+    if not is_result_folder(folder):
         return False
     try:
-        prov = json.loads(record.read_text())["provenance"]
-    except (OSError, ValueError, KeyError, TypeError):
+        done = load_result(folder, volumes=False, meshes=False)
+    except InputError:
         return False
-    sums = [i.get("sha256") for i in prov.get("inputs", [])]
-    return sums[:len(sha256s)] == list(sha256s) and \
-        (params is None or prov.get("parameters") == _params_record(params))
+    inputs = done.provenance.get("inputs") or [{}]
+    return inputs[0].get("sha256") == sha256 and done.requested == requested and \
+        (done.kind == "transfer") == transfer
 
 
-def is_complete(folder: Path, sha256: str, params) -> bool:
-    """Whether ``folder`` holds a finished fat map of this input (checksum) made with these
-    parameters."""
-    return _recorded(folder / "fatmap.json", [sha256], params)
+def _report_done(folder: Path, sha256s: list[str]) -> bool:
+    """Whether ``folder`` holds a validation made from inputs of these checksums."""
+    if not is_result_folder(folder):
+        return False
+    try:
+        inputs = read_record(folder, kinds=("validation",))["provenance"]["inputs"]
+    except (InputError, KeyError, TypeError):
+        return False
+    return [i.get("sha256") for i in inputs][:len(sha256s)] == sha256s
 
 
-def _subject_params(subject: BatchSubject, params: BatchParams) -> BatchParams:
-    import dataclasses
-
-    fatmap = dataclasses.replace(params.fatmap, segment=dataclasses.replace(
-        params.fatmap.segment, contrast=subject.contrast))
-    return dataclasses.replace(params, fatmap=fatmap)
-
-
-def _transfer_params(params: BatchParams, grid_mm: float | None = None):
-    """The transfer command's parameters for a subject (its grid when it is known)."""
-    import dataclasses
-
-    from .pipeline import TransferPipelineParams
-
-    transfer = params.transfer
-    if grid_mm is not None:
-        transfer = dataclasses.replace(transfer, grid_mm=float(grid_mm))
-    return TransferPipelineParams(params.fatmap, transfer)
-
-
-def _transfer_recorded(record: Path, sha256: str, params: BatchParams) -> bool:
-    """Whether ``record`` is this subject's transfer with these parameters; with the grid
-    taken from the scan, the recorded grid stands for it (the same scan, the same grid)."""
-    grid = None
-    if params.grid_from_scan and record.exists():
-        try:
-            grid = json.loads(record.read_text())["provenance"]["parameters"]["transfer"][
-                "grid_mm"]
-        except (OSError, ValueError, KeyError, TypeError):
-            return False
-    return _recorded(record, [sha256], _transfer_params(params, grid))
-
-
-def run_subject(subject: BatchSubject, out_root: str, params, *, force: bool = False) -> dict:
-    """Fat map (and, when asked, transfer and validation) of one subject into its derivatives
+def run_subject(subject: BatchSubject, out_root: str, params: BatchParams, *,
+                force: bool = False) -> dict:
+    """The result (and, when asked, the validation) of one subject into its derivatives
     folder; never raises: returns a summary row (status ``ok``, ``skipped`` when already
     complete, or ``failed`` with the error)."""
-    from .provenance import checksum
-
     t0 = time.perf_counter()
-    if not isinstance(params, BatchParams):
-        params = BatchParams(fatmap=params)
-    params = _subject_params(subject, params)
     folder = Path(out_root) / subject.folder
+    report = folder.parent / "validation"
     row = {"subject": subject.subject, "session": subject.session or "", "scan": subject.scan,
            "contrast": subject.contrast, "labels": subject.labels or ""}
     try:
+        requested = _subject_params(subject, params)
         row["sha256"] = checksum(subject.scan)
         validate = params.name_map is not None and subject.labels is not None
-        done = not force and is_complete(folder, row["sha256"], params.fatmap)
-        if params.transfer is not None:
-            done = done and _transfer_recorded(folder / "transfer" / "transfer.json",
-                                               row["sha256"], params)
-        if validate:
-            done = done and _recorded(folder / "validation" / "metrics.json",
-                                      [checksum(subject.labels), checksum(params.name_map)])
-        if done:
-            row.update(status="skipped", error="", **_stats_row(folder))
-            row["seconds"] = round(time.perf_counter() - t0, 2)
-            return row
-        _one_subject(subject, folder, params, validate=validate)
-        row.update(status="ok", error="", **_stats_row(folder))
-    except Exception as err:  # noqa: BLE001 — a bad subject fails alone, with its reason
-        row.update(status="failed", error=f"{type(err).__name__}: {err}")
+        sums = [checksum(subject.labels), checksum(params.name_map)] if validate else []
+        done = not force and _result_done(folder, row["sha256"], requested, params.transfer) \
+            and (not validate or _report_done(report, sums))
+        if not done:
+            _one_subject(subject, folder, report, requested, params, validate=validate)
+        row.update(status="skipped" if done else "ok", error="",
+                   **_stats_row(folder, report if validate else None))
+    except Exception as err:  # noqa: BLE001 - a bad subject fails alone, with its reason
+        row.update(status="failed", error=_one_line(err))
     row["seconds"] = round(time.perf_counter() - t0, 2)
     return row
+
+
+def _one_line(err: Exception) -> str:
+    text = " ".join(str(err).split())
+    return f"{type(err).__name__}: {text}" if not isinstance(err, InputError) else text
 
 
 _REFERENCES: dict = {}
@@ -268,67 +235,47 @@ _REFERENCES: dict = {}
 
 def _reference(spec: str):
     """The transfer's reference, built once per worker process."""
-    from .pipeline import resolve_reference
-
     if spec not in _REFERENCES:
-        _REFERENCES[spec] = resolve_reference(spec, structures=True)
+        _REFERENCES[spec] = get_reference(spec, structures=True)
     return _REFERENCES[spec]
 
 
-def _one_subject(subject: BatchSubject, folder: Path, params: BatchParams, *,
-                 validate: bool) -> None:
-    import shutil
-
-    from .io import load_labels, load_volume
-    from .pipeline import check_fatmap_memory, fatmap, write_fatmap, write_transfer
-
-    for stale in folder.rglob(".partial-*"):   # what a killed run left half-written
-        shutil.rmtree(stale, ignore_errors=True)
+def _one_subject(subject: BatchSubject, folder: Path, report: Path, params: PipelineParams,
+                 batch: BatchParams, *, validate: bool) -> None:
+    check_folder(folder, inputs=[subject.scan, subject.labels])
     image = load_volume(subject.scan)
     check_fatmap_memory(image.shape, subject.scan)
-    if subject.labels:  # refused before the work, when they cannot be this scan's
-        from .validate import check_overlap
-
-        check_overlap(load_labels(subject.labels), image, subject.labels, subject.scan)
+    labels = load_labels(subject.labels) if subject.labels else None
+    if labels is not None:  # refused before the work, when they cannot be this scan's
+        check_overlap(labels, image, subject.labels, subject.scan)
     command = ["mri-anatomy", "batch"]
-    if params.transfer is None:
-        result = fatmap(image, params=params.fatmap)
-        write_fatmap(result, folder, image=image, inputs=[subject.scan], command=command,
-                     title=f"sub-{subject.subject}")
-        return
-    from .transfer import grid_for_spacing, transfer
-
-    reference = _reference(params.reference)
-    result = fatmap(image, params=params.fatmap, reference=reference)
-    write_fatmap(result, folder, image=image, inputs=[subject.scan], command=command,
-                 title=f"sub-{subject.subject}")
-    these = _transfer_params(params, grid_for_spacing(image.spacing) if params.grid_from_scan
-                             else None)
-    moved = transfer(reference, result.registration, result.fatmap, these.transfer,
-                     forest=result.forest)
-    write_transfer(reference, moved, folder / "transfer", image=image, fat=result,
-                   params=these, inputs=[subject.scan], command=command)
+    reference = _reference(batch.reference) if batch.transfer else None
+    result = run(image, reference=reference, params=params, transfer_anatomy=batch.transfer,
+                 source=subject.scan)
+    save_result(result, folder, figures=result_figures(result, title=f"sub-{subject.subject}"),
+                inputs=[subject.scan], command=command)
     if validate:
-        from .validate import validate_result
+        comparison = compare(result, labels, load_name_map(batch.name_map, labels))
+        save_report(comparison, report, figures=comparison_figures(
+            comparison, image, source=str(folder), labels_source=subject.labels,
+            render3d=False), inputs=[subject.labels, batch.name_map], command=command)
 
-        validate_result(folder / "transfer", subject.labels, params.name_map,
-                        folder / "validation", image_path=subject.scan, command=command)
 
-
-def _stats_row(folder: Path) -> dict:
-    s = json.loads((folder / "fatmap.json").read_text())["summary"]
-    out = {"fat_volume_ml": round(s.get("fat_volume_ml", float("nan")), 1)}
+def _stats_row(folder: Path, report: Path | None) -> dict:
+    result = load_result(folder, volumes=False, meshes=False)
+    s = result.summary
+    out = {"fat_volume_ml": _round(s.get("fat_volume_ml"), 1)}
     o = s.get("overall", {})
     for key in ("median_mm", "p10_mm", "p90_mm"):
         out[key] = o.get(key)
     for group in ("by_side", "by_height"):
         for name, st in s.get(group, {}).items():
             out[f"{name}_median_mm"] = st.get("median_mm")
-    if "registration" in s:
-        out["registration_mm"] = _round(s["registration"].get("mean_distance_mm"))
-    record = folder / "transfer" / "transfer.json"
-    if record.exists():
-        d = json.loads(record.read_text())["diagnostics"]
+    reg = result.diagnostics.get("registration")
+    if reg:
+        out["registration_mm"] = _round(reg.get("mean_distance_mm"))
+    d = result.diagnostics.get("transfer")
+    if d:
         fold = d.get("foldovers", {})
         # the eroded skin's checks: the share of its area turned over, of its vertices run
         # past the skin's medial axis
@@ -337,11 +284,10 @@ def _stats_row(folder: Path) -> dict:
         out["foldover_voxels"] = fold.get("nonpositive_voxels")
         out["jacobian_min"] = _round(fold.get("jacobian_min"))
         out["structures_outside_skin"] = len(d.get("structures_outside_skin", {}))
-    record = folder / "validation" / "metrics.json"
-    if record.exists():
-        m = json.loads(record.read_text())
-        out["mean_dice"] = _round(m.get("mean", {}).get("dice"))
-        out["mean_assd_mm"] = _round(m.get("mean", {}).get("assd_mm"))
+    if report is not None:
+        mean = load_report(report).mean
+        out["mean_dice"] = _round(mean.get("dice"))
+        out["mean_assd_mm"] = _round(mean.get("assd_mm"))
     return out
 
 
@@ -353,8 +299,6 @@ def _round(value, digits: int = 3):
 # the cohort
 # =============================================================================================
 def _write_summary(out: Path, rows: list[dict]) -> None:
-    from .io import write_json, write_text
-
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=SUMMARY_COLUMNS, delimiter="\t", extrasaction="ignore",
                        lineterminator="\n")
@@ -367,9 +311,6 @@ def _write_summary(out: Path, rows: list[dict]) -> None:
 
 
 def _dataset_description(out: Path, source: Path) -> None:
-    from . import __version__
-    from .io import write_json
-
     write_json(out / "dataset_description.json", {
         "Name": "mri_anatomy fat maps", "BIDSVersion": "1.9.0", "DatasetType": "derivative",
         "GeneratedBy": [{"Name": "mri_anatomy", "Version": __version__,
@@ -384,7 +325,8 @@ def run_batch(input_path: str | os.PathLike, out_dir: str | os.PathLike, params=
     cluster, writing the derivatives and the summary; returns the summary rows."""
     from distributed import Client, LocalCluster, as_completed
 
-    params = params if isinstance(params, BatchParams) else BatchParams(fatmap=params)
+    params = params if isinstance(params, BatchParams) else BatchParams(params or
+                                                                        PipelineParams())
     subjects = read_cohort(input_path)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -1,14 +1,34 @@
-"""The ``mri-anatomy`` command: parses arguments and calls the library, nothing more."""
+"""The ``mri-anatomy`` command: each subcommand parses its arguments, loads its inputs, makes one
+call to the library and saves what it returns (the shape of nibabel's ``cmdline`` and dipy's
+``workflows``). Every output folder is refused before any work when it cannot be written
+(:func:`mri_anatomy.io.check_folder`)."""
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
 
+import yaml
+
 from . import __version__
+from .batch import BatchParams, run_batch
+from .demo import DemoParams, run_demo
 from .errors import InputError
+from .fat_editor import load_editor_params
+from .io import (SURFACE_SUFFIXES, check_folder, load_fatmap, load_labels, load_result,
+                 load_surface, load_volume, read_record, save_fat_edit, save_report, save_result,
+                 suffix_of)
+from .params import PipelineParams
+from .phantom import PhantomParams, ScanParams, load_phantom_config, make_subject
+from .phantom._config import phantom_from_section
+from .phantom._write import write_subject
+from .pipeline import check_fatmap_memory, fat_edit, run
+from .reference import get_reference
+from .validate import check_name_map, check_overlap, compare, load_name_map
+from .viz import comparison_figures, fat_edit_figures, result_figures
 
 __all__ = ["main"]
 
@@ -31,9 +51,22 @@ def _key_value(text):
     if "=" not in text:
         raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
     key, value = text.split("=", 1)
-    import yaml
-
     return key.strip(), yaml.safe_load(value)
+
+
+def _chain_options(p, *, contrasts):
+    """The options every command that runs the chain shares."""
+    p.add_argument("--contrast", choices=contrasts,
+                   help="the scan's contrast: t1 (fat-bright MRI, the default), dixon (with "
+                        "--water), ct, or fat (a fat-only image)")
+    p.add_argument("--water", help="the Dixon water image (the scan is the fat image)")
+    p.add_argument("--volume", type=int, help="for a 4-D scan, the volume to use")
+    p.add_argument("--config", help="YAML with any of the sections segment:, forest:, "
+                                    "register:, fatmap:, transfer: (an output's params.yaml "
+                                    "reproduces its run); options below override it")
+    p.add_argument("--init", choices=["auto", "moments", "search", "identity"],
+                   help="initial alignment of the reference skin (default auto; landmarks or "
+                        "a transform go in --config's register: section)")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -78,28 +111,21 @@ def _parser() -> argparse.ArgumentParser:
                     help="skip the meshes and the reference manifest (faster)")
     ph.add_argument("--mesh-step", type=float, default=2.0,
                     help="grid step of the structure meshes in mm (default: 2)")
+
     fm = sub.add_parser("fatmap", help="segment skin and fat in a scan and measure the fat "
                                        "thickness under every skin voxel")
     fm.add_argument("scan", help="NIfTI, NRRD, MetaImage or DICOM folder (for Dixon: the fat "
                                  "image)")
     fm.add_argument("--out", required=True, help="output folder")
-    fm.add_argument("--contrast", default="t1", choices=["t1", "dixon", "ct", "fat"],
-                    help="t1 (fat-bright MRI, default), dixon (with --water), ct, or fat "
-                         "(a fat-only image)")
-    fm.add_argument("--water", help="the Dixon water image")
-    fm.add_argument("--volume", type=int, help="for a 4-D scan, the volume to use")
-    fm.add_argument("--skin-mm", type=float, default=2.0, help="skin thickness (default 2)")
-    fm.add_argument("--no-bias-correction", dest="bias_correction", action="store_false",
-                    help="skip N4 bias-field correction (MRI)")
+    _chain_options(fm, contrasts=["t1", "dixon", "ct", "fat"])
+    fm.add_argument("--skin-mm", type=float, help="skin thickness (default 2)")
+    fm.add_argument("--no-bias-correction", dest="bias_correction", action="store_const",
+                    const=False, help="skip N4 bias-field correction (MRI)")
     fm.add_argument("--reference", help="also register a reference skin and bake the fat map "
                                         "in its (u,v) space: 'phantom' (built in) or a folder "
                                         "of meshes with a manifest, or a reference config")
-    fm.add_argument("--init", choices=["auto", "moments", "search", "identity"],
-                    help="initial alignment of the reference (default auto; landmarks or a "
-                         "transform go in --config's register: section)")
-    fm.add_argument("--config", help="YAML with register: (RegisterParams) and fatmap: "
-                                     "(texture_size) sections")
     fm.add_argument("--texture-size", type=int, help="fat map texels per side (default 512)")
+
     tr = sub.add_parser("transfer", help="transfer a reference anatomy (bones, muscles, organs) "
                                          "into a scan or a skin mesh")
     tr.add_argument("target", help="a scan (its fat map is computed) or a skin mesh "
@@ -110,13 +136,10 @@ def _parser() -> argparse.ArgumentParser:
     tr.add_argument("--fatmap", help="the target's fat map (.npz) on this reference (a mesh "
                                      "target needs one; a scan's is measured)")
     tr.add_argument("--out", required=True, help="output folder")
-    tr.add_argument("--contrast", default="t1", choices=["t1", "ct", "fat"],
-                    help="the scan's contrast (default t1)")
-    tr.add_argument("--init", choices=["auto", "moments", "search", "identity"],
-                    help="initial alignment of the reference skin (default auto)")
-    tr.add_argument("--config", help="YAML with register:, fatmap: and transfer: sections")
+    _chain_options(tr, contrasts=["t1", "dixon", "ct", "fat"])
     tr.add_argument("--mesh-step", type=float, default=2.0,
                     help="grid step (mm) of the built-in reference's structure meshes")
+
     va = sub.add_parser("validate", help="compare a transfer's structures with a reference "
                                          "segmentation: report.html, metrics CSV and JSON")
     va.add_argument("result", help="a 'mri-anatomy transfer' output folder")
@@ -129,6 +152,7 @@ def _parser() -> argparse.ArgumentParser:
     va.add_argument("--convention", choices=["radiological", "neurological"],
                     default="radiological", help="slice display convention")
     va.add_argument("--out", required=True, help="output folder")
+
     fe = sub.add_parser("fat-edit", help="make a fat map from a few numbers per bone (bounded "
                                          "biharmonic weights from the bones)")
     fe.add_argument("target", help="a 'mri-anatomy transfer' output folder (its registered "
@@ -139,6 +163,7 @@ def _parser() -> argparse.ArgumentParser:
                     help="editor YAML (sample_configs/fat_editor_*.yaml)")
     fe.add_argument("--texture-size", type=int, help="fat map texels per side")
     fe.add_argument("--out", required=True, help="output folder")
+
     ba = sub.add_parser("batch", help="fat maps of a cohort (BIDS dataset or CSV manifest) on "
                                       "dask.distributed, in a BIDS-derivatives layout")
     ba.add_argument("input", help="a BIDS dataset folder or a CSV manifest (subject, scan, "
@@ -147,12 +172,13 @@ def _parser() -> argparse.ArgumentParser:
     ba.add_argument("--scheduler", help="address of a running dask scheduler (default: a "
                                         "local cluster)")
     ba.add_argument("--workers", type=int, default=2, help="local cluster workers (default 2)")
-    ba.add_argument("--config", help="YAML with segment: (SegmentParams), forest: "
-                                     "(ForestParams), register:, fatmap: (texture_size) and "
-                                     "transfer: sections")
+    ba.add_argument("--config", help="YAML with any of the sections segment:, forest:, "
+                                     "register:, fatmap:, transfer:")
+    ba.add_argument("--init", choices=["auto", "moments", "search", "identity"],
+                    help="initial alignment of the reference skin (default auto)")
     ba.add_argument("--transfer", action="store_true",
                     help="also register the reference and transfer its anatomy into every "
-                         "subject (sub-XX/anat/transfer/)")
+                         "subject")
     ba.add_argument("--reference", default="phantom",
                     help="the reference for --transfer: 'phantom' (built in) or a reference "
                          "folder or config")
@@ -163,134 +189,56 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _register_params(config: dict, args):
-    from .config import section_to
-    from .register import RegisterParams
+def _params(args) -> PipelineParams:
+    """The run's parameters: ``--config`` (every section optional), then the options."""
+    params = PipelineParams.from_file(args.config) if args.config else PipelineParams()
+    changes: dict[str, dict] = {}
+    for section, key, value in (("segment", "contrast", getattr(args, "contrast", None)),
+                                ("segment", "skin_mm", getattr(args, "skin_mm", None)),
+                                ("segment", "bias_correction",
+                                 getattr(args, "bias_correction", None)),
+                                ("register", "init", getattr(args, "init", None)),
+                                ("fatmap", "texture_size", getattr(args, "texture_size", None))):
+        if value is not None:
+            changes.setdefault(section, {})[key] = value
+    return params.updated(changes, source="the command's options") if changes else params
 
-    register = dict(config.get("register", {}))
-    if getattr(args, "init", None):
-        register["init"] = args.init
-    for key in ("landmarks_reference", "landmarks_subject", "radii_mm", "search_scales"):
-        if key in register and isinstance(register[key], list):
-            register[key] = tuple(tuple(v) if isinstance(v, list) else v for v in register[key])
-    return section_to(RegisterParams, register, source=args.config or "--init",
-                      section="register")
+
+def _scan(source, args, params: PipelineParams):
+    """The scan ``source`` (for Dixon, its fat and water images), refused when bad or too
+    large: (the image, what :func:`~mri_anatomy.pipeline.run` takes)."""
+    image = load_volume(source, volume=args.volume)
+    check_fatmap_memory(image.shape, source)
+    if params.segment.contrast != "dixon":
+        if args.water:
+            raise InputError(args.water, f"--water is for --contrast dixon, not "
+                                         f"{params.segment.contrast}")
+        return image, image
+    if not args.water:
+        raise InputError(source, "--contrast dixon needs --water WATER_IMAGE (the scan is the "
+                                 "fat image)")
+    water = load_volume(args.water, volume=args.volume)
+    if not water.same_grid(image):
+        raise InputError(args.water, f"the water image is not on the grid of the fat image "
+                                     f"{source}")
+    return image, {"fat": image, "water": water}
 
 
-def _transfer(args, argv) -> int:
-    from pathlib import Path
-
-    from .config import load_config, section_to
-    from .errors import InputError
-    from .fatmap import load_fatmap
-    from .io import SURFACE_SUFFIXES, load_surface, load_volume
-    from .io._atomic import suffix_of
-    from .pipeline import (FatmapParams, TransferPipelineParams, check_fatmap_memory, fatmap,
-                           resolve_reference, write_transfer)
-    from .register import register_skin
-    from .segment import SegmentParams
-    from .transfer import TransferParams, transfer
-
-    config = load_config(args.config, sections=("register", "fatmap", "transfer")) \
-        if args.config else {}
-    register = _register_params(config, args)
-    tparams = section_to(TransferParams, dict(config.get("transfer", {})),
-                         source=args.config or "transfer", section="transfer")
-    size = int(config.get("fatmap", {}).get("texture_size", 512))
-    params = TransferPipelineParams(
-        FatmapParams(segment=SegmentParams(contrast=args.contrast), register=register,
-                     texture_size=size), tparams)
-    inputs = [args.target] + ([args.fatmap] if args.fatmap else []) + \
-        ([args.reference] if args.reference != "phantom" else [])
-    # the inputs are read (and refused when bad) before the reference is built
-    target = Path(args.target)
-    is_mesh = suffix_of(target) in SURFACE_SUFFIXES
-    if is_mesh and tparams.erosion == "forest":
-        raise InputError(args.config, "transfer: erosion: forest follows a scan's forest of "
-                                      "shortest paths; a skin mesh target has none (use "
-                                      "normals)")
-    if is_mesh:
-        if not args.fatmap:
-            raise InputError(target, "a skin mesh target needs --fatmap (its fat thickness "
-                                     "in the reference's (u,v) space)")
-        from .mesh_ops import skin_surface
-
-        skin, repairs = skin_surface(load_surface(target), target)
-        for note in repairs:
-            print(f"{target}: {note}", file=sys.stderr)
-        image, fat = None, None
-    else:
-        image = load_volume(target)
-        check_fatmap_memory(image.shape, target)
-        if "grid_mm" not in config.get("transfer", {}):
-            # the fields need no finer grid than the scan's voxels
-            import dataclasses
-
-            from .transfer import grid_for_spacing
-
-            params = dataclasses.replace(params, transfer=dataclasses.replace(
-                params.transfer, grid_mm=grid_for_spacing(image.spacing)))
-    fm = load_fatmap(args.fatmap) if args.fatmap else None
-    t0 = time.perf_counter()
-    reference = resolve_reference(args.reference, structures=True, step_mm=args.mesh_step)
-    print(f"{reference} in {time.perf_counter() - t0:.1f} s")
-    if not reference.structures:
-        raise InputError(args.reference, "the reference holds no structures to transfer")
-    if fm is not None and fm.reference != reference.name:
-        raise InputError(args.fatmap, f"was baked on reference {fm.reference!r}, not "
-                                      f"{reference.name!r}")
-    if is_mesh:
-        registration = register_skin(reference, skin, register)
-    else:
-        fat = fatmap(image, params=params.fatmap, reference=reference)
-        registration = fat.registration
-        fm = fm if fm is not None else fat.fatmap
-    result = transfer(reference, registration, fm, params.transfer,
-                      forest=None if fat is None else fat.forest)
-    files = write_transfer(reference, result, args.out, image=image, fat=fat, params=params,
-                           inputs=inputs, command=["mri-anatomy", *argv])
-    fold = result.diagnostics["foldovers"]
-    print(f"{result}; {fold['nonpositive_voxels']} voxels with Jacobian <= 0")
-    print(f"wrote {files['record'].parent}")
-    return 0
+def _inputs(*paths):
+    return [p for p in paths if p is not None and str(p) != "phantom"]
 
 
 def _fatmap(args, argv) -> int:
-    from .io import load_volume
-    from .pipeline import FatmapParams, check_fatmap_memory, fatmap, write_fatmap
-    from .segment import SegmentParams
-
-    from .config import load_config
-    from .pipeline import resolve_reference
-
-    config = load_config(args.config, sections=("register", "fatmap")) if args.config else {}
-    register = _register_params(config, args)
-    size = config.get("fatmap", {}).get("texture_size", 512)
-    if args.texture_size:
-        size = args.texture_size
-    params = FatmapParams(segment=SegmentParams(contrast=args.contrast, skin_mm=args.skin_mm,
-                                                bias_correction=args.bias_correction),
-                          register=register, texture_size=int(size))
-    image = load_volume(args.scan, volume=args.volume)
-    check_fatmap_memory(image.shape, args.scan)
-    reference = resolve_reference(args.reference) if args.reference else None
-    inputs = [args.scan]
-    if args.contrast == "dixon":
-        if not args.water:
-            raise ValueError("--contrast dixon needs --water WATER_IMAGE (the scan is the fat "
-                             "image)")
-        water = load_volume(args.water, volume=args.volume)
-        if not water.same_grid(image):
-            raise ValueError(f"{args.water}: the water image is not on the fat image's grid")
-        source = {"fat": image, "water": water}
-        inputs.append(args.water)
-    else:
-        source = image
-    if args.reference and args.reference != "phantom":
-        inputs.append(args.reference)
-    result = fatmap(source, params=params, reference=reference)
-    files = write_fatmap(result, args.out, image=image, inputs=inputs,
-                         command=["mri-anatomy", *argv], title=f"fat thickness, {args.scan}")
+    params = _params(args)
+    inputs = _inputs(args.scan, args.water, args.config, args.reference)
+    check_folder(args.out, inputs=inputs)
+    _, target = _scan(args.scan, args, params)
+    reference = get_reference(args.reference, structures=False) if args.reference else None
+    result = run(target, reference=reference, params=params, transfer_anatomy=False,
+                 source=args.scan)
+    save_result(result, args.out, figures=result_figures(result,
+                                                         title=f"fat thickness, {args.scan}"),
+                inputs=inputs, command=["mri-anatomy", *argv])
     overall = result.summary["overall"]
     if overall.get("n"):
         print(f"{overall['n']} skin voxels with fat: median {overall['median_mm']:.1f} mm, "
@@ -300,20 +248,54 @@ def _fatmap(args, argv) -> int:
     else:
         print("no subcutaneous fat found")
     if result.registration is not None:
-        d = result.registration.diagnostics
-        print(f"registered {result.reference_name} ({d['init']} start): mean distance "
+        d = result.diagnostics["registration"]
+        print(f"registered {result.reference} ({d['init']} start): mean distance "
               f"{d['mean_distance_mm']:.2f} mm over {100 * d['overlap_share']:.0f}% of its "
               f"skin; fat map {result.fatmap}")
-    print(f"wrote {files['fatmap.json'].parent}")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _transfer(args, argv) -> int:
+    params = _params(args)
+    inputs = _inputs(args.target, args.water, args.fatmap, args.config, args.reference)
+    check_folder(args.out, inputs=inputs)
+    is_mesh = suffix_of(args.target) in SURFACE_SUFFIXES
+    # the inputs are read (and refused when bad) before the reference is built
+    if is_mesh:
+        if not args.fatmap:
+            raise InputError(args.target, "a skin mesh target needs --fatmap (its fat "
+                                          "thickness in the reference's (u,v) space)")
+        if params.transfer.erosion == "forest":
+            raise InputError(args.config, "transfer: erosion: forest follows a scan's forest "
+                                          "of shortest paths; a skin mesh target has none (use "
+                                          "normals)")
+        target = load_surface(args.target)
+    else:
+        _, target = _scan(args.target, args, params)
+    fatmap = load_fatmap(args.fatmap) if args.fatmap else None
+    t0 = time.perf_counter()
+    reference = get_reference(args.reference, structures=True, step_mm=args.mesh_step)
+    print(f"{reference} in {time.perf_counter() - t0:.1f} s")
+    if not reference.structures:
+        raise InputError(args.reference, "the reference holds no structures to transfer")
+    if fatmap is not None and fatmap.reference != reference.name:
+        raise InputError(args.fatmap, f"was baked on reference {fatmap.reference!r}, not "
+                                      f"{reference.name!r}")
+    result = run(target, reference=reference, params=params, fatmap=fatmap,
+                 transfer_anatomy=True, source=args.target)
+    for note in result.diagnostics.get("target_repairs", []):
+        print(f"{args.target}: {note}", file=sys.stderr)
+    save_result(result, args.out, figures=result_figures(result, title=str(args.target)),
+                inputs=inputs, command=["mri-anatomy", *argv])
+    fold = result.diagnostics["transfer"]["foldovers"]
+    print(f"{result.transfer}; {fold['nonpositive_voxels']} voxels with Jacobian <= 0")
+    print(f"wrote {args.out}")
     return 0
 
 
 def _phantom(args, argv) -> int:
     import numpy as np
-
-    from .phantom import PhantomParams, ScanParams, load_phantom_config, make_subject
-    from .phantom._config import phantom_from_section
-    from .phantom._write import write_subject
 
     params, scan = (load_phantom_config(args.config) if args.config
                     else (PhantomParams(), ScanParams()))
@@ -329,6 +311,7 @@ def _phantom(args, argv) -> int:
              "bias": args.bias, "seed": args.seed}
     scan = ScanParams.from_dict({**scan.to_dict(),
                                  **{k: v for k, v in flags.items() if v is not None}})
+    check_folder(args.out, inputs=_inputs(args.config))
     t0 = time.perf_counter()
     subject = make_subject(params, scan)
     print(f"{subject} in {time.perf_counter() - t0:.1f} s")
@@ -339,57 +322,61 @@ def _phantom(args, argv) -> int:
 
 
 def _validate(args, argv) -> int:
-    from .validate import validate_result
-
-    files = validate_result(args.result, args.labels, args.map, args.out,
-                            image_path=args.image, convention=args.convention,
-                            command=["mri-anatomy", *argv])
-    print(f"wrote {files['report']}")
+    inputs = _inputs(args.labels, args.map, args.image)
+    read_record(args.result, kinds=("fatmap", "transfer"))   # refused before any work
+    check_folder(args.out, inputs=inputs + [args.result])
+    result = load_result(args.result)
+    labels = load_labels(args.labels)
+    comparison = compare(result, labels, load_name_map(args.map, labels))
+    # the contours are drawn on the given image, else on the scan the transfer recorded
+    image = None
+    candidates = [args.image] if args.image else [
+        i.get("path") for i in result.provenance.get("inputs", [])]
+    for path in candidates:
+        if path and Path(path).exists() and suffix_of(path) not in SURFACE_SUFFIXES:
+            try:
+                image = load_volume(path)
+                check_overlap(labels, image, args.labels, path)
+                break
+            except InputError:
+                image = None
+                if args.image:
+                    raise
+    figures = comparison_figures(comparison, image, convention=args.convention,
+                                 source=args.result, labels_source=args.labels)
+    save_report(comparison, args.out, figures=figures,
+                inputs=inputs + [Path(args.result) / "result.json"],
+                command=["mri-anatomy", *argv], parameters={"convention": args.convention})
+    print(comparison.table())
+    print(f"wrote {Path(args.out) / 'report.html'}")
     return 0
 
 
 def _fat_edit(args, argv) -> int:
-    from .fat_editor import run_fat_edit
-
-    files = run_fat_edit(args.target, args.params, args.out, reference=args.reference,
-                         texture_size=args.texture_size, command=["mri-anatomy", *argv])
-    print(f"wrote {files['fatmap']} and {files['png']}")
+    check_folder(args.out, inputs=_inputs(args.target, args.params))
+    editor = load_editor_params(args.params, texture_size=args.texture_size)
+    target = Path(args.target)
+    edit = fat_edit(load_result(target) if target.is_dir() else load_surface(target), editor,
+                    reference=args.reference, source=target, params_source=args.params)
+    for note in edit.notes:
+        print(f"{args.target}: {note}", file=sys.stderr)
+    save_fat_edit(edit, args.out, figures=fat_edit_figures(edit),
+                  inputs=_inputs(args.target, args.params), command=["mri-anatomy", *argv])
+    print(f"wrote {Path(args.out) / 'fatmap.npz'} and {Path(args.out) / 'fatmap.png'}")
     return 0
 
 
 def _batch(args, argv) -> int:
-    from .batch import BatchParams, run_batch
-    from .config import load_config, section_to
-    from .pipeline import FatmapParams
-    from .segment import SegmentParams
-    from .thickness import ForestParams
-    from .transfer import TransferParams
-
     if args.workers < 1:
         raise ValueError(f"--workers must be at least 1, got {args.workers}")
     if args.name_map and not args.transfer:
         raise ValueError("--map compares transfers with labels: it needs --transfer")
-    config = load_config(args.config, sections=("segment", "forest", "register", "fatmap",
-                                                "transfer")) if args.config else {}
-    source = args.config or "batch"
-    extra = set(config.get("fatmap", {})) - {"texture_size"}
-    if extra:
-        raise InputError(source, f"fatmap: unknown keys {sorted(extra)} (known: texture_size)")
-    fatmap = FatmapParams(
-        texture_size=int(config.get("fatmap", {}).get("texture_size", 512)),
-        segment=section_to(SegmentParams, dict(config.get("segment", {})), source=source,
-                           section="segment"),
-        forest=section_to(ForestParams, dict(config.get("forest", {})), source=source,
-                          section="forest"),
-        register=_register_params(config, args))
-    transfer = section_to(TransferParams, dict(config.get("transfer", {})), source=source,
-                          section="transfer") if args.transfer else None
+    params = _params(args)
     if args.name_map:  # a bad map is refused now, not once per subject
-        load_config(args.name_map, sections=("structures", "labels"))
-    params = BatchParams(fatmap, transfer, reference=args.reference,
-                         name_map=str(Path(args.name_map).resolve()) if args.name_map else None,
-                         grid_from_scan="grid_mm" not in config.get("transfer", {}))
-    rows = run_batch(args.input, args.out, params, scheduler=args.scheduler,
+        check_name_map(args.name_map)
+    batch = BatchParams(params, transfer=args.transfer, reference=args.reference,
+                        name_map=str(Path(args.name_map).resolve()) if args.name_map else None)
+    rows = run_batch(args.input, args.out, batch, scheduler=args.scheduler,
                      workers=args.workers, force=args.force)
     failed = [r for r in rows if r["status"] == "failed"]
     print(f"{len(rows)} subjects: {len(rows) - len(failed)} done, {len(failed)} failed; "
@@ -400,8 +387,6 @@ def _batch(args, argv) -> int:
 
 
 def _demo(args, argv) -> int:
-    from .demo import DemoParams, run_demo
-
     params = DemoParams(preset=args.preset, contrast=args.contrast, shape=args.shape,
                         seed=args.seed)
     t0 = time.perf_counter()
@@ -410,23 +395,29 @@ def _demo(args, argv) -> int:
     return 0
 
 
+COMMANDS = {"demo": _demo, "phantom": _phantom, "fatmap": _fatmap, "transfer": _transfer,
+            "validate": _validate, "fat-edit": _fat_edit, "batch": _batch}
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point; returns the exit status (0 ok, 2 bad input or arguments)."""
+    """Entry point; returns the exit status (0 ok, 1 some batch subjects failed, 2 bad input
+    or arguments, 130 interrupted)."""
+    if "MPLBACKEND" not in os.environ:   # the command draws into files, never on a screen
+        import matplotlib
+
+        matplotlib.use("Agg")
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = _parser()
-    args = parser.parse_args(argv)
-    commands = {"demo": _demo, "phantom": _phantom, "fatmap": _fatmap, "transfer": _transfer,
-                "validate": _validate, "fat-edit": _fat_edit,
-                "batch": _batch}
+    args = _parser().parse_args(argv)
     try:
-        return commands[args.command](args, argv)
-    except InputError as exc:
+        return COMMANDS[args.command](args, argv)
+    except (InputError, ValueError) as exc:
+        # input and parameter errors name the file or the parameter; no traceback for users
         print(f"mri-anatomy {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except ValueError as exc:
-        # parameter errors from the library name the parameter; no traceback for users
-        print(f"mri-anatomy {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+    except KeyboardInterrupt:
+        print(f"mri-anatomy {args.command}: interrupted; no result was written (an earlier "
+              f"one is left as it was)", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":  # pragma: no cover

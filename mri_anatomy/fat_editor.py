@@ -28,24 +28,31 @@ milliseconds), not vertices.
 
 from __future__ import annotations
 
+import dataclasses
 import fnmatch
 import os
 import re
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
-from pathlib import Path
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
+from scipy import ndimage
+from scipy.sparse.linalg import splu
+from scipy.spatial import cKDTree
 
+from .config import load_params
 from .errors import InputError
 from .fatmap import FatMap, bake_fatmap
+from .mesh_ops import voxelize
+from .result import FatEditResult
 from .surface import Surface
 
-__all__ = ["BONE_GROUPS", "FatWeights", "Handle", "WeightsParams", "bone_handles",
-           "bounded_biharmonic_weights", "edit_fatmap", "fat_weights", "load_editor_params"]
+__all__ = ["BONE_GROUPS", "EditorOptions", "EditorParams", "FatWeights", "Handle",
+           "WeightsParams", "bone_handles", "bounded_biharmonic_weights", "edit_fat",
+           "edit_fatmap", "fat_weights", "load_editor_params"]
 
 #: Default handles: the reference's bones grouped by region (one weight per group), by name
 #: patterns of the phantom, TotalSegmentator and BodyParts3D.
@@ -186,8 +193,6 @@ def bounded_biharmonic_weights(domain: NDArray[np.bool_], handles: Sequence[NDAr
     given as voxel masks (each within ``domain``, disjoint); see the module's docstring.
     Returns the weights and a report (iterations, largest bound violation before
     normalising, seconds)."""
-    from scipy.sparse.linalg import splu
-
     t0 = time.perf_counter()
     idx = np.flatnonzero(domain)
     n, k = len(idx), len(handles)
@@ -333,10 +338,6 @@ def fat_weights(skin: Surface, handles: Sequence[Handle], *, reference: str = ""
                 params: WeightsParams | None = None) -> FatWeights:
     """Precompute the editor's weights for ``skin`` (a mesh with ``uv`` point data: the
     reference skin registered onto the target) and ``handles``."""
-    from scipy.spatial import cKDTree
-
-    from .mesh_ops import voxelize
-
     params = params or WeightsParams()
     if "uv" not in skin.point_data:
         raise ValueError("the skin has no 'uv' point data (register the reference skin onto "
@@ -368,8 +369,6 @@ def fat_weights(skin: Surface, handles: Sequence[Handle], *, reference: str = ""
     # pieces of the body that no handle reaches (an arm apart from the trunk whose bones alone
     # were transferred) have no weights: they are left out, and their skin takes the weights
     # of the nearest voxels that have them
-    from scipy import ndimage
-
     pieces, _ = ndimage.label(domain)
     keep = np.unique(pieces[claimed])
     domain &= np.isin(pieces, keep[keep > 0])
@@ -419,174 +418,96 @@ def edit_fatmap(fatmap: FatMap, weights: FatWeights, scale: Mapping[str, float] 
                               "fat_editor": {"scale": dict(zip(weights.names, map(float, s)))}})
 
 
-def load_editor_params(path: str | os.PathLike) -> dict:
-    """Read ``sample_configs/fat_editor_*.yaml``: ``parameters:`` (handle name or glob ->
-    value >= 0), optional ``editor:`` (``unit: fraction|mm``, ``groups: default|per_bone``),
-    ``handles:`` (fictional bones: ``name: [x, y, z]`` or ``name: [[x, y, z], [x, y, z]]`` in
-    RAS mm) and ``weights:`` (:class:`WeightsParams` keys)."""
-    from .config import load_config, section_to
+@dataclass(frozen=True)
+class EditorOptions:
+    """How the editor's parameters read: ``unit`` ``fraction`` (of the skin-to-bone depth) or
+    ``mm``; ``groups`` ``default`` (the bones grouped by :data:`BONE_GROUPS`) or ``per_bone``."""
 
-    path = Path(path)
-    raw = load_config(path, sections=("parameters", "editor", "handles", "weights"))
-    values = raw.get("parameters")
-    if not values:
-        raise InputError(path, "needs a 'parameters:' mapping of bone (or handle) names to "
-                               "numbers")
-    for k, v in values.items():
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
-            raise InputError(path, f"parameters: {k!r} must be a number >= 0, got {v!r}")
-    editor = dict(raw.get("editor", {}))
-    unknown = set(editor) - {"unit", "groups"}
-    if unknown:
-        raise InputError(path, f"editor: unknown keys {sorted(unknown)}; known: groups, unit")
-    unit = editor.get("unit", "fraction")
-    if unit not in ("fraction", "mm"):
-        raise InputError(path, f"editor: unit must be 'fraction' or 'mm', got {unit!r}")
-    groups = editor.get("groups", "default")
-    if groups not in ("default", "per_bone"):
-        raise InputError(path, f"editor: groups must be 'default' or 'per_bone', got {groups!r}")
-    handles = []
-    for name, value in (raw.get("handles") or {}).items():
-        arr = np.asarray(value, dtype=float) if isinstance(value, list) else None
-        if arr is None or arr.shape not in ((3,), (2, 3)) or not np.isfinite(arr).all():
-            raise InputError(path, f"handles: {name!r} must be a point [x, y, z] or a segment "
-                                   f"[[x, y, z], [x, y, z]] in RAS mm")
-        handles.append(Handle.point(name, arr) if arr.shape == (3,)
-                       else Handle.segment(name, arr[0], arr[1]))
-    weights = section_to(WeightsParams, dict(raw.get("weights", {})), source=path,
-                         section="weights")
-    return {"parameters": dict(values), "unit": unit, "groups": groups, "handles": handles,
-            "weights": weights}
+    unit: str = "fraction"
+    groups: str = "default"
 
-
-# =============================================================================================
-# the command
-# =============================================================================================
-FAT_EDIT_DONE = "fat_edit.json"
-
-
-def _target_skin_and_bones(target: Path, reference_spec: str, register_params=None):
-    """The registered reference skin (with uv) and the transferred bones: from a ``mri-anatomy
-    transfer`` output folder, or, for a skin mesh, by registering the reference onto it and
-    transferring its bones with no fat (the editor's fat is what is being made); and the
-    repairs made to a skin mesh (see :func:`mri_anatomy.mesh_ops.skin_surface`)."""
-    from .errors import MissingInputError
-    from .io import load_surface
-    from .tissue_classes import tissue_class_of
-
-    repairs: list[str] = []
-    if target.is_dir():
-        skin_path = target / "skin_registered.vtp"
-        if not (target / "transfer.json").exists() or not skin_path.exists():
-            raise MissingInputError(target / "transfer.json",
-                                    "not a transfer output folder (no transfer.json and "
-                                    "skin_registered.vtp)")
-        skin = load_surface(skin_path)
-        bones = [_Named(p.stem, load_surface(p))
-                 for p in sorted((target / "meshes").glob("*.vtp"))
-                 if tissue_class_of(p.stem) == "bone"]
-        name = "transfer folder"
-    else:
-        from .phantom import PhantomBody, PhantomParams
-        from .pipeline import resolve_reference
-        from .reference import phantom_reference
-        from .register import register_skin
-        from .transfer import transfer
-
-        from .mesh_ops import skin_surface
-
-        mesh, repairs = skin_surface(load_surface(target), target)
-        if str(reference_spec) == "phantom":
-            names = [s.name for s in PhantomBody(PhantomParams()).anatomy.structures
-                     if s.tissue_class == "bone"]
-            reference = phantom_reference(structures=names, step_mm=4.0)
-        else:
-            reference = resolve_reference(reference_spec, structures=True)
-        registration = register_skin(reference, mesh, register_params)
-        none = FatMap(np.zeros((16, 16), np.float32), np.ones((16, 16), np.float32),
-                      reference=reference.name)
-        result = transfer(reference, registration, none)
-        skin = registration.deformed
-        bones = [_Named(s.name, s.mesh) for s in result.anatomy.structures
-                 if s.tissue_class == "bone"]
-        name = reference.name
-    if "uv" not in skin.point_data:
-        raise InputError(target, "the registered skin carries no 'uv' point data")
-    if not bones:
-        raise InputError(target, "no bones to take as the editor's handles")
-    return skin, bones, name, repairs
+    def __post_init__(self):
+        if self.unit not in ("fraction", "mm"):
+            raise ValueError(f"unit must be 'fraction' or 'mm', got {self.unit!r}")
+        if self.groups not in ("default", "per_bone"):
+            raise ValueError(f"groups must be 'default' or 'per_bone', got {self.groups!r}")
 
 
 @dataclass(frozen=True)
-class _Named:
-    name: str
-    mesh: Surface
+class EditorParams:
+    """An editor parameter file (``sample_configs/fat_editor_*.yaml``).
+
+    Parameters
+    ----------
+    parameters : dict of str to float
+        Handle name or glob pattern -> value >= 0 (later entries win).
+    editor : EditorOptions
+    handles : dict
+        Fictional bones: ``name: [x, y, z]`` (a point) or ``name: [[x, y, z], [x, y, z]]`` (a
+        segment), RAS mm.
+    weights : WeightsParams
+    """
+
+    parameters: dict[str, float] = field(default_factory=dict)
+    editor: EditorOptions = field(default_factory=EditorOptions)
+    handles: dict[str, tuple[float, ...] | tuple[tuple[float, ...], ...]] = \
+        field(default_factory=dict)
+    weights: WeightsParams = field(default_factory=WeightsParams)
+
+    def __post_init__(self):
+        if not self.parameters:
+            raise ValueError("needs a 'parameters:' mapping of bone (or handle) names to "
+                             "numbers")
+        for k, v in self.parameters.items():
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"parameters: {k!r} must be a number >= 0, got {v!r}")
+        for name, value in self.handles.items():
+            arr = np.asarray(value, dtype=float)
+            if arr.shape not in ((3,), (2, 3)) or not np.isfinite(arr).all():
+                raise ValueError(f"handles: {name!r} must be a point [x, y, z] or a segment "
+                                 f"[[x, y, z], [x, y, z]] in RAS mm")
+
+    def handle_list(self) -> list[Handle]:
+        """The fictional bones as handles."""
+        out = []
+        for name, value in self.handles.items():
+            arr = np.asarray(value, dtype=float)
+            out.append(Handle.point(name, arr) if arr.shape == (3,)
+                       else Handle.segment(name, arr[0], arr[1]))
+        return out
 
 
-def run_fat_edit(target: str | os.PathLike, params_path: str | os.PathLike,
-                 out_dir: str | os.PathLike, *, reference: str = "phantom",
-                 texture_size: int | None = None, command: list[str] | None = None
-                 ) -> dict[str, Path]:
-    """The ``fat-edit`` command: weights from the target's bones, the parameters of
-    ``params_path`` combined into a FatMap; writes ``fatmap.npz``, ``fatmap.png``,
-    ``skin_thickness.png`` (the skin coloured by the fat, off screen) and ``fat_edit.json``
-    (written last: parameters, the weights' report, provenance)."""
-    import dataclasses
-
-    from .io import atomic_files, save_surface, write_json
-    from .provenance import provenance
-
-    target, out = Path(target), Path(out_dir)
-    config = load_editor_params(params_path)
-    weights_params = config["weights"]
+def load_editor_params(path: str | os.PathLike, *, texture_size: int | None = None
+                       ) -> EditorParams:
+    """Read an editor parameter file (:class:`EditorParams`), strictly (unknown keys, wrong
+    types, repeated keys refused naming the file and the key); ``texture_size`` overrides
+    ``weights.texture_size``."""
+    params = load_params(EditorParams, path)
     if texture_size:
-        weights_params = dataclasses.replace(weights_params, texture_size=int(texture_size))
-    skin, bones, ref_name, repairs = _target_skin_and_bones(target, reference)
-    if repairs:
-        import warnings
+        params = dataclasses.replace(params, weights=dataclasses.replace(
+            params.weights, texture_size=int(texture_size)))
+    return params
 
-        warnings.warn(f"{target}: {'; '.join(repairs)}", stacklevel=2)
-    handles = bone_handles(bones, groups=None if config["groups"] == "per_bone"
-                           else BONE_GROUPS) + list(config["handles"])
-    fw = fat_weights(skin, handles, reference=ref_name, params=weights_params)
+
+def edit_fat(skin: Surface, bones, params: EditorParams, *, reference: str = "",
+             source: str | os.PathLike = "parameters") -> FatEditResult:
+    """The fat map that ``params`` set around ``bones`` (structures with ``name`` and
+    ``mesh``), on ``skin`` (the reference skin registered onto the target, with its ``uv``):
+    the weights (:func:`fat_weights`) combined with the parameters. Parameters that name no
+    handle of this target are listed (all of them unknown is an error naming ``source``)."""
+    groups = None if params.editor.groups == "per_bone" else BONE_GROUPS
+    handles = bone_handles(bones, groups=groups) + params.handle_list()
+    fw = fat_weights(skin, handles, reference=reference, params=params.weights)
     unused: list[str] = []
-    p = fw.parameters(config["parameters"], unused=unused)
-    if len(unused) == len(config["parameters"]):
-        raise InputError(params_path, f"none of its parameters names a handle of this target; "
-                                      f"handles: {list(fw.names)}")
-    if unused:
-        import warnings
-
-        warnings.warn(f"{params_path}: no handle for {unused} in this target (ignored); "
-                      f"handles: {list(fw.names)}", stacklevel=2)
-    fm = fw.fatmap(p, unit=config["unit"])
-    thickness = fw.thickness(p, unit=config["unit"])
-    (out / FAT_EDIT_DONE).unlink(missing_ok=True)
-    with atomic_files(out, last=(FAT_EDIT_DONE,)) as tmp:
-        fm.save(tmp / "fatmap.npz")
-        fm.save_png(tmp / "fatmap.png", title="edited fat map")
-        painted = Surface(skin.points_ras_mm, skin.faces,
-                          {**skin.point_data, "thickness_mm": thickness.astype(np.float32)})
-        save_surface(painted, tmp / "skin_thickness.vtp")
-        try:
-            from .viz.render3d import render_surfaces
-
-            render_surfaces({"skin": painted}, tmp / "skin_thickness.png",
-                            opacity={"skin": 1.0}, scalars="thickness_mm",
-                            title="fat thickness (mm) set by the editor")
-        except Exception as err:  # noqa: BLE001 — a picture must not lose the map
-            (tmp / "skin_thickness.txt").write_text(f"3-D view not rendered: {err}\n")
-        write_json(tmp / FAT_EDIT_DONE, {
-            "handles": list(fw.names),
-            "parameters": dict(zip(fw.names, map(float, p))), "unit": config["unit"],
-            "unused_parameters": unused, "target_repairs": repairs,
-            "thickness_mm": {"median": float(np.median(thickness)),
-                             "max": float(thickness.max())},
-            "weights": fw.report,
-            "provenance": provenance(parameters={"editor": config["parameters"],
-                                                 "weights": weights_params},
-                                     inputs=[target, params_path], command=command,
-                                     step="fat-edit"),
-        })
-    return {"fatmap": out / "fatmap.npz", "png": out / "fatmap.png",
-            "render": out / "skin_thickness.png", "record": out / FAT_EDIT_DONE}
+    p = fw.parameters(params.parameters, unused=unused)
+    if len(unused) == len(params.parameters):
+        raise InputError(source, f"none of its parameters names a handle of this target; "
+                                 f"handles: {list(fw.names)}")
+    unit = params.editor.unit
+    thickness = fw.thickness(p, unit=unit)
+    painted = Surface(skin.points_ras_mm, skin.faces,
+                      {**skin.point_data, "thickness_mm": thickness.astype(np.float32)})
+    notes = [f"{source}: no handle for {unused} in this target (ignored); handles: "
+             f"{list(fw.names)}"] if unused else []
+    return FatEditResult(fw.fatmap(p, unit=unit), painted, dict(zip(fw.names, map(float, p))),
+                         unit, unused, notes, fw.report, reference, params, fw)

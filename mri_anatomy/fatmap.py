@@ -15,21 +15,35 @@ v-up, so images are drawn with ``origin="lower"``).
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy import ndimage
 
-from .errors import InputError, MissingInputError
+from .interpolate import HarmonicParams, harmonic_fill
 
-__all__ = ["FatMap", "average_fatmaps", "bake_fatmap", "load_fatmap"]
+__all__ = ["FORMAT", "FatMap", "FatmapParams", "UV_CONVENTION", "average_fatmaps", "bake_fatmap"]
 
 UV_CONVENTION = ("u,v in [0,1]; texture[i, j] is the texel centred at u=(j+0.5)/width, "
                  "v=(i+0.5)/height; row 0 at v=0 (v up)")
 FORMAT = "mri_anatomy.fatmap/1"
+
+
+@dataclass(frozen=True)
+class FatmapParams:
+    """The bake of a fat map (:func:`bake_fatmap`): ``texture_size`` texels square, texels
+    with less splat weight than ``min_weight`` filled in rather than measured."""
+
+    texture_size: int = 512
+    min_weight: float = 0.05
+
+    def __post_init__(self):
+        if not 2 <= self.texture_size <= 8192:
+            raise ValueError(f"texture_size must be 2 to 8192 texels, got {self.texture_size}")
+        if not self.min_weight > 0:
+            raise ValueError(f"min_weight must be positive, got {self.min_weight}")
 
 
 @dataclass(frozen=True, eq=False, repr=False)
@@ -70,8 +84,6 @@ class FatMap:
 
     def sample(self, uv: NDArray) -> NDArray[np.float64]:
         """Thickness (mm) at (u,v) points (N, 2), bilinear; outside [0,1] clamps."""
-        from scipy import ndimage
-
         uv = np.asarray(uv, dtype=float).reshape(-1, 2)
         h, w = self.shape
         rows = np.clip(uv[:, 1], 0, 1) * h - 0.5
@@ -94,107 +106,12 @@ class FatMap:
                 f"{100 * s['measured_share']:.0f}% measured"
                 + (f", median {med:.1f} mm)" if med is not None else ")"))
 
-    # ---- files ------------------------------------------------------------------------------
-    def save(self, path: str | os.PathLike) -> Path:
-        """``.npz``: texture (mm), coverage, UV convention, reference, provenance (JSON).
-        Atomic."""
-        import json
-
-        from .io import atomic_path
-        from .provenance import _plain
-
-        path = Path(path)
-        if path.suffix != ".npz":
-            raise ValueError(f"{path}: a fat map is saved as .npz")
-        with atomic_path(path) as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez_compressed(fh, texture_mm=self.texture_mm, coverage=self.coverage,
-                                    format=FORMAT, uv_convention=self.uv_convention,
-                                    reference=self.reference,
-                                    provenance=json.dumps(_plain(self.provenance)))
-        return path
-
-    def save_png(self, path: str | os.PathLike, *, title: str | None = None,
-                 vmax: float | None = None) -> Path:
-        """A picture of the map (v up), unmeasured texels dimmed, atlas charts named when the
-        reference uses the segment atlas, and a colour bar in mm. Atomic."""
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        from .io import atomic_path
-
-        fig = self.figure(title=title, vmax=vmax)
-        with atomic_path(Path(path)) as tmp:
-            fig.savefig(tmp, dpi=100, format="png")
-        plt.close(fig)
-        return Path(path)
-
-    def figure(self, *, title: str | None = None, vmax: float | None = None):
-        import matplotlib.pyplot as plt
-
-        from .uv_atlas import CHARTS
-
-        from scipy import ndimage
-
-        tex = self.texture_mm
-        if vmax is not None:
-            top = float(vmax)
-        elif self.measured.any():
-            top = float(np.percentile(tex[self.measured], 99))
-        else:
-            top = float(tex.max())
-        fig, ax = plt.subplots(figsize=(7.5, 6.4), constrained_layout=True)
-        image = ax.imshow(tex, origin="lower", extent=(0, 1, 0, 1), cmap="plasma", vmin=0,
-                          vmax=max(top, 1e-3), interpolation="nearest")
-        # dim what was filled in far from any measurement (not the thin gaps between the
-        # rows a sliced scan leaves)
-        near = ndimage.binary_closing(self.measured, structure=np.ones((7, 7), bool),
-                                      border_value=0) | self.measured
-        shade = np.where(near, 0.0, 0.55)
-        ax.imshow(np.dstack([np.ones_like(tex)] * 3 + [shade]), origin="lower",
-                  extent=(0, 1, 0, 1), interpolation="nearest")
-        if self.provenance.get("atlas") == "segment":
-            for name, (u0, u1) in CHARTS.items():
-                ax.add_patch(plt.Rectangle((u0, 0), u1 - u0, 1, fill=False, lw=0.6,
-                                           ec="white", alpha=0.6))
-                ax.text(0.5 * (u0 + u1), 1.01, name.replace("_", "\n"), ha="center",
-                        va="bottom", fontsize=7)
-        ax.set_xlabel("u")
-        ax.set_ylabel("v")
-        ax.set_title(title or f"fat thickness on {self.reference or 'the reference'}'s (u,v) "
-                              f"(dimmed: filled, not measured)", fontsize=9, pad=22)
-        fig.colorbar(image, ax=ax, shrink=0.85, label="fat thickness (mm)")
-        return fig
-
-
-def load_fatmap(path: str | os.PathLike) -> FatMap:
-    """Read a fat map written by :meth:`FatMap.save`."""
-    import json
-    import zipfile
-
-    path = Path(path)
-    if not path.exists():
-        raise MissingInputError(path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            if str(z.get("format", "")) != FORMAT:
-                raise InputError(path, f"not an mri_anatomy fat map (format "
-                                       f"{str(z.get('format', 'missing'))!r})")
-            convention = str(z["uv_convention"])
-            if convention != UV_CONVENTION:
-                raise InputError(path, f"its (u,v) convention is {convention!r}, not this "
-                                       f"toolkit's ({UV_CONVENTION!r}): its texels would be "
-                                       f"read at the wrong places")
-            return FatMap(z["texture_mm"], z["coverage"], reference=str(z["reference"]),
-                          uv_convention=convention,
-                          provenance=json.loads(str(z["provenance"])))
-    except (zipfile.BadZipFile, OSError, ValueError, KeyError) as exc:
-        if isinstance(exc, InputError):
-            raise
-        raise InputError(path, f"cannot read this fat map ({type(exc).__name__}: {exc})") \
-            from None
+    @classmethod
+    def zeros(cls, reference: str = "", *, size: int = 16) -> "FatMap":
+        """A map with no fat anywhere (every texel measured as 0 mm): the transfer of a
+        reference into a skin with none, as the fat editor needs for its bones."""
+        return cls(np.zeros((size, size), np.float32), np.ones((size, size), np.float32),
+                   reference=reference, provenance={"constant_mm": 0.0})
 
 
 def _harmonic_fill(values: NDArray, known: NDArray, tol_mm: float = 0.01) -> NDArray:
@@ -202,8 +119,6 @@ def _harmonic_fill(values: NDArray, known: NDArray, tol_mm: float = 0.01) -> NDA
     Laplacian, Neumann at the image border), to ``tol_mm``: the toolkit's multigrid
     (:func:`mri_anatomy.interpolate.harmonic_fill`) on a one-voxel-thick volume, 5x faster
     than a sparse direct solve on a 512^2 texture."""
-    from .interpolate import HarmonicParams, harmonic_fill
-
     out = values.astype(np.float64).copy()
     if not known.any():
         return np.zeros_like(out)

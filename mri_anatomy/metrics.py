@@ -16,6 +16,8 @@ one voxel grid with the given spacing):
 - **Hausdorff 95**: the larger of the two directed 95th percentiles (as MONAI computes it),
   which ignores the worst 5 % of either surface; **Hausdorff**: the larger of the two maxima.
 - **Volume difference**: ``(|A| − |B|) · voxel volume``, in mL, and relative to ``|B|``.
+- **Centroid distance**: the distance in mm between the centres of mass of ``A`` and ``B``
+  (where a structure was placed, whatever its shape: ``nan`` when either is empty).
 
 Distances use the voxel spacing per axis, which is exact for any grid whose axes are
 orthogonal (rotated or not); an affine with shear is not such a grid and is refused.
@@ -80,9 +82,9 @@ def surface_distances(a: NDArray[np.bool_], b: NDArray[np.bool_], spacing
 
 
 def compare_masks(a: NDArray[np.bool_], b: NDArray[np.bool_], spacing) -> dict:
-    """Dice, ASSD, Hausdorff 95 and maximum (mm), volume difference (mL and relative) and the
-    voxel counts of a reconstruction ``a`` against a reference ``b`` (definitions in the
-    module's docstring)."""
+    """Dice, ASSD, Hausdorff 95 and maximum (mm), centroid distance (mm), volume difference
+    (mL and relative) and the voxel counts of a reconstruction ``a`` against a reference ``b``
+    (definitions in the module's docstring)."""
     a, b = _pair(a, b)
     spacing = tuple(float(s) for s in spacing)
     voxel_ml = float(np.prod(spacing)) / 1000.0
@@ -94,7 +96,10 @@ def compare_masks(a: NDArray[np.bool_], b: NDArray[np.bool_], spacing) -> dict:
     else:
         assd = hd95 = hd = float("nan")
     na, nb = int(a.sum()), int(b.sum())
+    centroid = float(np.linalg.norm((np.argwhere(a).mean(0) - np.argwhere(b).mean(0))
+                                    * spacing)) if na and nb else float("nan")
     return {"dice": dice(a, b), "assd_mm": assd, "hd95_mm": hd95, "hausdorff_mm": hd,
+            "centroid_distance_mm": centroid,
             "volume_ml": na * voxel_ml, "reference_volume_ml": nb * voxel_ml,
             "volume_difference_ml": (na - nb) * voxel_ml,
             "volume_difference_rel": (na - nb) / nb if nb else float("nan"),

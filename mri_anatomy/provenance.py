@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import datetime as _dt
 import hashlib
 import os
@@ -10,6 +9,8 @@ import platform
 import sys
 from importlib import metadata
 from pathlib import Path
+
+from .config import to_plain
 
 __all__ = ["PACKAGES", "checksum", "provenance"]
 
@@ -41,20 +42,6 @@ def _versions() -> dict[str, str | None]:
     return out
 
 
-def _plain(value):
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, os.PathLike):
-        return os.fspath(value)
-    if hasattr(value, "item") and callable(value.item):
-        return value.item()
-    return value
-
-
 def provenance(*, parameters=None, inputs=(), command: list[str] | None = None,
                step: str | None = None) -> dict:
     """A record of how a result was made, for a ``provenance`` entry in its JSON.
@@ -80,7 +67,7 @@ def provenance(*, parameters=None, inputs=(), command: list[str] | None = None,
         "step": step,
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "command": list(sys.argv if command is None else command),
-        "parameters": _plain(parameters),
+        "parameters": to_plain(parameters),
         "inputs": records,
         "versions": _versions(),
         "python": sys.version.split()[0],

@@ -30,11 +30,12 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from .affines import apply_affine, fit_similarity
 from .mesh_ops import boundary_vertices, closest_points
 from .surface import Surface
 
 __all__ = ["Correspondence", "RegisterParams", "SkinDeformation", "SkinRegistration",
-           "control_spacing_for", "correspondence", "initial_alignment", "register_skin"]
+           "correspondence", "initial_alignment", "register_skin"]
 
 INIT_METHODS = ("auto", "moments", "search", "identity", "transform", "landmarks")
 
@@ -65,7 +66,7 @@ class RegisterParams:
     control_spacing_mm : float or None
         The reference skin is driven by a subsample of its vertices this far apart. ``None``:
         8 mm, or the scan's finest voxel size where that is coarser
-        (:func:`control_spacing_for`, applied by :func:`~mri_anatomy.pipeline.fatmap`): a
+        (:func:`~mri_anatomy.pipeline.resolve_params`): a
         subject sampled at 11 mm gives nothing for controls 8 mm apart to fit (on the
         64x31x171 whole-body phantom the registration took a quarter less time and the
         transferred structures moved by less than 0.1 mm).
@@ -83,20 +84,20 @@ class RegisterParams:
     """
 
     init: str = "auto"
-    transform: tuple | None = None
-    landmarks_reference: tuple = ()
-    landmarks_subject: tuple = ()
+    transform: tuple[float, ...] | tuple[tuple[float, ...], ...] | None = None
+    landmarks_reference: tuple[tuple[float, float, float], ...] = ()
+    landmarks_subject: tuple[tuple[float, float, float], ...] = ()
     similarity_iterations: int = 12
     affine_iterations: int = 8
     hold_axis: bool | None = None
-    radii_mm: tuple = (160.0, 80.0, 40.0, 20.0)
+    radii_mm: tuple[float, ...] = (160.0, 80.0, 40.0, 20.0)
     iterations_per_radius: int = 6
     control_spacing_mm: float | None = None
     max_distance_mm: float = 40.0
     normal_cos: float = 0.5
     border_mm: float = 6.0
     affine_regularisation: float = 0.05
-    search_scales: tuple = (0.88, 0.94, 1.0, 1.06, 1.12)
+    search_scales: tuple[float, ...] = (0.88, 0.94, 1.0, 1.06, 1.12)
     converged_mm: float = 0.05
 
     def __post_init__(self):
@@ -138,12 +139,6 @@ class RegisterParams:
 CONTROL_SPACING_MM = 8.0
 
 
-def control_spacing_for(spacing, *, finest_mm: float = CONTROL_SPACING_MM) -> float:
-    """The control spacing for a subject scanned at this voxel spacing: its finest voxel size,
-    but no finer than ``finest_mm`` (as :func:`~mri_anatomy.transfer.grid_for_spacing`)."""
-    return float(max(finest_mm, min(float(v) for v in spacing)))
-
-
 # =============================================================================================
 # the deformation: a global affine, then blended rigid cluster transforms
 # =============================================================================================
@@ -164,7 +159,7 @@ class SkinDeformation:
 
     def apply(self, points: NDArray) -> NDArray:
         """Deformed positions of ``points`` (N, 3), RAS mm."""
-        y = _affine_apply(self.affine, points)
+        y = apply_affine(self.affine, points)
         if not len(self.centres):
             return y
         blend = _blend_matrix(*self._weights(y), len(self.centres))
@@ -174,7 +169,7 @@ class SkinDeformation:
         """Directions (normals) at ``points`` carried by the deformation, unit length."""
         a = self.affine[:3, :3]
         v = np.asarray(vectors, float) @ np.linalg.inv(a)  # normals transform by A^-T
-        y = _affine_apply(self.affine, points)
+        y = apply_affine(self.affine, points)
         if len(self.centres):
             blend = _blend_matrix(*self._weights(y), len(self.centres))
             v = _blended_apply(blend, self.rotations, None, v)
@@ -211,33 +206,9 @@ def _blended_apply(blend, rotations: NDArray, translations: NDArray | None,
     return out
 
 
-def _affine_apply(m: NDArray, points: NDArray) -> NDArray:
-    return np.asarray(points, float) @ m[:3, :3].T + m[:3, 3]
-
-
 # =============================================================================================
 # fits
 # =============================================================================================
-def _similarity(x: NDArray, y: NDArray, w: NDArray | None = None, *, scale: bool = True
-                ) -> NDArray:
-    """Weighted least-squares similarity (Umeyama) taking x onto y, 4x4."""
-    w = np.ones(len(x)) if w is None else w
-    ws = w.sum()
-    mx, my = (w @ x) / ws, (w @ y) / ws
-    xc, yc = x - mx, y - my
-    cov = (yc * w[:, None]).T @ xc / ws
-    u, s, vt = np.linalg.svd(cov)
-    d = np.ones(3)
-    d[2] = np.sign(np.linalg.det(u @ vt)) or 1.0
-    r = u @ np.diag(d) @ vt
-    var = (w @ (xc ** 2).sum(1)) / ws
-    c = (s * d).sum() / var if scale else 1.0
-    m = np.eye(4)
-    m[:3, :3] = c * r
-    m[:3, 3] = my - c * r @ mx
-    return m
-
-
 def _affine_fit(x: NDArray, y: NDArray, w: NDArray, toward: NDArray, mu: float) -> NDArray:
     """Weighted least-squares affine x -> y, pulled towards the linear part of ``toward``."""
     ws = w.sum()
@@ -272,7 +243,7 @@ def _hold_axis(m: NDArray, x: NDArray, y: NDArray, w: NDArray, axis: NDArray,
     out[:3, :3] = lin
     out[:3, 3] = (w @ y) / ws - lin @ mx
     # where the pairs' centre goes along the axis: where the initial alignment put it
-    out[:3, 3] += up * ((_affine_apply(init, mx[None])[0] - _affine_apply(out, mx[None])[0]) @ up)
+    out[:3, 3] += up * ((apply_affine(init, mx[None])[0] - apply_affine(out, mx[None])[0]) @ up)
     return out
 
 
@@ -388,7 +359,7 @@ def initial_alignment(reference: Surface, subject: Surface, params: RegisterPara
     if method == "landmarks":
         a = np.asarray(params.landmarks_reference, float).reshape(-1, 3)
         b = np.asarray(params.landmarks_subject, float).reshape(-1, 3)
-        return _similarity(a, b), method
+        return fit_similarity(a, b), method
     if method == "identity":
         return np.eye(4), method
     up = np.asarray(superior, float) / np.linalg.norm(superior)
@@ -474,26 +445,50 @@ def _search(r: NDArray, s: NDArray, up: NDArray, params: RegisterParams) -> NDAr
 class SkinRegistration:
     """The result of :func:`register_skin`.
 
-    ``deformed`` is the reference skin (all its point arrays, ``uv`` included) on the subject;
-    ``diagnostics`` holds the distances over the overlap, the share of the reference that
-    overlaps the subject, the initial method and the timings; ``overlap`` says which
-    reference skin vertices lie on the subject's skin (within ``max_distance_mm``, facing the
-    same way, off its open border) and ``distance_mm`` how far each is from it.
+    Attributes
+    ----------
+    deformation : SkinDeformation
+        The map of points near the reference skin onto the subject.
+    deformed : Surface
+        The reference skin (all its point arrays, ``uv`` included) on the subject.
+    reference_skin : Surface
+        The reference skin as it was given.
+    params : RegisterParams
+    init_method : str
+        The initial alignment used (``moments``, ``search``, ``identity``, ``transform``,
+        ``landmarks``; ``auto`` resolved).
+    initial_transform, global_affine : (4, 4) arrays
+        Reference RAS mm -> subject RAS mm: the initial alignment, and the global (similarity,
+        then regularised affine) fit that the shape matching starts from.
+    subject_bounds_ras_mm : (2, 3) array
+        The subject skin's bounding box (low corner, high corner): its field of view.
+    overlap : (N,) bool array
+        Which reference skin vertices lie on the subject's skin (within ``max_distance_mm``,
+        facing the same way, off its open border).
+    distance_mm : (N,) array
+        How far each reference skin vertex is from the subject's skin (inf when not measured).
+    diagnostics : dict
+        For people and JSON: distances over the overlap, the share of the reference that
+        overlaps the subject, the initial method, the timings.
     """
 
     deformation: SkinDeformation
     deformed: Surface
     reference_skin: Surface
     params: RegisterParams
+    init_method: str
+    initial_transform: NDArray[np.float64]
+    global_affine: NDArray[np.float64]
+    subject_bounds_ras_mm: NDArray[np.float64]
+    overlap: NDArray[np.bool_]
+    distance_mm: NDArray[np.float64]
     diagnostics: dict
-    overlap: np.ndarray | None = None
-    distance_mm: np.ndarray | None = None
 
     def __repr__(self) -> str:
         d = self.diagnostics
-        return (f"SkinRegistration(init={d['init']}, mean distance {d['mean_distance_mm']:.2f} "
-                f"mm over {100 * d['overlap_share']:.0f}% of the reference, "
-                f"{d['seconds']:.1f} s)")
+        return (f"SkinRegistration(init={self.init_method}, mean distance "
+                f"{d['mean_distance_mm']:.2f} mm over {100 * d['overlap_share']:.0f}% of the "
+                f"reference, {d['seconds']:.1f} s)")
 
 
 def register_skin(reference, subject: Surface, params: RegisterParams | None = None
@@ -521,7 +516,7 @@ def register_skin(reference, subject: Surface, params: RegisterParams | None = N
     # only the reference near the subject takes part (the rest follows its nearest cluster)
     lo, hi = subject.bounds_ras_mm
     margin = 0.5 * max(params.radii_mm) + params.max_distance_mm
-    near = np.all((_affine_apply(init, x0) >= lo - margin) & (_affine_apply(init, x0) <= hi + margin),
+    near = np.all((apply_affine(init, x0) >= lo - margin) & (apply_affine(init, x0) <= hi + margin),
                   axis=1)
     if near.sum() >= 100:
         ctrl, x0, n0 = ctrl[near], x0[near], n0[near]
@@ -535,7 +530,7 @@ def register_skin(reference, subject: Surface, params: RegisterParams | None = N
     steps = ["similarity"] * params.similarity_iterations + ["affine"] * params.affine_iterations
     it = 0
     while it < len(steps):
-        p = _affine_apply(m, x0)
+        p = apply_affine(m, x0)
         n = SkinDeformation(m).rotate(x0, n0)
         i, tgt, dist = _pairs(subj, p, n, params, gate)
         if len(i) < 10:
@@ -543,14 +538,14 @@ def register_skin(reference, subject: Surface, params: RegisterParams | None = N
         gate = _gate(dist, params, floor)
         w = np.ones(len(i))
         if steps[it] == "similarity":
-            m = _similarity(x0[i], tgt)
+            m = fit_similarity(x0[i], tgt)
         else:
             m = _affine_fit(x0[i], tgt, w, m, params.affine_regularisation)
         if hold:
             m = _hold_axis(m, x0[i], tgt, w, superior, init)
         # converged: the controls moved less than params.converged_mm (RMS); on to the next
         # kind of fit
-        moved = np.sqrt(np.mean(np.sum((_affine_apply(m, x0) - p) ** 2, axis=1)))
+        moved = np.sqrt(np.mean(np.sum((apply_affine(m, x0) - p) ** 2, axis=1)))
         if moved < params.converged_mm:
             it = steps.index("affine") if steps[it] == "similarity" and "affine" in steps \
                 else len(steps)
@@ -559,7 +554,7 @@ def register_skin(reference, subject: Surface, params: RegisterParams | None = N
     timings["global"] = time.perf_counter() - t0 - timings["init"]
 
     # --- shape matching with decreasing cluster radius ----------------------------------------
-    y0 = _affine_apply(m, x0)               # rest positions of the controls
+    y0 = apply_affine(m, x0)               # rest positions of the controls
     ny0 = SkinDeformation(m).rotate(x0, n0)
     deformation = SkinDeformation(m)
     p, n = y0, ny0
@@ -600,7 +595,9 @@ def register_skin(reference, subject: Surface, params: RegisterParams | None = N
                        controls=int(len(ctrl)), control_spacing_mm=params.controls_mm,
                        seconds=time.perf_counter() - t0,
                        timings=timings)
-    return SkinRegistration(deformation, deformed, skin, params, diagnostics, overlap, distance)
+    return SkinRegistration(deformation, deformed, skin, params, method, init, m,
+                            np.asarray(subject.bounds_ras_mm, float), overlap, distance,
+                            diagnostics)
 
 
 def _diagnostics(deformed: Surface, subj: _Subject, params: RegisterParams) -> dict:

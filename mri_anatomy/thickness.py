@@ -33,7 +33,8 @@ import numpy as np
 from numpy.typing import NDArray
 from .volume import LabelVolume, Volume
 
-__all__ = ["ForestParams", "ThicknessForest", "fat_forest", "reachable_fat", "thickness_forest"]
+__all__ = ["ForestParams", "ThicknessForest", "fat_forest", "reachable_fat", "thickness_forest",
+           "thickness_summary"]
 
 
 @dataclass(frozen=True)
@@ -122,9 +123,14 @@ class ThicknessForest:
         ijk = self.skin_ijk().astype(float)
         return ijk @ self.affine[:3, :3].T + self.affine[:3, 3]
 
-    def thickness_volume(self) -> Volume:
-        """Fat thickness (mm) at every skin voxel, 0 elsewhere, on the scan's grid."""
+    def thickness_volume(self, *, trees: bool = True) -> Volume:
+        """Fat thickness (mm) on the scan's grid: at every skin voxel its own, and (with
+        ``trees``) at every fat voxel of the forest its tree's (the skin point's it belongs
+        to); 0 elsewhere."""
         data = np.zeros(int(np.prod(self.shape)), np.float32)
+        if trees and len(self.fat_index):
+            data[self.fat_index] = self.thickness_mm[np.searchsorted(self.skin_index,
+                                                                     self.root)]
         data[self.skin_index] = self.thickness_mm
         return Volume(data.reshape(self.shape), self.affine)
 
@@ -585,3 +591,46 @@ def thickness_forest(labels: LabelVolume, *, skin: str = "skin", fat: str = "sub
                      params: ForestParams = ForestParams()) -> ThicknessForest:
     """The forest from a tissue label map (e.g. the output of :func:`mri_anatomy.segment`)."""
     return fat_forest(labels.mask(skin), labels.mask(fat), labels.affine, params=params)
+
+
+def _stats(values: np.ndarray) -> dict:
+    if not values.size:
+        return {"n": 0}
+    p = np.percentile(values, [10, 25, 50, 75, 90])
+    return {"n": int(values.size), "mean_mm": float(values.mean()), "p10_mm": float(p[0]),
+            "p25_mm": float(p[1]), "median_mm": float(p[2]), "p75_mm": float(p[3]),
+            "p90_mm": float(p[4]), "max_mm": float(values.max())}
+
+
+def thickness_summary(forest: ThicknessForest, labels: LabelVolume) -> dict:
+    """Thickness statistics over the skin voxels with fat under them: overall, by side of the
+    body (anterior, posterior, right, left: the angle around the body's centre in each axial
+    slice) and by third of the scanned height (inferior, middle, superior)."""
+    t = forest.thickness_mm
+    with_fat = t > 0
+    pts = forest.skin_points_ras()
+    body = labels.data > 0
+    out = {"skin_voxels": int(forest.n_skin),
+           "skin_voxels_with_fat": int(with_fat.sum()),
+           "fat_voxels": int(forest.n_fat),
+           "fat_volume_ml": float(forest.n_fat * abs(np.linalg.det(labels.affine[:3, :3]))
+                                  / 1000.0),
+           "overall": _stats(t[with_fat])}
+    if not with_fat.any():
+        return out
+    # body centre per axial level, from the body's voxels (world z bins of one slab each)
+    body_pts = labels.ijk_to_ras(np.argwhere(body)[:: max(1, body.sum() // 200000)])
+    z_edges = np.linspace(pts[:, 2].min(), pts[:, 2].max() + 1e-6, 11)
+    which = np.clip(np.digitize(pts[:, 2], z_edges) - 1, 0, 9)
+    body_bin = np.clip(np.digitize(body_pts[:, 2], z_edges) - 1, 0, 9)
+    centres = np.array([body_pts[body_bin == b, :2].mean(0) if (body_bin == b).any()
+                        else body_pts[:, :2].mean(0) for b in range(10)])
+    rel = pts[:, :2] - centres[which]
+    angle = np.degrees(np.arctan2(rel[:, 0], rel[:, 1]))  # 0 anterior, +90 the subject's right
+    sides = {"anterior": np.abs(angle) <= 45, "right": (angle > 45) & (angle < 135),
+             "posterior": np.abs(angle) >= 135, "left": (angle < -45) & (angle > -135)}
+    out["by_side"] = {name: _stats(t[with_fat & m]) for name, m in sides.items()}
+    thirds = np.digitize(pts[:, 2], np.quantile(pts[:, 2], [1 / 3, 2 / 3]))
+    out["by_height"] = {name: _stats(t[with_fat & (thirds == i)])
+                        for i, name in enumerate(("inferior", "middle", "superior"))}
+    return out

@@ -22,21 +22,24 @@ The stages, each callable alone:
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
+from .affines import fit_affine, fit_similarity
 from .field import DisplacementField, domain_jacobian
 from .interpolate import HarmonicParams, harmonic_fill
 from .mesh_ops import closest_points, surface_samples, voxelize
-from .reference import Plane, ReferenceAnatomy, Structure
+from .anatomy import Plane, ReferenceAnatomy, Structure
 from .surface import Surface
-from .volume import Volume
+from .volume import LabelVolume, Volume
 
-__all__ = ["TransferParams", "TransferResult", "erode_along_forest", "erode_skin", "final_field",
-           "fit_bones", "grid_for_spacing", "skin_field", "transfer", "warp_anatomy"]
+__all__ = ["BoneFit", "FinalField", "Grid", "SkinField", "TransferParams", "TransferResult",
+           "anatomy_labels", "erode_along_forest", "erode_skin", "final_field", "fit_bones",
+           "skin_field", "transfer", "transfer_checks", "warp_anatomy"]
 
 
 @dataclass(frozen=True)
@@ -45,10 +48,15 @@ class TransferParams:
 
     Parameters
     ----------
-    grid_mm : float
-        Voxel size of the interpolation grid (isotropic, in the reference's space).
-    skin_mm : float
-        Skin thickness of the target (added to the fat depth when eroding).
+    grid_mm : float or None
+        Voxel size of the interpolation grid (isotropic, in the reference's space). ``None``:
+        4 mm (:data:`GRID_MM`); :func:`mri_anatomy.pipeline.run` takes the scan's finest
+        voxel size where that is coarser (the fields are smooth: a coarse scan gains nothing
+        from a finer grid, and the cost grows as the cube of the ratio).
+    skin_mm : float or None
+        Skin thickness of the target (added to the fat depth when eroding). ``None``: 2 mm
+        (:data:`SKIN_MM`); :func:`mri_anatomy.pipeline.run` takes the segmentation's
+        ``skin_mm``, so that the skin the fat was measured under is the skin eroded.
     reference_skin_mm : float
         Skin thickness of the reference.
     reference_fat : {"lean", "gap"}
@@ -82,8 +90,8 @@ class TransferParams:
         bone (axial bones keep their symmetry either way).
     """
 
-    grid_mm: float = 4.0
-    skin_mm: float = 2.0
+    grid_mm: float | None = None
+    skin_mm: float | None = None
     reference_skin_mm: float = 2.0
     normal_smoothing: int = 4
     margin_mm: float = 12.0
@@ -96,9 +104,9 @@ class TransferParams:
     erosion: str = "normals"
 
     def __post_init__(self):
-        if not self.grid_mm > 0:
+        if self.grid_mm is not None and not self.grid_mm > 0:
             raise ValueError(f"grid_mm must be positive, got {self.grid_mm}")
-        if self.skin_mm < 0 or self.reference_skin_mm < 0:
+        if (self.skin_mm is not None and self.skin_mm < 0) or self.reference_skin_mm < 0:
             raise ValueError("skin thicknesses must not be negative")
         if self.bone_model not in ("affine", "similarity"):
             raise ValueError(f"bone_model must be 'affine' or 'similarity', got "
@@ -111,12 +119,17 @@ class TransferParams:
             raise ValueError(f"reference_fat must be 'lean' or 'gap', got "
                              f"{self.reference_fat!r}")
 
+    def with_defaults(self) -> "TransferParams":
+        """These parameters with ``None`` replaced by the defaults of a target known by
+        nothing but itself (:data:`GRID_MM`, :data:`SKIN_MM`)."""
+        return dataclasses.replace(
+            self, grid_mm=GRID_MM if self.grid_mm is None else self.grid_mm,
+            skin_mm=SKIN_MM if self.skin_mm is None else self.skin_mm)
 
-def grid_for_spacing(spacing, *, finest_mm: float = 4.0) -> float:
-    """The interpolation grid for a scan of this voxel spacing: its finest voxel size, but
-    no finer than ``finest_mm`` (the fields are smooth; a coarse scan gains nothing from a grid
-    finer than its voxels, and the cost grows as the cube of the ratio)."""
-    return float(max(finest_mm, min(float(s) for s in spacing)))
+
+#: the interpolation grid (mm) and the target's skin thickness (mm) where nothing sets them
+GRID_MM = 4.0
+SKIN_MM = 2.0
 
 
 # =============================================================================================
@@ -270,29 +283,41 @@ def erode_along_forest(skin: Surface, depth_mm: NDArray, forest, *, normal_smoot
 # =============================================================================================
 # 2. the skin field
 # =============================================================================================
-@dataclass(frozen=True)
-class _Grid:
-    affine: NDArray
+@dataclass(frozen=True, eq=False)
+class Grid:
+    """The interpolation grid: axis-aligned, isotropic, in the reference's RAS mm.
+
+    ``affine`` is its voxel-to-RAS matrix (``step_mm`` on the diagonal), ``shape`` its size.
+    """
+
+    affine: NDArray[np.float64]
     shape: tuple[int, int, int]
 
     @classmethod
-    def around(cls, points: NDArray, step: float, margin: float) -> "_Grid":
-        lo = points.min(0) - margin
-        hi = points.max(0) + margin
-        shape = tuple(int(v) for v in np.ceil((hi - lo) / step).astype(int) + 1)
-        affine = np.diag([step, step, step, 1.0])
+    def around(cls, points: NDArray, step_mm: float, margin_mm: float) -> "Grid":
+        """The grid of ``step_mm`` voxels that holds ``points`` with ``margin_mm`` around."""
+        lo = points.min(0) - margin_mm
+        hi = points.max(0) + margin_mm
+        shape = tuple(int(v) for v in np.ceil((hi - lo) / step_mm).astype(int) + 1)
+        affine = np.diag([step_mm, step_mm, step_mm, 1.0])
         affine[:3, 3] = lo
         return cls(affine, shape)
 
-    def ijk(self, points: NDArray) -> NDArray:
-        return np.rint((points - self.affine[:3, 3]) / self.affine[0, 0]).astype(np.int64)
+    @property
+    def step_mm(self) -> float:
+        return float(self.affine[0, 0])
 
-    def centres(self, flat: NDArray) -> NDArray:
+    def ijk(self, points_ras_mm: NDArray) -> NDArray[np.int64]:
+        """The voxel nearest each point (N, 3); may lie outside the grid."""
+        return np.rint((points_ras_mm - self.affine[:3, 3]) / self.step_mm).astype(np.int64)
+
+    def centres(self, flat: NDArray) -> NDArray[np.float64]:
+        """RAS mm centres of the voxels of flat indices ``flat``."""
         ijk = np.column_stack(np.unravel_index(flat, self.shape))
-        return ijk * self.affine[0, 0] + self.affine[:3, 3]
+        return ijk * self.step_mm + self.affine[:3, 3]
 
 
-def _splat(grid: _Grid, points: NDArray, values: NDArray) -> tuple[NDArray, NDArray]:
+def _splat(grid: Grid, points: NDArray, values: NDArray) -> tuple[NDArray, NDArray]:
     """Mean of ``values`` per voxel the points fall in: (fixed mask, (I, J, K, 3) values)."""
     ijk = grid.ijk(points)
     ok = np.all((ijk >= 0) & (ijk < grid.shape), axis=1)
@@ -350,10 +375,42 @@ def reference_eroded_skin(reference: ReferenceAnatomy, params: TransferParams) -
     return eroded
 
 
+@dataclass(frozen=True, eq=False, repr=False)
+class SkinField:
+    """The first harmonic field (:func:`skin_field`): the displacement from the reference's
+    eroded skin to the target's, and what the final field reuses.
+
+    Attributes
+    ----------
+    field : DisplacementField
+        On ``grid``, in the reference's space.
+    grid : Grid
+    fixed : (I, J, K) bool array
+        The voxels the eroded skin fixes (within the domain).
+    fixed_values : (I, J, K, 3) array
+        Their displacement (mm).
+    domain : (I, J, K) bool array
+        Where Laplace's equation was solved: the reference's interior over the target's band.
+    report : dict
+        The solver's figures, for people and JSON.
+    """
+
+    field: DisplacementField
+    grid: Grid
+    fixed: NDArray[np.bool_]
+    fixed_values: NDArray[np.float64]
+    domain: NDArray[np.bool_]
+    report: dict
+
+    def __repr__(self) -> str:
+        return (f"SkinField({'x'.join(map(str, self.grid.shape))} voxels of "
+                f"{self.grid.step_mm:g} mm, {int(self.fixed.sum())} fixed, "
+                f"{int(self.domain.sum())} in the domain)")
+
+
 def skin_field(reference: ReferenceAnatomy, eroded_target: Surface, params: TransferParams,
                *, overlap: NDArray | None = None, band_mm: tuple | None = None,
-               eroded_reference: Surface | None = None
-               ) -> tuple[DisplacementField, dict, tuple]:
+               eroded_reference: Surface | None = None) -> SkinField:
     """The harmonic field moving the reference's eroded skin onto the target's.
 
     ``eroded_target`` is the eroded registered reference skin (same vertices as the
@@ -364,16 +421,14 @@ def skin_field(reference: ReferenceAnatomy, eroded_target: Surface, params: Tran
     reaches (a reference's arms beside a target scanned without them) are left out. Outside
     the domain the field takes its nearest value. ``band_mm`` (low, high), the heights in
     the reference's frame that the target's field of view covers, bounds the band further.
-
-    Returns the field (on a grid in the reference's space), the solver's report, and the
-    grid's (fixed skin voxels, their values, domain) for reuse.
     """
     from scipy import ndimage
 
+    params = params.with_defaults()
     eroded_ref = eroded_reference or reference_eroded_skin(reference, params)
     disp_v = eroded_target.points_ras_mm - eroded_ref.points_ras_mm
     overlap = np.ones(eroded_ref.n_points, bool) if overlap is None else np.asarray(overlap)
-    grid = _Grid.around(reference.skin.points_ras_mm, params.grid_mm, params.margin_mm)
+    grid = Grid.around(reference.skin.points_ras_mm, params.grid_mm, params.margin_mm)
     # the reference's eroded skin where it meets the target, sampled finer than the voxels,
     # carrying the displacement
     if band_mm is not None:
@@ -406,7 +461,7 @@ def skin_field(reference: ReferenceAnatomy, eroded_target: Surface, params: Tran
               "unreached_voxels": res.unreached,
               "grid_shape": list(grid.shape), "grid_mm": params.grid_mm,
               "fixed_voxels": int(fixed.sum()), "domain_voxels": int(domain.sum())}
-    return fld, report, (grid, fixed & domain, fixed_values, domain)
+    return SkinField(fld, grid, fixed & domain, fixed_values, domain, report)
 
 
 def _extend(values: NDArray, domain: NDArray) -> NDArray:
@@ -422,16 +477,6 @@ def _extend(values: NDArray, domain: NDArray) -> NDArray:
 # =============================================================================================
 # 3. bones
 # =============================================================================================
-def _affine_lstsq(x: NDArray, y: NDArray) -> NDArray:
-    """Least-squares affine x -> y in any dimension d, as a (d+1)x(d+1) matrix."""
-    d = x.shape[1]
-    xh = np.column_stack([x, np.ones(len(x))])
-    sol, *_ = np.linalg.lstsq(xh, y, rcond=None)
-    m = np.eye(d + 1)
-    m[:d, :] = sol.T
-    return m
-
-
 def _symmetric_affine(x: NDArray, y: NDArray, plane_ref: Plane, plane_tgt: Plane, *,
                       similarity: bool = False) -> NDArray:
     """The least-squares affine x -> y that maps mirror images about the reference's sagittal
@@ -466,17 +511,36 @@ def _symmetric_affine(x: NDArray, y: NDArray, plane_ref: Plane, plane_tgt: Plane
         m[1:3, 3] = ym - scale * r @ xm
         return np.linalg.inv(ft) @ m @ fr
     m[0, 0] = (xl[:, 0] @ yl[:, 0]) / max(xl[:, 0] @ xl[:, 0], 1e-12)   # x' = a x
-    other = _affine_lstsq(xl[:, 1:], yl[:, 1:]) if len(x) > 3 else np.eye(3)
+    other = fit_affine(xl[:, 1:], yl[:, 1:]) if len(x) > 3 else np.eye(3)
     m[1:3, 1:3] = other[:2, :2]
     m[1:3, 3] = other[:2, 2]
     return np.linalg.inv(ft) @ m @ fr
 
 
+@dataclass(frozen=True, eq=False)
+class BoneFit:
+    """One bone's transform (:func:`fit_bones`): ``affine`` (4x4, reference RAS mm -> target
+    RAS mm), the ``model`` fitted (``affine``, ``similarity``, or ``symmetric`` for an axial
+    bone kept symmetric about the sagittal plane, ``symmetric-similarity`` with both), the
+    ``vertices`` it was fitted on (those in the field's domain) and the RMS distance
+    ``residual_mm`` between where the transform and the field put them."""
+
+    name: str
+    affine: NDArray[np.float64]
+    model: str
+    vertices: int
+    residual_mm: float
+
+    def apply(self, points_ras_mm: NDArray) -> NDArray[np.float64]:
+        return np.asarray(points_ras_mm, float) @ self.affine[:3, :3].T + self.affine[:3, 3]
+
+
 def fit_bones(reference: ReferenceAnatomy, fld: DisplacementField, params: TransferParams,
-              *, target_plane: Plane | None = None) -> dict[str, NDArray]:
-    """One 4x4 affine per bone (reference RAS -> target RAS), fitted to where ``fld`` moves
+              *, target_plane: Plane | None = None) -> dict[str, BoneFit]:
+    """One transform per bone (reference RAS -> target RAS), fitted to where ``fld`` moves
     the bone's vertices; axial bones symmetric about the sagittal planes (the target's plane
-    is the reference's moved by the field when not given)."""
+    is the reference's moved by the field when not given). A bone mostly beyond the field's
+    domain gets none (the field moves it)."""
     bones = reference.of_class("bone")
     plane_ref = reference.sagittal_plane
     if target_plane is None and bones:
@@ -485,6 +549,7 @@ def fit_bones(reference: ReferenceAnatomy, fld: DisplacementField, params: Trans
         n0 = plane_ref.normal
         moved = fld.warp(np.stack([p0, p0 + 20 * n0, p0 - 20 * n0]))
         target_plane = Plane(moved[0], moved[1] - moved[2])
+    similarity = params.bone_model == "similarity"
     out = {}
     for bone in bones:
         x = bone.mesh.points_ras_mm
@@ -494,14 +559,15 @@ def fit_bones(reference: ReferenceAnatomy, fld: DisplacementField, params: Trans
         x = x[inside]
         y = fld.warp(x)
         if bone.axial and params.symmetric_axial:
-            out[bone.name] = _symmetric_affine(x, y, plane_ref, target_plane,
-                                               similarity=params.bone_model == "similarity")
-        elif params.bone_model == "similarity":
-            from .register import _similarity
-
-            out[bone.name] = _similarity(x, y)
+            m = _symmetric_affine(x, y, plane_ref, target_plane, similarity=similarity)
+            model = "symmetric-similarity" if similarity else "symmetric"
+        elif similarity:
+            m, model = fit_similarity(x, y), "similarity"
         else:
-            out[bone.name] = _affine_lstsq(x, y)
+            m, model = fit_affine(x, y), "affine"
+        fit = x @ m[:3, :3].T + m[:3, 3]
+        residual = float(np.sqrt(np.mean(np.sum((fit - y) ** 2, axis=1))))
+        out[bone.name] = BoneFit(bone.name, m, model, int(len(x)), residual)
     return out
 
 
@@ -517,19 +583,36 @@ def _in_domain(fld: DisplacementField, points: NDArray) -> NDArray[np.bool_]:
 # =============================================================================================
 # 4. the final field and the warp
 # =============================================================================================
-def final_field(reference: ReferenceAnatomy, skin_grid: tuple, bone_affines: dict[str, NDArray],
+@dataclass(frozen=True, eq=False, repr=False)
+class FinalField:
+    """The final harmonic field (:func:`final_field`): ``field`` fixed on the eroded skin and
+    the registered bones, foldovers repaired; ``report`` the solver's and the repair's
+    figures."""
+
+    field: DisplacementField
+    report: dict
+
+    def __repr__(self) -> str:
+        repair = self.report.get("repair", {})
+        return (f"FinalField({self.report.get('unknowns')} unknowns, "
+                f"{repair.get('folded_voxels_after')} folded voxels left)")
+
+
+def final_field(reference: ReferenceAnatomy, skin: SkinField, bones: dict[str, BoneFit],
                 params: TransferParams, *, initial: DisplacementField | None = None
-                ) -> tuple[DisplacementField, dict]:
-    """Laplace again, fixed on the eroded skin's voxels and on every registered bone's voxels
-    (their affine displacement); then foldovers repaired (:func:`_release_folds`)."""
-    grid, fixed, fixed_values, domain = skin_grid
-    fixed = fixed.copy()
-    values = fixed_values.copy()
-    for name, m in bone_affines.items():
+                ) -> FinalField:
+    """Laplace again, fixed on the eroded skin's voxels (``skin``) and on every registered
+    bone's voxels (their transform's displacement); then foldovers repaired
+    (:func:`_release_folds`)."""
+    params = params.with_defaults()
+    grid, domain = skin.grid, skin.domain
+    fixed = skin.fixed.copy()
+    values = skin.fixed_values.copy()
+    for name, fit in bones.items():
         inside = voxelize(reference.structure(name).mesh, grid.affine, grid.shape)
         flat = np.flatnonzero(inside)
         c = grid.centres(flat)
-        values.reshape(-1, 3)[flat] = c @ m[:3, :3].T + m[:3, 3] - c
+        values.reshape(-1, 3)[flat] = fit.apply(c) - c
         fixed.ravel()[flat] = True
     fixed &= domain
     res = harmonic_fill(values, fixed, domain, (params.grid_mm,) * 3, params=params.harmonic,
@@ -541,11 +624,11 @@ def final_field(reference: ReferenceAnatomy, skin_grid: tuple, bone_affines: dic
     report["repair"] = repair
     fld = DisplacementField(Volume(_extend(filled, domain).astype(np.float32), grid.affine),
                             domain)
-    return fld, report
+    return FinalField(fld, report)
 
 
 def _release_folds(filled: NDArray, values: NDArray, fixed: NDArray, domain: NDArray,
-                   grid: _Grid, params: TransferParams) -> tuple[NDArray, dict]:
+                   grid: Grid, params: TransferParams) -> tuple[NDArray, dict]:
     """Repair foldovers of a harmonic field by releasing constraints.
 
     Laplace's equation fills a domain smoothly, so the voxels where the field folds
@@ -583,13 +666,13 @@ def _release_folds(filled: NDArray, values: NDArray, fixed: NDArray, domain: NDA
 
 
 def warp_anatomy(reference: ReferenceAnatomy, fld: DisplacementField,
-                 bone_affines: dict[str, NDArray] | None = None) -> tuple[Structure, ...]:
-    """Every structure of the reference moved into the target: bones with registered affines
-    by them, everything else through the field."""
+                 bones: dict[str, BoneFit] | None = None) -> tuple[Structure, ...]:
+    """Every structure of the reference moved into the target: bones with registered
+    transforms by them, everything else through the field."""
     out = []
     for s in reference.structures:
-        if bone_affines and s.name in bone_affines:
-            m = bone_affines[s.name]
+        if bones and s.name in bones:
+            m = bones[s.name].affine
             pts = s.mesh.points_ras_mm @ m[:3, :3].T + m[:3, 3]
             faces = s.mesh.faces if np.linalg.det(m[:3, :3]) > 0 else s.mesh.faces[:, ::-1]
             mesh = Surface(pts, faces, s.mesh.point_data)
@@ -603,36 +686,64 @@ def warp_anatomy(reference: ReferenceAnatomy, fld: DisplacementField,
 # =============================================================================================
 # the chain
 # =============================================================================================
-def _reference_band(registration) -> tuple[float, float] | None:
+def _reference_band(registration) -> tuple[float, float]:
     """The heights (reference frame) of the target's field of view: its box's corners taken
     back through the registration's global affine."""
-    d = registration.diagnostics
-    if "subject_bounds_ras_mm" not in d:
-        return None
-    lo, hi = np.asarray(d["subject_bounds_ras_mm"])
+    lo, hi = np.asarray(registration.subject_bounds_ras_mm, float)
     corners = np.array(np.meshgrid(*zip(lo, hi), indexing="ij")).reshape(3, -1).T
-    m = np.asarray(d["global_affine"])
+    m = np.asarray(registration.global_affine, float)
     back = (corners - m[:3, 3]) @ np.linalg.inv(m[:3, :3]).T
     return float(back[:, 2].min()), float(back[:, 2].max())
 
 
 @dataclass(frozen=True, repr=False)
 class TransferResult:
-    """The transferred anatomy (target space), the fields, per-bone affines, diagnostics and
-    timings."""
+    """The transfer (:func:`transfer`).
+
+    Attributes
+    ----------
+    anatomy : ReferenceAnatomy
+        The reference's structures in the target (RAS mm); its skin is the registered
+        reference skin, its ``surfaces["eroded_skin"]`` the eroded one.
+    eroded_skin : Surface
+        The registered reference skin moved inward by the fat and the skin.
+    erosion : dict
+        The eroded skin's checks (turned-over triangles, vertices past the medial axis).
+    skin_field : SkinField
+        The first field (eroded skins only).
+    final : FinalField
+        The final field (eroded skin and registered bones).
+    bones : dict of str to BoneFit
+        The registered bones' transforms.
+    diagnostics : dict
+        For people and JSON: the erosion, both solves, the foldovers of both fields.
+    timings : dict
+        Seconds per step.
+    """
 
     anatomy: ReferenceAnatomy
     eroded_skin: Surface
-    skin_field: DisplacementField
-    field: DisplacementField
-    bone_affines: dict
+    erosion: dict
+    skin_field: SkinField
+    final: FinalField
+    bones: dict
     diagnostics: dict
     timings: dict
+
+    @property
+    def field(self) -> DisplacementField:
+        """The final displacement field."""
+        return self.final.field
+
+    @property
+    def bone_affines(self) -> dict[str, NDArray]:
+        """Each registered bone's 4x4 affine (reference RAS mm -> target RAS mm)."""
+        return {name: fit.affine for name, fit in self.bones.items()}
 
     def __repr__(self) -> str:
         f = self.diagnostics.get("foldovers", {})
         return (f"TransferResult({len(self.anatomy.structures)} structures, "
-                f"{len(self.bone_affines)} registered bones, Jacobian min "
+                f"{len(self.bones)} registered bones, Jacobian min "
                 f"{f.get('jacobian_min')}, {sum(self.timings.values()):.1f} s)")
 
 
@@ -647,12 +758,15 @@ def transfer(reference: ReferenceAnatomy, registration, fatmap, params: Transfer
         The reference skin registered onto the target skin (:func:`~.register.register_skin`).
     fatmap : FatMap
         The target's fat thickness in the reference's (u,v) space.
+    params : TransferParams
+        ``None`` fields take :meth:`TransferParams.with_defaults`
+        (:func:`mri_anatomy.pipeline.run` sets them from the scan).
     forest : ThicknessForest, optional
         A scan target's forest of shortest paths, which the erosion follows with
         ``params.erosion="forest"`` (:func:`erode_along_forest`); else it follows smoothed
         inward normals (:func:`erode_skin`).
     """
-    params = params or TransferParams()
+    params = (params or TransferParams()).with_defaults()
     if params.erosion == "forest" and forest is None:
         raise ValueError("erosion='forest' needs the target scan's forest (forest=...); a "
                          "target known by its skin mesh alone is eroded along normals")
@@ -670,30 +784,93 @@ def transfer(reference: ReferenceAnatomy, registration, fatmap, params: Transfer
                                      normal_smoothing=params.normal_smoothing, where=overlap)
     t["erode_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    band = _reference_band(registration)
-    fld1, rep1, skin_grid = skin_field(reference, eroded, params, overlap=overlap, band_mm=band)
+    first = skin_field(reference, eroded, params, overlap=overlap,
+                       band_mm=_reference_band(registration))
     t["skin_field_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    affines = fit_bones(reference, fld1, params) if params.register_bones else {}
+    bones = fit_bones(reference, first.field, params) if params.register_bones else {}
     t["bones_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    if affines:
-        fld2, rep2 = final_field(reference, skin_grid, affines, params, initial=fld1)
+    if bones:
+        final = final_field(reference, first, bones, params, initial=first.field)
     else:
-        fld2, rep2 = fld1, rep1
+        final = FinalField(first.field, first.report)
     t["final_field_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    structures = warp_anatomy(reference, fld2, affines)
+    structures = warp_anatomy(reference, final.field, bones)
     t["warp_s"] = time.perf_counter() - t0
-    moved_plane = fld2.warp(np.stack([reference.sagittal_plane.point,
-                                      reference.sagittal_plane.point
-                                      + 20 * reference.sagittal_plane.normal]))
+    moved_plane = final.field.warp(np.stack([reference.sagittal_plane.point,
+                                             reference.sagittal_plane.point
+                                             + 20 * reference.sagittal_plane.normal]))
     anatomy = ReferenceAnatomy(
         f"{reference.name} -> target", registration.deformed, structures,
         Plane(moved_plane[0], moved_plane[1] - moved_plane[0]),
         surfaces={"eroded_skin": eroded}, provenance={"transferred_from": reference.name},
         licence=reference.licence)
-    diagnostics = {"erosion": erosion, "skin_field": rep1, "final_field": rep2,
-                   "foldovers": fld2.foldovers(),
-                   "foldovers_skin_field": fld1.foldovers()}
-    return TransferResult(anatomy, eroded, fld1, fld2, affines, diagnostics, t)
+    diagnostics = {"erosion": erosion, "skin_field": first.report, "final_field": final.report,
+                   "foldovers": final.field.foldovers(),
+                   "foldovers_skin_field": first.field.foldovers()}
+    return TransferResult(anatomy, eroded, erosion, first, final, bones, diagnostics, t)
+
+
+# =============================================================================================
+# what the transfer gives beyond the meshes
+# =============================================================================================
+def anatomy_labels(structures, affine, shape) -> LabelVolume:
+    """The structures voxelized on a grid: soft tissue and organs first, bones last (they win
+    where meshes overlap); ids from the structures' labels when they have them."""
+    order = sorted(structures, key=lambda s: (s.tissue_class == "bone", s.name))
+    data = np.zeros(shape, np.int16)
+    names = {0: "background"}
+    used = {int(s.label) for s in structures if s.label}
+    next_id = max(used, default=0) + 1
+    for s in order:
+        sid = int(s.label) if s.label else next_id
+        if not s.label:
+            next_id += 1
+        inside = voxelize(s.mesh, affine, shape, centres=True)
+        if inside.any():
+            data[inside] = sid
+            names[sid] = s.name
+    return LabelVolume(data, affine, {i: n for i, n in names.items()
+                                      if i == 0 or (data == i).any()})
+
+
+def _straightness(structure) -> float:
+    """RMS distance (mm) of a bone's vertices from its principal axis: bending shows as growth
+    over the reference's."""
+    p = structure.mesh.points_ras_mm
+    c = p - p.mean(0)
+    axis = np.linalg.eigh(c.T @ c)[1][:, -1]
+    return float(np.sqrt(np.mean(np.sum((c - np.outer(c @ axis, axis)) ** 2, axis=1))))
+
+
+def transfer_checks(reference: ReferenceAnatomy, result: TransferResult, *,
+                    body: LabelVolume | None = None) -> dict:
+    """What the transfer did to the anatomical rules: per-bone straightness (RMS off-axis
+    spread, before and after), the trunk's symmetry residual, structures outside the skin."""
+    out = dict(result.diagnostics)
+    bones = {}
+    for s in result.anatomy.of_class("bone"):
+        bones[s.name] = {"registered": s.name in result.bones,
+                         "off_axis_rms_mm": _straightness(s),
+                         "reference_off_axis_rms_mm": _straightness(reference.structure(s.name))}
+    out["bones"] = bones
+    plane = result.anatomy.sagittal_plane
+    axial = [s for s in result.anatomy.structures if s.axial]
+    if axial:
+        res = [float(closest_points(s.mesh, plane.reflect(s.mesh.points_ras_mm)).distance.mean())
+               for s in axial]
+        out["axial_symmetry_residual_mm"] = float(np.mean(res))
+    if body is not None:
+        inv = np.linalg.inv(body.affine)
+        outside = {}
+        for s in result.anatomy.structures:
+            ijk = np.rint(s.mesh.points_ras_mm @ inv[:3, :3].T + inv[:3, 3]).astype(int)
+            ok = np.all((ijk >= 0) & (ijk < body.shape), axis=1)
+            if ok.any():
+                share = 1.0 - float((body.data[tuple(ijk[ok].T)] > 0).mean())
+                if share > 0.01:
+                    outside[s.name] = share
+        out["structures_outside_skin"] = outside
+    return out

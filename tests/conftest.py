@@ -25,6 +25,47 @@ def data_path(*parts: str) -> Path:
     return path
 
 
+def oblique_affine(spacing=(0.9, 0.9, 4.4), angles_deg=(20.0, -10.0, 35.0),
+                   origin=(-100.0, 20.0, 7.0)) -> np.ndarray:
+    """A voxel-to-RAS affine of ``spacing`` (mm), rotated by ``angles_deg`` about x, then y,
+    then z (``Rz @ Ry @ Rx``): an oblique, anisotropic grid such as scanners write."""
+    ax, ay, az = np.deg2rad(angles_deg)
+    rx = np.array([[1, 0, 0], [0, np.cos(ax), -np.sin(ax)], [0, np.sin(ax), np.cos(ax)]])
+    ry = np.array([[np.cos(ay), 0, np.sin(ay)], [0, 1, 0], [-np.sin(ay), 0, np.cos(ay)]])
+    rz = np.array([[np.cos(az), -np.sin(az), 0], [np.sin(az), np.cos(az), 0], [0, 0, 1]])
+    a = np.eye(4)
+    a[:3, :3] = rz @ ry @ rx @ np.diag(spacing)
+    a[:3, 3] = origin
+    return a
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(20131104)
+
+
+def save_transfer(folder, structures, *, skin=None, inputs=(), reference="test anatomy"):
+    """A transfer result folder, as ``mri-anatomy transfer`` writes it, holding
+    ``structures`` (Structures, or a mapping of name to Surface), the registered skin
+    ``skin`` (default: a sphere round them, with (u,v)), recorded as made from ``inputs``."""
+    from mri_anatomy.anatomy import Plane, ReferenceAnatomy, Structure
+    from mri_anatomy.io import save_result
+    from mri_anatomy.params import PipelineParams
+    from mri_anatomy.result import PipelineResult
+    from mri_anatomy.surface import Surface
+    from mri_anatomy.tissue_classes import tissue_class_of
+
+    if isinstance(structures, dict):
+        structures = [Structure(n, tissue_class_of(n), m) for n, m in structures.items()]
+    if skin is None:
+        import trimesh
+
+        pts = np.vstack([s.mesh.points_ras_mm for s in structures])
+        ball = trimesh.creation.icosphere(subdivisions=3, radius=float(np.ptp(pts, 0).max()))
+        skin = Surface(ball.vertices + pts.mean(0), ball.faces)
+    if "uv" not in skin.point_data:
+        skin = skin.with_point_data(uv=np.zeros((skin.n_points, 2)))
+    anatomy = ReferenceAnatomy(reference, skin, tuple(structures),
+                               Plane(skin.points_ras_mm.mean(0), [1.0, 0.0, 0.0]))
+    return save_result(PipelineResult(PipelineParams(), reference=reference, anatomy=anatomy,
+                                      registered_skin=skin), folder, inputs=inputs)

@@ -53,15 +53,15 @@ def test_a_bad_scan_fails_alone_and_a_rerun_skips_the_complete(bids, tmp_path):
     assert rows["04"]["status"] == "failed" and "sub-04_T1w.nii.gz" in rows["04"]["error"]
     assert float(rows["03"]["median_mm"]) > float(rows["01"]["median_mm"])   # obese > android
     for s in ("01", "02", "03"):
-        assert (out / f"sub-{s}" / "anat" / "fatmap.json").exists()
-    assert not (out / "sub-04" / "anat" / "fatmap.json").exists()
+        assert (out / f"sub-{s}" / "anat" / "result.json").exists()
+    assert not (out / "sub-04" / "anat").exists()
     description = json.loads((out / "dataset_description.json").read_text())
     assert description["DatasetType"] == "derivative"
-    stamp = (out / "sub-01" / "anat" / "fatmap.json").stat().st_mtime_ns
+    stamp = (out / "sub-01" / "anat" / "result.json").stat().st_mtime_ns
     assert main(["batch", str(bids), "--out", str(out), "--workers", "2"]) == 1
     rows = summary(out)
     assert [rows[s]["status"] for s in ("01", "02", "03")] == ["skipped"] * 3
-    assert (out / "sub-01" / "anat" / "fatmap.json").stat().st_mtime_ns == stamp
+    assert (out / "sub-01" / "anat" / "result.json").stat().st_mtime_ns == stamp
 
 
 def test_a_killed_batch_resumes(bids, tmp_path):
@@ -71,19 +71,19 @@ def test_a_killed_batch_resumes(bids, tmp_path):
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.time() + 300
-        while time.time() < deadline and not list(out.glob("sub-*/anat/fatmap.json")):
+        while time.time() < deadline and not list(out.glob("sub-*/anat/result.json")):
             time.sleep(0.2)
     finally:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
-    done = sorted(p.parts[-3] for p in out.glob("sub-*/anat/fatmap.json"))
+    done = sorted(p.parts[-3] for p in out.glob("sub-*/anat/result.json"))
     assert 1 <= len(done) < 3, done                       # killed mid-way
     assert main(["batch", str(bids), "--out", str(out), "--workers", "2"]) == 1
     rows = summary(out)
     for s in ("01", "02", "03"):
         expected = "skipped" if f"sub-{s}" in done else "ok"
         assert rows[s]["status"] == expected, (s, rows[s])
-    assert not list(out.glob("sub-*/anat/.partial-*"))    # nothing half-written is left
+    assert not list(out.glob("sub-*/.anat.*"))            # nothing half-written is left
 
 
 def test_manifests(tmp_path, bids):
@@ -126,13 +126,14 @@ def test_batch_transfers_and_validates_against_labels_on_another_grid(tmp_path):
     labels of another place fail their subject, naming the file."""
     import numpy as np
 
-    from mri_anatomy.io import load_labels, save_labels
+    from mri_anatomy.io import load_labels, load_result, save_labels, save_reference
     from mri_anatomy.reference import phantom_reference
-    from mri_anatomy.validate import validate_result
+    from mri_anatomy.validate import compare
     from mri_anatomy.volume import LabelVolume, reorient
 
     names = ["vertebrae_L3", "vertebrae_L4", "kidney_left", "kidney_right"]
-    ref_dir = phantom_reference(structures=names, step_mm=3.0).save(tmp_path / "reference")
+    ref_dir = save_reference(phantom_reference(structures=names, step_mm=3.0),
+                             tmp_path / "reference")
     rows = ["subject,scan,contrast,labels"]
     for i, preset in enumerate(("gynoid", "obese", "android"), start=1):
         subject = make_subject(PhantomParams.preset(preset, arms=False),
@@ -164,7 +165,7 @@ def test_batch_transfers_and_validates_against_labels_on_another_grid(tmp_path):
     rows = summary(out)
     assert rows["03"]["status"] == "failed" and "s3_labels.nii.gz" in rows["03"]["error"] \
         and "field of view" in rows["03"]["error"]
-    assert not (out / "sub-03" / "anat" / "transfer" / "transfer.json").exists()
+    assert not (out / "sub-03" / "anat").exists()
     for s in ("01", "02"):
         row = rows[s]
         assert row["status"] == "ok", row["error"]
@@ -174,40 +175,50 @@ def test_batch_transfers_and_validates_against_labels_on_another_grid(tmp_path):
         assert float(row["mean_dice"]) > 0.5 and float(row["mean_assd_mm"]) < 8.0
         folder = out / f"sub-{s}" / "anat"
         # the same transfer against the labels on the scan's own grid: the same figures
-        same = validate_result(folder / "transfer", tmp_path / f"s{int(s)}_same.nii.gz",
-                               name_map, tmp_path / f"v{s}")
-        mean = json.loads(same["record"].read_text())["mean"]
+        mean = compare(load_result(folder), tmp_path / f"s{int(s)}_same.nii.gz", name_map).mean
         assert abs(mean["dice"] - float(row["mean_dice"])) < 0.05
         assert abs(mean["assd_mm"] - float(row["mean_assd_mm"])) < 1.0
         assert load_labels(tmp_path / f"s{int(s)}_labels.nii.gz").shape != (110, 80, 40)
-    record = json.loads((out / "sub-01" / "anat" / "transfer" / "transfer.json").read_text())
+    record = json.loads((out / "sub-01" / "anat" / "result.json").read_text())
+    assert record["kind"] == "transfer"
     assert record["provenance"]["parameters"]["transfer"]["grid_mm"] == 5.0  # as configured
+    assert (out / "sub-01" / "validation" / "report.html").exists()
     # a rerun skips the two complete subjects (fat map, transfer and validation recorded)
-    stamp = (out / "sub-01" / "anat" / "transfer" / "transfer.json").stat().st_mtime_ns
+    stamp = (out / "sub-01" / "anat" / "result.json").stat().st_mtime_ns
     assert main(args) == 1
     rows = summary(out)
     assert rows["01"]["status"] == rows["02"]["status"] == "skipped"
-    assert (out / "sub-01" / "anat" / "transfer" / "transfer.json").stat().st_mtime_ns == stamp
+    assert (out / "sub-01" / "anat" / "result.json").stat().st_mtime_ns == stamp
     assert main(["batch", str(manifest), "--out", str(out), "--map", str(name_map)]) == 2
 
 
-def test_a_transfer_on_the_scans_grid_is_complete_whatever_grid_that_was(tmp_path):
-    """With the grid taken from each scan's voxel size, the recorded grid stands for it; a
-    configured grid must match."""
+def test_a_subject_is_complete_for_the_same_scan_and_the_same_request(tmp_path):
+    """A result counts as done when made from this scan (checksum) and asked for with these
+    parameters (the grid left to the scan, or configured), a transfer when one is asked."""
     import dataclasses
 
-    from mri_anatomy.batch import BatchParams, _params_record, _transfer_params, \
-        _transfer_recorded
-    from mri_anatomy.transfer import TransferParams
+    from mri_anatomy.batch import BatchParams, _result_done, _subject_params, run_subject
+    from mri_anatomy.batch import BatchSubject
+    from mri_anatomy.params import PipelineParams
+    from mri_anatomy.provenance import checksum
 
-    params = BatchParams(transfer=TransferParams())
-    record = tmp_path / "transfer.json"
-    record.write_text(json.dumps({"provenance": {
-        "inputs": [{"path": "s.nii.gz", "sha256": "abc"}],
-        "parameters": _params_record(_transfer_params(params, 6.0))}}))
-    assert _transfer_recorded(record, "abc", params)
-    assert not _transfer_recorded(record, "abd", params)              # another scan
-    fixed = dataclasses.replace(params, grid_from_scan=False)          # grid_mm 4 configured
-    assert not _transfer_recorded(record, "abc", fixed)
-    other = dataclasses.replace(params, transfer=TransferParams(repair_rounds=1))
-    assert not _transfer_recorded(record, "abc", other)                # other parameters
+    subject = make_subject(PhantomParams.preset("android", arms=False),
+                           ScanParams(contrast="t1", shape=(48, 36, 20),
+                                      spacing_mm=(8.0, 8.0, 10.0), region="abdomen"))
+    scan = tmp_path / "s.nii.gz"
+    save_volume(subject.image, scan)
+    params = BatchParams(PipelineParams())
+    who = BatchSubject("01", str(scan))
+    row = run_subject(who, str(tmp_path / "d"), params)
+    assert row["status"] == "ok", row["error"]
+    folder = tmp_path / "d" / "sub-01" / "anat"
+    requested = _subject_params(who, params)
+    sha = checksum(scan)
+    assert _result_done(folder, sha, requested, transfer=False)
+    assert not _result_done(folder, "0" * 64, requested, transfer=False)      # another scan
+    assert not _result_done(folder, sha, requested, transfer=True)            # not a transfer
+    other = requested.updated({"transfer": {"grid_mm": 6.0}})
+    assert not _result_done(folder, sha, other, transfer=False)               # another request
+    assert run_subject(who, str(tmp_path / "d"), params)["status"] == "skipped"
+    assert run_subject(who, str(tmp_path / "d"), dataclasses.replace(
+        params, pipeline=other))["status"] == "ok"

@@ -16,8 +16,8 @@ def test_phantom_command_writes_scan_labels_truth_and_provenance(tmp_path, capsy
                "--region", "abdomen", "--contrast", "dixon", "--set", "fat_mm=9",
                "--axcodes", "LPS", "--seed", "3"])
     assert rc == 0
-    record = json.loads((out / "phantom.json").read_text())
-    assert record["phantom"]["fat_mm"] == 9
+    record = json.loads((out / "result.json").read_text())
+    assert record["kind"] == "phantom" and record["phantom"]["fat_mm"] == 9
     assert record["scan"]["contrast"] == "dixon"
     assert record["provenance"]["versions"]["nibabel"] == nib.__version__
     assert record["provenance"]["command"][:2] == ["mri-anatomy", "phantom"]
@@ -56,7 +56,7 @@ def test_bad_arguments_exit_2_with_a_message_naming_the_parameter(tmp_path, caps
     assert "fat_mm" in capsys.readouterr().err
     assert main(["phantom", "--out", str(tmp_path / "x"), "--region", "knee"]) == 2
     assert "region" in capsys.readouterr().err
-    assert not (tmp_path / "x" / "phantom.json").exists()
+    assert not (tmp_path / "x" / "result.json").exists()
     with pytest.raises(SystemExit):
         main(["phantom", "--out", str(tmp_path / "x"), "--shape", "1,2"])
 
@@ -70,14 +70,15 @@ def test_demo_writes_a_figure_and_its_record(tmp_path):
     assert img.shape[0] > 400 and img.shape[1] > 800
     # not blank: the scan shows grey levels and the contours bright colours
     assert img.std() > 20
-    record = json.loads((out / "demo.json").read_text())
-    assert record["provenance"]["step"] == "demo"
+    record = json.loads((out / "result.json").read_text())
+    assert record["kind"] == "demo" and record["provenance"]["step"] == "demo"
     assert load_labels(out / "labels.nii.gz").shape == (72, 48, 60)
     # the transferred anatomy lands on the subject's true structures
     dice = record["transfer_vs_truth"]["dice_vs_truth"]
     assert {"liver", "kidney_left", "vertebrae_L3", "sacrum"} <= set(dice)
     assert np.median(list(dice.values())) > 0.4, dice
-    assert (out / "transfer_slices.png").stat().st_size > 10_000
+    for name in ("result/transfer_slices.png", "result/fatmap_slices.png", "comparison.png"):
+        assert (out / name).stat().st_size > 10_000, name
 
 
 def test_sample_configs_load_and_round_trip(tmp_path):
@@ -98,7 +99,8 @@ def test_sample_configs_load_and_round_trip(tmp_path):
 
 @pytest.mark.parametrize("text, message", [
     ("phantom: {fat_mm: thick}", "fat_mm must be a number"),
-    ("phantom: {fatness: 3}", "unknown keys"),
+    ("phantom: {fatness: 3}", "unknown key"),
+    ("phantom: {fat_mm: 3, fat_mm: 4}", "given twice"),
     ("scan: {shape: [0, 2, 2]}", "shape"),
     ("phantom: {preset: lean}\nsegment: {}", "unknown section"),
     ("- a\n- b", "mapping of sections"),
@@ -119,7 +121,7 @@ def test_config_with_flag_overrides(tmp_path):
     out = tmp_path / "g"
     assert main(["phantom", "--out", str(out), "--config", str(config), "--no-meshes",
                  "--shape", "24,20,12", "--set", "fat_mm=4"]) == 0
-    record = json.loads((out / "phantom.json").read_text())
+    record = json.loads((out / "result.json").read_text())
     assert record["phantom"]["fat_pattern"] == "gynoid" and record["phantom"]["fat_mm"] == 4
     assert record["scan"]["shape"] == [24, 20, 12] and record["scan"]["contrast"] == "dixon"
 
@@ -145,7 +147,8 @@ def test_fatmap_command_writes_labels_thickness_table_figure_and_record(tmp_path
     out = tmp_path / "fm"
     assert main(["fatmap", str(scan), "--out", str(out), "--contrast", "ct"]) == 0
     assert "skin voxels with fat" in capsys.readouterr().out
-    record = json.loads((out / "fatmap.json").read_text())
+    record = json.loads((out / "result.json").read_text())
+    assert record["kind"] == "fatmap"
     assert record["provenance"]["inputs"][0]["sha256"]
     assert set(record["summary"]["by_side"]) == {"anterior", "posterior", "left", "right"}
     android_belly = record["summary"]["by_side"]["anterior"]["median_mm"]
@@ -171,7 +174,7 @@ def test_fatmap_command_rejects_bad_input(tmp_path, capsys):
     assert main(["fatmap", str(bad), "--out", str(tmp_path / "o")]) == 2
     assert "scan.nii.gz" in capsys.readouterr().err
     assert main(["fatmap", str(tmp_path / "missing.nii"), "--out", str(tmp_path / "o")]) == 2
-    assert not (tmp_path / "o" / "fatmap.json").exists()
+    assert not (tmp_path / "o" / "result.json").exists()
 
 
 def test_fatmap_with_a_reference_writes_the_texture(tmp_path, capsys):
@@ -180,7 +183,7 @@ def test_fatmap_with_a_reference_writes_the_texture(tmp_path, capsys):
     origin), so a config gives the identity as the hand-made starting transform."""
     import csv
 
-    from mri_anatomy.fatmap import load_fatmap
+    from mri_anatomy.io import load_fatmap
 
     subject, scan = _ct_scan(tmp_path, "android", 40)
     config = tmp_path / "register.yaml"
@@ -190,8 +193,8 @@ def test_fatmap_with_a_reference_writes_the_texture(tmp_path, capsys):
     assert main(["fatmap", str(scan), "--out", str(out), "--contrast", "ct",
                  "--reference", "phantom", "--config", str(config)]) == 0
     assert "registered phantom" in capsys.readouterr().out
-    record = json.loads((out / "fatmap.json").read_text())
-    reg = record["summary"]["registration"]
+    record = json.loads((out / "result.json").read_text())
+    reg = record["diagnostics"]["registration"]
     assert reg["init"] == "transform" and reg["mean_distance_mm"] < 2.0
     fm = load_fatmap(out / "fatmap.npz")
     assert fm.shape == (128, 128) and fm.reference == "phantom (lean)"
@@ -203,18 +206,19 @@ def test_fatmap_with_a_reference_writes_the_texture(tmp_path, capsys):
     assert uv.min() >= 0 and uv.max() <= 1
     # the texture agrees with the table it was baked from
     assert np.median(np.abs(fm.sample(uv) - thickness)) < 1.5
-    for name in ("fatmap.png", "subject_skin.vtp", "reference_skin_registered.vtp"):
+    for name in ("fatmap.png", "subject_skin.vtp", "registered_skin.vtp"):
         assert (out / name).stat().st_size > 10_000, name
 
 
 def test_transfer_command_on_a_scan_then_on_its_skin_mesh(tmp_path, capsys):
     """``transfer`` into a CT phantom (its fat map measured), with a small saved reference;
     then into the subject's skin mesh with the fat map the first run wrote."""
+    from mri_anatomy.io import save_reference
     from mri_anatomy.reference import phantom_reference
 
     names = ["vertebrae_L3", "vertebrae_L4", "kidney_left", "kidney_right"]
     reference = phantom_reference(structures=names, step_mm=3.0)
-    ref_dir = reference.save(tmp_path / "reference")
+    ref_dir = save_reference(reference, tmp_path / "reference")
     subject, scan = _ct_scan(tmp_path, "gynoid", 40)
     config = tmp_path / "c.yaml"
     config.write_text("register:\n  init: identity\nfatmap:\n  texture_size: 128\n"
@@ -223,9 +227,9 @@ def test_transfer_command_on_a_scan_then_on_its_skin_mesh(tmp_path, capsys):
     assert main(["transfer", str(scan), "--reference", str(ref_dir), "--contrast", "ct",
                  "--config", str(config), "--out", str(out)]) == 0
     assert "voxels with Jacobian <= 0" in capsys.readouterr().out
-    record = json.loads((out / "transfer.json").read_text())
-    assert sorted(record["structures"]) == sorted(names)
-    assert record["diagnostics"]["foldovers"]["nonpositive_voxels"] == 0
+    record = json.loads((out / "result.json").read_text())
+    assert record["kind"] == "transfer" and sorted(record["structures"]) == sorted(names)
+    assert record["diagnostics"]["transfer"]["foldovers"]["nonpositive_voxels"] == 0
     assert {"vertebrae_L3", "vertebrae_L4"} <= set(record["bone_affines"])
     labels = load_labels(out / "transferred_labels.nii.gz")
     np.testing.assert_allclose(labels.affine, subject.image.affine, atol=1e-5)
@@ -239,7 +243,7 @@ def test_transfer_command_on_a_scan_then_on_its_skin_mesh(tmp_path, capsys):
     assert main(["transfer", str(out / "subject_skin.vtp"), "--reference", str(ref_dir),
                  "--fatmap", str(out / "fatmap.npz"), "--config", str(config),
                  "--out", str(out2)]) == 0
-    record2 = json.loads((out2 / "transfer.json").read_text())
+    record2 = json.loads((out2 / "result.json").read_text())
     assert sorted(record2["structures"]) == sorted(names) and not (out2 / "transferred_labels.nii.gz").exists()
     # a mesh target without a fat map is refused, naming the file
     capsys.readouterr()

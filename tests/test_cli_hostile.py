@@ -55,11 +55,10 @@ def test_hostile_input_gives_a_clear_error(junk, capsys, command):
     assert main(args) == 2
     err = capsys.readouterr().err
     assert "error:" in err and any(n in err for n in ("scan.nii.gz", "skin.vtp", "bad.yaml",
-                                                       "transfer.json", "fin.ply: the skin "
+                                                       "result.json", "fin.ply: the skin "
                                                        "mesh is not manifold",
                                                        "erosion.yaml: transfer: erosion"))
-    for record in ("fatmap.json", "transfer.json", "metrics.json", "fat_edit.json",
-                   "summary.tsv"):
+    for record in ("result.json", "summary.tsv"):
         assert not (out / record).exists()
 
 
@@ -67,14 +66,14 @@ def test_hostile_input_gives_a_clear_error(junk, capsys, command):
 def test_a_scan_too_large_for_memory_is_refused_up_front(tmp_path, capsys, monkeypatch, command):
     """The fat map's memory is estimated from the scan's size before any work (on a machine
     given 600 MiB here), and the scan named; nothing is written."""
-    import mri_anatomy.io._volumes as volumes
+    import mri_anatomy.pipeline as pipeline
     from mri_anatomy.io import save_volume
     from mri_anatomy.pipeline import FATMAP_BYTES_PER_VOXEL, check_fatmap_memory
     from mri_anatomy.volume import Volume
 
     scan = tmp_path / "big.nii"
     save_volume(Volume(np.zeros((64, 64, 64), np.float32), np.eye(4)), scan)
-    monkeypatch.setattr(volumes, "_memory_bytes", lambda: 600 * 2 ** 20)
+    monkeypatch.setattr(pipeline, "total_memory_bytes", lambda: 600 * 2 ** 20)
     out = tmp_path / "out"
     assert main([command, str(scan), "--out", str(out)]) == 2
     err = capsys.readouterr().err

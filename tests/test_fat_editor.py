@@ -126,15 +126,18 @@ def test_editor_config_errors(tmp_path):
                     "handles:\n  belly: [0, 90, 100]\n  tail: [[0, -50, 0], [0, -90, -40]]\n"
                     "weights:\n  grid_mm: 12\n")
     cfg = load_editor_params(good)
-    assert cfg["parameters"]["pelvis"] == 0.4 and cfg["weights"].grid_mm == 12
-    assert [h.name for h in cfg["handles"]] == ["belly", "tail"]
-    assert len(cfg["handles"][1].points_ras_mm) > 2
+    assert cfg.parameters["pelvis"] == 0.4 and cfg.weights.grid_mm == 12
+    assert [h.name for h in cfg.handle_list()] == ["belly", "tail"]
+    assert len(cfg.handle_list()[1].points_ras_mm) > 2
+    assert load_editor_params(good, texture_size=64).weights.texture_size == 64
     for text, message in [("parameters:\n  pelvis: -1\n", ">= 0"),
                           ("parameters:\n  pelvis: yes\n", "number"),
                           ("parameters:\n  pelvis: 1\nhandles:\n  x: [1, 2]\n", "point"),
                           ("parameters:\n  pelvis: 1\neditor:\n  colour: red\n", "unknown"),
+                          ("parameters:\n  pelvis: 1\nweights:\n  grid: 12\n", "grid_mm"),
+                          ("parameters:\n  pelvis: 1\n  pelvis: 2\n", "twice"),
                           ("parameters:\n  pelvis: 1\nweights:\n  grid_mm: -2\n", "grid_mm"),
-                          ("nothing: {}\n", "")]:
+                          ("nothing: {}\n", "unknown section")]:
         bad = tmp_path / "bad.yaml"
         bad.write_text(text)
         with pytest.raises((InputError, ValueError), match=message):
@@ -145,22 +148,22 @@ def test_fat_edit_command(editor, tmp_path):
     import json
 
     from mri_anatomy.cli import main
-    from mri_anatomy.fatmap import load_fatmap
-    from mri_anatomy.io import save_surface
+    from mri_anatomy.io import load_fatmap
+
+    from .conftest import save_transfer
 
     ref = editor[0]
-    folder = tmp_path / "transfer"
-    save_surface(ref.skin, folder / "skin_registered.vtp")
-    for s in ref.of_class("bone"):
-        if s.name.startswith(("vertebrae_L", "hip", "sacrum", "femur")):
-            save_surface(s.mesh, folder / "meshes" / f"{s.name}.vtp")
-    (folder / "transfer.json").write_text("{}")
+    folder = save_transfer(tmp_path / "transfer", [
+        s for s in ref.of_class("bone") if s.name.startswith(("vertebrae_L", "hip", "sacrum",
+                                                               "femur"))], skin=ref.skin,
+        reference=ref.name)
     params = tmp_path / "p.yaml"
     params.write_text("parameters:\n  '*': 0.1\n  pelvis: 0.4\n  skull: 0\nweights:\n"
                       "  grid_mm: 14\n  texture_size: 128\n")
     out = tmp_path / "out"
     assert main(["fat-edit", str(folder), "--params", str(params), "--out", str(out)]) == 0
-    record = json.loads((out / "fat_edit.json").read_text())
+    record = json.loads((out / "result.json").read_text())
+    assert record["kind"] == "fat-edit"
     assert record["unused_parameters"] == ["skull"]          # no skull among these bones
     assert record["parameters"]["pelvis"] == 0.4
     assert load_fatmap(out / "fatmap.npz").shape == (128, 128)

@@ -8,15 +8,12 @@ from mri_anatomy.affines import apply_affine
 from mri_anatomy.field import DisplacementField
 from mri_anatomy.volume import Volume
 
+from .conftest import oblique_affine
+
 
 def _oblique_affine():
-    c, s = np.cos(0.4), np.sin(0.4)
-    rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.array([[1, 0, 0], [0, 0.8, -0.6],
-                                                                    [0, 0.6, 0.8]])
-    a = np.eye(4)
-    a[:3, :3] = rot @ np.diag([0.9, 1.1, 3.0])
-    a[:3, 3] = [-40.0, 12.0, 7.0]
-    return a
+    return oblique_affine((0.9, 1.1, 3.0), (np.degrees(np.arctan2(0.6, 0.8)), 0.0, np.degrees(0.4)),
+                          (-40.0, 12.0, 7.0))
 
 
 def test_an_affine_field_warps_exactly_and_has_its_determinant(rng):

@@ -95,11 +95,12 @@ def test_config_sections_are_checked(section):
 
 
 def test_a_fatmap_of_another_uv_convention_is_refused(tmp_path):
-    from mri_anatomy.fatmap import FatMap, load_fatmap
+    from mri_anatomy.fatmap import FatMap
+    from mri_anatomy.io import load_fatmap, save_fatmap
 
     fm = FatMap(np.ones((8, 8), np.float32), np.ones((8, 8), np.float32), reference="x",
                 uv_convention="v-down, u-right, origin top-left")
-    fm.save(tmp_path / "other.npz")
+    save_fatmap(fm, tmp_path / "other.npz")
     with pytest.raises(InputError, match="convention"):
         load_fatmap(tmp_path / "other.npz")
 

@@ -21,8 +21,7 @@ from mri_anatomy.io import (
     save_surface,
     save_volume,
 )
-from tests.conftest import data_path
-from tests.test_volume import oblique_affine
+from .conftest import data_path, oblique_affine
 
 SHAPE = (20, 24, 16)
 MARKER_IJK = (5, 17, 11)

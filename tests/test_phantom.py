@@ -219,7 +219,7 @@ def test_bias_field_varies_fat_signal_smoothly(lean):
 
 def test_any_grid_gives_the_same_anatomy(lean):
     """Structure volumes measured on isotropic, anisotropic, flipped and oblique grids agree."""
-    from tests.test_volume import oblique_affine
+    from .conftest import oblique_affine
 
     volumes = {}
     center = lean.landmarks()["L1"] + [0.0, 30.0, 0.0]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from mri_anatomy.io import save_reference
 from mri_anatomy.mesh_ops import boundary_vertices, closest_points, mask_surface, weld
 from mri_anatomy.reference import (
     Plane,
@@ -119,7 +120,7 @@ def test_phantom_reference_structures_plane_and_roundtrip(phantom_ref, tmp_path)
     left = ref.structure("femur_left").mesh.points_ras_mm.mean(0)
     right = ref.structure("femur_right").mesh.points_ras_mm.mean(0)
     np.testing.assert_allclose(ref.sagittal_plane.reflect(left[None])[0], right, atol=2.0)
-    folder = ref.save(tmp_path / "ref")
+    folder = save_reference(ref, tmp_path / "ref")
     back = load_reference(folder)
     assert back.names == ref.names
     np.testing.assert_allclose(back.skin.point_data["uv"], ref.skin.point_data["uv"], atol=1e-6)

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mri_anatomy.fatmap import average_fatmaps, bake_fatmap, load_fatmap
+from mri_anatomy.fatmap import average_fatmaps, bake_fatmap
+from mri_anatomy.io import load_fatmap, save_fatmap
 from mri_anatomy.mesh_ops import mask_surface
 from mri_anatomy.phantom import PhantomBody, PhantomParams, ScanParams, make_subject
 from mri_anatomy.reference import phantom_reference
@@ -88,12 +89,13 @@ def test_fat_map_round_trip(registered, tmp_path):
     err = np.abs(back - truth)[with_fat]
     assert np.median(err) <= VOXEL, (name, np.median(err))
     # saved and read back exactly; the picture is written
-    path = fm.save(tmp_path / "fatmap.npz")
+    path = save_fatmap(fm, tmp_path / "fatmap.npz")
     again = load_fatmap(path)
     np.testing.assert_array_equal(again.texture_mm, fm.texture_mm)
     assert again.provenance["subject"] == name and again.reference == "phantom"
-    png = fm.save_png(tmp_path / "fatmap.png")
-    assert png.stat().st_size > 10_000
+    from mri_anatomy.viz import figure_png, plot_fatmap
+
+    assert len(figure_png(plot_fatmap(fm))) > 10_000
 
 
 def test_init_by_moments_on_a_whole_body(reference):
@@ -111,7 +113,7 @@ def test_init_by_moments_on_a_whole_body(reference):
     moved = 1.04 * moved @ rot.T + [30.0, -20.0, 50.0]
     subject = skin.with_points(moved)
     reg = register_skin(skin, subject, RegisterParams(init="auto"))
-    assert reg.diagnostics["init"] == "moments"
+    assert reg.init_method == "moments" and reg.diagnostics["init"] == "moments"
     assert reg.diagnostics["mean_distance_mm"] <= 0.5 * VOXEL
     corr = correspondence(reg, moved[keep])
     err = np.linalg.norm(corr.reference_points - pts[keep], axis=1)
@@ -169,19 +171,20 @@ def test_search_places_a_partial_skin_moved_across_and_along_the_body(reference)
 def test_controls_follow_a_coarse_scan(reference):
     """A scan of 11 mm voxels drives the reference skin by controls as far apart as its finest
     voxel (10.5 mm here), not 8 mm; a spacing the user sets is kept."""
-    from mri_anatomy.pipeline import FatmapParams, fatmap
-    from mri_anatomy.register import control_spacing_for
+    from mri_anatomy.affines import coarse_step_mm
+    from mri_anatomy.params import PipelineParams
+    from mri_anatomy.pipeline import run
     from mri_anatomy.segment import SegmentParams
 
-    assert control_spacing_for((1.0, 1.0, 3.0)) == 8.0
-    assert control_spacing_for((11.4, 11.4, 10.5)) == 10.5
+    assert coarse_step_mm((1.0, 1.0, 3.0), finest_mm=8.0) == 8.0
+    assert coarse_step_mm((11.4, 11.4, 10.5), finest_mm=8.0) == 10.5
     subject = make_subject(PhantomParams.preset("gynoid"),
                            ScanParams(contrast="t1", shape=(64, 31, 171), region="whole"))
     seen = {}
     for spacing in (None, 8.0):
-        fm = fatmap(subject.image, reference=reference, params=FatmapParams(
+        fm = run(subject.image, reference=reference, params=PipelineParams(
             segment=SegmentParams(contrast="t1"),
-            register=RegisterParams(control_spacing_mm=spacing)))
+            register=RegisterParams(control_spacing_mm=spacing)), transfer_anatomy=False)
         d = fm.registration.diagnostics
         seen[spacing] = d["controls"]
         assert d["control_spacing_mm"] == (min(subject.image.spacing) if spacing is None

@@ -11,7 +11,7 @@ import mri_anatomy as ma
 from mri_anatomy.phantom import PhantomParams, ScanParams, make_subject
 from mri_anatomy.segment import SegmentParams, segment
 from mri_anatomy.thickness import thickness_forest
-from tests.conftest import data_path
+from .conftest import data_path
 
 GRIDS = {"1mm": ((1.0, 1.0, 1.0), (440, 320, 20)), "1x1x3mm": ((1.0, 1.0, 3.0), (440, 320, 10))}
 

@@ -7,7 +7,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from mri_anatomy import LabelVolume
 from mri_anatomy.thickness import ForestParams, fat_forest, reachable_fat, thickness_forest
-from tests.test_volume import oblique_affine
+from .conftest import oblique_affine
 
 
 def explicit_graph_forest(skin, fat, affine):
@@ -104,9 +104,13 @@ def test_flat_fat_layer_has_its_thickness_everywhere(spacing):
     skin, fat = slab()
     forest = fat_forest(skin, fat, np.diag(list(spacing) + [1.0]))
     np.testing.assert_allclose(forest.thickness_mm, 20 * spacing[2], atol=1e-9)
-    volume = forest.thickness_volume()
+    volume = forest.thickness_volume(trees=False)
     assert volume.spacing == pytest.approx(spacing)
     assert np.all(volume.data[skin] > 0) and np.all(volume.data[~skin] == 0)
+    # with the trees: every fat voxel carries the thickness of the skin point it belongs to
+    trees = forest.thickness_volume().data
+    np.testing.assert_allclose(trees[fat], 20 * spacing[2], atol=1e-6)
+    assert np.all(trees[~(skin | fat)] == 0)
 
 
 def test_paper_literal_measures_are_available_and_bound_the_thickness():

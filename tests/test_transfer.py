@@ -12,7 +12,8 @@ from mri_anatomy.mesh_ops import closest_points, mask_surface
 from mri_anatomy.phantom import PhantomBody, PhantomParams, ScanParams, make_subject
 from mri_anatomy.phantom import structure_mesh
 from mri_anatomy.reference import phantom_reference
-from mri_anatomy.register import RegisterParams, _affine_apply, correspondence, register_skin
+from mri_anatomy.affines import apply_affine
+from mri_anatomy.register import RegisterParams, correspondence, register_skin
 from mri_anatomy.thickness import thickness_forest
 from mri_anatomy.transfer import TransferParams, erode_skin, transfer
 
@@ -78,7 +79,7 @@ def test_every_structure_is_transferred_inside_the_body_without_foldovers(case):
 
 def test_transferred_structures_lie_on_the_true_ones(case):
     reference, _, reg, result, _, truth = case
-    init = np.array(reg.diagnostics["initial_transform"])
+    init = reg.initial_transform
     for name in BONES + ORGANS:
         moved = result.anatomy.structure(name).mesh
         limit = 1.5 * VOXEL if name in BONES else 3.0 * VOXEL
@@ -89,7 +90,7 @@ def test_transferred_structures_lie_on_the_true_ones(case):
     # its skeleton and organs are the reference's (the phantom's rule R3: girth, depth and fat
     # leave them as they are), which the landmarks find exactly
     before = np.mean([mean_surface_distance(reference.structure(n).mesh.with_points(
-        _affine_apply(init, reference.structure(n).mesh.points_ras_mm)), truth[n])
+        apply_affine(init, reference.structure(n).mesh.points_ras_mm)), truth[n])
         for n in ORGANS])
     after = np.mean([mean_surface_distance(result.anatomy.structure(n).mesh, truth[n])
                      for n in ORGANS])

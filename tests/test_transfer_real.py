@@ -39,15 +39,11 @@ LANDMARKS = [(["bone_vert_lumbar"], PAIRS["bone_vert_lumbar"]), (["bone_sacrum"]
 @pytest.fixture(scope="module")
 def scan():
     import mri_anatomy as ma
-    from mri_anatomy.pipeline import FatmapParams, fatmap
-    from mri_anatomy.reference import load_reference
     from mri_anatomy.register import RegisterParams
-    from mri_anatomy.segment import SegmentParams
-    from mri_anatomy.transfer import transfer
 
     folder = data_path("scans", "ct_torso")
     data_path("reference", "bodyparts3d", "names.csv")
-    ref = load_reference(REPO / "sample_configs" / "reference_bodyparts3d.yaml")
+    ref = ma.load_reference(REPO / "sample_configs" / "reference_bodyparts3d.yaml")
     image = ma.load_volume(folder / "ct.nii.gz")
     names = json.loads(data_path("scans", "totalseg_class_maps.json").read_text())["total"]
     labels = ma.load_labels(folder / "seg_total_fast_multilabel.nii.gz")
@@ -67,9 +63,9 @@ def scan():
                                             landmarks_subject=marks_tgt)}
 
     def run(init):
-        fm = fatmap(image, reference=ref, params=FatmapParams(
-            segment=SegmentParams(contrast="ct"), register=register[init]))
-        return fm, transfer(ref, fm.registration, fm.fatmap)
+        result = ma.run(image, reference=ref, contrast="ct",
+                        params=ma.PipelineParams(register=register[init]))
+        return result, result.transfer
 
     return ref, image, truth, run
 
@@ -78,21 +74,21 @@ def _rows(ref, image, truth, fm, result):
     """Per structure of PAIRS: (name, metrics of the initial alignment, of the transfer)."""
     from mri_anatomy.mesh_ops import voxelize
     from mri_anatomy.metrics import compare_masks, voxel_spacing
-    from mri_anatomy.register import _affine_apply
+    from mri_anatomy.affines import apply_affine
 
-    init = np.asarray(fm.registration.diagnostics["initial_transform"])
+    init = fm.registration.initial_transform
     spacing = voxel_spacing(image.affine)
     rows = []
     for name, target_names in PAIRS.items():
         gold = truth(target_names)
         mesh = ref.structure(name).mesh
-        before = voxelize(mesh.with_points(_affine_apply(init, mesh.points_ras_mm)),
+        before = voxelize(mesh.with_points(apply_affine(init, mesh.points_ras_mm)),
                           image.affine, image.shape, centres=True)
         after = voxelize(result.anatomy.structure(name).mesh, image.affine, image.shape,
                          centres=True)
         rows.append((name, compare_masks(before, gold, spacing),
                      compare_masks(after, gold, spacing)))
-    print(f"\ninit={fm.registration.diagnostics['init']}")
+    print(f"\ninit={fm.registration.init_method}")
     print(f"{'structure':26s} Dice init -> transfer   ASSD mm init -> transfer")
     for name, b, a in rows:
         print(f"{name:26s} {b['dice']:.3f} -> {a['dice']:.3f}        "
@@ -115,7 +111,7 @@ def test_transfer_beats_its_initial_alignment(scan):
     mean surface distance."""
     ref, image, truth, run = scan
     fm, result = run("auto")
-    assert fm.registration.diagnostics["init"] == "search"
+    assert fm.registration.init_method == "search"
     rows, (dice_b, dice_a), (assd_b, assd_a) = _rows(ref, image, truth, fm, result)
     # measured: Dice 0.172 -> 0.202, ASSD 19.9 -> 17.7 mm. The skin alone places the reference
     # about 20 mm too high and 6 % too large (hips' centroid 198 against 176 mm): an obese

@@ -9,13 +9,16 @@ import numpy as np
 import pytest
 import trimesh
 
-from mri_anatomy.io import save_labels, save_surface, save_volume
+from mri_anatomy.io import save_labels, save_volume
 from mri_anatomy.mesh_ops import voxelize
 from mri_anatomy.surface import Surface
-from mri_anatomy.validate import (load_name_map, mesh_section, per_slice_metrics,
-                                  plot_montage)
+from mri_anatomy.validate import load_name_map, per_slice_metrics
+from mri_anatomy.viz import mesh_section, plot_montage
 from mri_anatomy.viz.slices import make_plane, sample_plane
 from mri_anatomy.volume import LabelVolume, Volume
+
+from .conftest import oblique_affine as tilted
+from .conftest import save_transfer
 
 
 def sphere(centre, radius) -> Surface:
@@ -23,14 +26,8 @@ def sphere(centre, radius) -> Surface:
     return Surface(s.vertices + np.asarray(centre, float), s.faces)
 
 
-def oblique_affine(spacing=(1.2, 1.5, 2.5), angle=0.35, origin=(-60.0, -50.0, -40.0)):
-    c, s = np.cos(angle), np.sin(angle)
-    rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]) @ \
-        np.array([[1, 0, 0], [0, np.cos(0.2), -np.sin(0.2)], [0, np.sin(0.2), np.cos(0.2)]])
-    a = np.eye(4)
-    a[:3, :3] = rot * np.asarray(spacing)
-    a[:3, 3] = origin
-    return a
+def oblique_affine(spacing=(1.2, 1.5, 2.5), origin=(-60.0, -50.0, -40.0)):
+    return tilted(spacing, (np.degrees(0.2), 0.0, np.degrees(0.35)), origin)
 
 
 def ball_labels(affine, shape, balls):
@@ -119,11 +116,10 @@ def result_folder(tmp_path):
     save_labels(labels, tmp_path / "labels.nii.gz")
     save_volume(Volume((labels.data > 0).astype(np.float32) * 100 + 20, affine),
                 tmp_path / "scan.nii.gz")
-    result = tmp_path / "transfer"
-    save_surface(sphere(balls[5][1], 18.0), result / "meshes" / "organ_liver.vtp")
-    save_surface(sphere(balls[2][1] + [4.0, 0, 0], 10.0), result / "meshes" / "organ_kidney_L.vtp")
-    (result / "transfer.json").write_text(json.dumps({"provenance": {"inputs": [
-        {"path": str(tmp_path / "scan.nii.gz")}]}}))
+    save_transfer(tmp_path / "transfer", {
+        "organ_liver": sphere(balls[5][1], 18.0),
+        "organ_kidney_L": sphere(balls[2][1] + [4.0, 0, 0], 10.0)},
+        inputs=[tmp_path / "scan.nii.gz"])
     (tmp_path / "map.yaml").write_text("structures:\n  organ_liver: [liver]\n"
                                        "  organ_kidney_L: [2]\n  organ_spleen: [1]\n")
     return tmp_path
@@ -136,7 +132,8 @@ def test_validate_writes_a_report_with_honest_metrics(result_folder):
     assert main(["validate", str(result_folder / "transfer"), "--labels",
                  str(result_folder / "labels.nii.gz"), "--map", str(result_folder / "map.yaml"),
                  "--out", str(out)]) == 0
-    record = json.loads((out / "metrics.json").read_text())
+    record = json.loads((out / "result.json").read_text())
+    assert record["kind"] == "validation"
     liver, kidney = record["structures"]["organ_liver"], record["structures"]["organ_kidney_L"]
     assert liver["dice"] > 0.95 and liver["assd_mm"] < 1.0
     # a 10 mm ball 4 mm off: Dice of two offset spheres, distances about the offset
@@ -169,10 +166,12 @@ def test_validate_rejects_bad_input(result_folder, capsys):
             str(result_folder / "labels.nii.gz"), "--out", str(out)]
     assert main(args + ["--map", str(bad)]) == 2
     assert "no_such_label" in capsys.readouterr().err
-    assert main(["validate", str(result_folder), "--labels", str(result_folder / "labels.nii.gz"),
-                 "--map", str(result_folder / "map.yaml"), "--out", str(out)]) == 2
-    assert "transfer.json" in capsys.readouterr().err
-    assert not (out / "metrics.json").exists()
+    (result_folder / "not_a_result").mkdir()
+    assert main(["validate", str(result_folder / "not_a_result"), "--labels",
+                 str(result_folder / "labels.nii.gz"), "--map", str(result_folder / "map.yaml"),
+                 "--out", str(out)]) == 2
+    assert "result.json" in capsys.readouterr().err
+    assert not (out / "result.json").exists()
 
 
 def test_montage_draws_the_legend_and_both_kinds_of_contour(result_folder):

@@ -6,16 +6,7 @@ import pytest
 from mri_anatomy import LabelVolume, Surface, Volume, reorient
 from mri_anatomy.affines import apply_affine, check_affine, is_oblique
 
-
-def oblique_affine(spacing=(0.9, 0.9, 4.4), angles_deg=(20.0, -10.0, 35.0), origin=(-100, 20, 7)):
-    ax, ay, az = np.deg2rad(angles_deg)
-    rx = np.array([[1, 0, 0], [0, np.cos(ax), -np.sin(ax)], [0, np.sin(ax), np.cos(ax)]])
-    ry = np.array([[np.cos(ay), 0, np.sin(ay)], [0, 1, 0], [-np.sin(ay), 0, np.cos(ay)]])
-    rz = np.array([[np.cos(az), -np.sin(az), 0], [np.sin(az), np.cos(az), 0], [0, 0, 1]])
-    a = np.eye(4)
-    a[:3, :3] = rz @ ry @ rx @ np.diag(spacing)
-    a[:3, 3] = origin
-    return a
+from .conftest import oblique_affine
 
 
 def test_spacing_is_column_norms_of_affine():

@@ -1,4 +1,5 @@
-"""Atomic writes: a result appears under its final name complete, or not at all."""
+"""Atomic writes: a file, or a whole folder, appears under its final name complete, or not at
+all, and an earlier one stays intact until then."""
 
 from __future__ import annotations
 
@@ -7,19 +8,25 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
-__all__ = ["atomic_path", "atomic_files", "write_json", "write_text", "suffix_of"]
+from ..errors import InputError
+
+__all__ = ["RECORD", "RESULT_FORMAT", "atomic_files", "atomic_path", "check_folder",
+           "is_result_folder",
+           "suffix_of", "whole_folder", "write_json", "write_text"]
+
+#: the record every folder written by :func:`whole_folder` holds, and its format
+RECORD = "result.json"
+RESULT_FORMAT = "mri_anatomy.result/1"
 
 _DOUBLE_SUFFIXES = (".nii.gz", ".tar.gz", ".vtk.gz")
 
 
 def _file_mode() -> int:
     """Permissions a plain ``open()`` would give a new file (mkstemp gives 0600)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
+    return 0o666 & ~_umask()
 
 
 def suffix_of(path: str | os.PathLike) -> str:
@@ -74,6 +81,103 @@ def atomic_files(folder: str | os.PathLike, *, last: tuple[str, ...] = ()) -> It
             os.replace(item, target)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def is_result_folder(folder: str | os.PathLike) -> bool:
+    """Whether ``folder`` holds a record of this toolkit (``result.json`` of its format)."""
+    record = Path(folder) / RECORD
+    try:
+        return json.loads(record.read_text(encoding="utf-8")).get("format") == RESULT_FORMAT
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    return path == folder or folder in path.parents
+
+
+def _siblings(out: Path, tag: str) -> list[Path]:
+    if not out.parent.is_dir():
+        return []
+    return sorted(out.parent.glob(f".{out.name}.{tag}-*"), key=lambda p: p.stat().st_mtime)
+
+
+def _recover(out: Path) -> None:
+    """Undo what a run killed part way left: a swap cut between its two renames (the earlier
+    result waits under ``.NAME.old-*``: it is put back) and the folders it was building."""
+    olds = _siblings(out, "old")
+    if olds and not out.exists():
+        os.replace(olds.pop(), out)
+    for stale in olds + _siblings(out, "partial"):
+        shutil.rmtree(stale, ignore_errors=True)
+
+
+def check_folder(folder: str | os.PathLike, *, inputs: Iterable = ()) -> Path:
+    """Refuse, naming it, a ``folder`` that a result cannot be written into: one that holds
+    one of ``inputs`` (or lies inside an input folder), that is a file or lies under one, that
+    cannot be written, or that is neither empty nor a result of this toolkit
+    (:func:`is_result_folder`). What a killed run left beside it is cleaned up. Commands call
+    it before any work; :func:`whole_folder` again before writing. Returns its absolute path.
+    """
+    out = Path(os.path.abspath(folder))
+    for item in inputs:
+        if item is None:
+            continue
+        src = Path(os.path.abspath(item))
+        if _inside(src, out) or _inside(out, src):
+            raise InputError(out, f"holds an input of this run ({src}) or lies inside it: "
+                                  f"write the result to another folder")
+    existing = out
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise InputError(out, "exists and is not a folder" if existing == out else
+                              f"lies under {existing}, which is a file")
+    writable = existing.parent if existing == out else existing
+    if not os.access(writable, os.W_OK | os.X_OK):
+        raise InputError(out, f"cannot be written: {writable} is not writable")
+    _recover(out)
+    if out.exists() and any(out.iterdir()) and not is_result_folder(out):
+        raise InputError(out, f"is not empty and holds no result of mri_anatomy (no "
+                              f"{RECORD}): give a new or empty folder, so that nothing in it "
+                              f"is replaced by accident")
+    return out
+
+
+@contextlib.contextmanager
+def whole_folder(folder: str | os.PathLike, *, inputs: Iterable = ()) -> Iterator[Path]:
+    """Yield an empty folder beside ``folder`` to build a result in; on success it replaces
+    ``folder`` whole (so no file of an earlier result survives in it), on an exception it is
+    removed and ``folder`` is left as it was, its record included.
+
+    Refused, naming the folder, before anything is written: a ``folder`` that holds one of
+    ``inputs`` (or lies inside an input folder), that is a file, or that is neither empty nor
+    a result of this toolkit (:func:`is_result_folder`). What a killed run left beside it is
+    cleaned up first. The builder writes :data:`RECORD` (``result.json``, with ``"format":
+    RESULT_FORMAT``) into the folder it is given; one process writes a folder at a time.
+    """
+    out = check_folder(folder, inputs=inputs)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    try:
+        yield tmp
+        os.chmod(tmp, 0o777 & ~_umask())
+        if out.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+            os.replace(out, old)      # a directory onto an empty one: atomic on POSIX
+            os.replace(tmp, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def write_text(path: str | os.PathLike, text: str) -> Path:

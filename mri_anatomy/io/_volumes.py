@@ -186,14 +186,14 @@ def _check_memory(path: Path, shape, dtype) -> None:
     except (TypeError, ValueError) as exc:
         raise InputError(path, f"the header's dimensions or data type are not valid "
                                f"({exc})") from None
-    total = _memory_bytes()
+    total = total_memory_bytes()
     if total and need > 0.8 * total:
         raise InputError(path, f"its {'x'.join(map(str, shape))} voxels need about "
                                f"{need / 2 ** 30:.1f} GiB, more than this machine's memory "
                                f"({total / 2 ** 30:.1f} GiB) allows")
 
 
-def _memory_bytes() -> int | None:
+def total_memory_bytes() -> int | None:
     try:
         return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     except (ValueError, OSError, AttributeError):  # pragma: no cover - not POSIX

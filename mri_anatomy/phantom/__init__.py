@@ -10,7 +10,7 @@ map, the true fat thickness under every skin point and a mesh of every structure
 >>> subject = make_subject(PhantomParams.preset("android"), ScanParams(region="abdomen"))
 """
 
-from ._body import FILLER_NAMES, TISSUES, PhantomBody
+from ._body import FILLER_NAMES, TISSUES, PhantomBody, sagittal_plane
 from ._config import load_phantom_config
 from ._meshes import SKIN_SURFACES, all_meshes, skin_meshes, structure_mesh
 from ._params import CONTRASTS, FAT_PATTERNS, REGIONS, PhantomParams, ScanParams
@@ -31,6 +31,7 @@ __all__ = [
     "all_meshes",
     "load_phantom_config",
     "make_subject",
+    "sagittal_plane",
     "scan_affine",
     "skin_meshes",
     "structure_mesh",

@@ -332,3 +332,10 @@ def _upsample2(a: Array) -> Array:
 def default_body() -> PhantomBody:
     """The lean reference subject."""
     return PhantomBody(PhantomParams())
+
+
+def sagittal_plane(body: PhantomBody) -> dict:
+    """The subject's midsagittal plane in world RAS mm: a point on it and its unit normal."""
+    point = body.to_world(body.body_center[None])[0]
+    normal = body.world_from_body[:3, :3] @ np.array([1.0, 0.0, 0.0])
+    return {"point_ras_mm": point.tolist(), "normal": normal.tolist()}

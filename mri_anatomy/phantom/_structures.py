@@ -1,6 +1,6 @@
 """The phantom's structures, written in the reference frame (see :mod:`._anatomy`).
 
-Each builder returns :class:`~._anatomy.Structure` objects whose implicit function takes body
+Each builder returns :class:`~._frame.Structure` objects whose implicit function takes body
 coordinates; ``build_structures`` lists them in painting order (muscles, organs, cartilage, bones):
 a later structure wins where two overlap, and meshes subtract the later ones the same way, so
 labels and meshes agree.
@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import _sdf as sdf
-from ._anatomy import (
+from ._frame import (
     _TRUNK_FN,
     _VERTEBRAE,
     ANKLE,

@@ -8,25 +8,15 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from ..io import atomic_files, save_labels, save_surface, save_volume, write_json, write_text
+from ..io import (save_labels, save_surface, save_volume, whole_folder, write_record,
+                  write_text)
 from ..provenance import provenance
 from ..volume import Volume
-from ._body import SKIN, PhantomBody
+from ._body import SKIN, PhantomBody, sagittal_plane
 from ._meshes import SKIN_SURFACES, all_meshes
 from ._subject import PhantomSubject
 
-__all__ = ["manifest", "sagittal_plane", "write_subject"]
-
-#: file that marks a complete phantom folder (written last)
-DONE_FILE = "phantom.json"
-
-
-def sagittal_plane(body: PhantomBody) -> dict:
-    """The subject's midsagittal plane in world RAS mm: a point on it and its unit normal."""
-    point = body.to_world(body.body_center[None])[0]
-    normal = body.world_from_body[:3, :3] @ np.array([1.0, 0.0, 0.0])
-    return {"point_ras_mm": point.tolist(), "normal": normal.tolist()}
-
+__all__ = ["manifest", "write_subject"]
 
 def manifest(body: PhantomBody, *, mesh_dir: str = "meshes", suffix: str = ".vtp") -> dict:
     """A reference-anatomy manifest: skin surfaces, every structure with its tissue class,
@@ -76,11 +66,11 @@ def write_subject(subject: PhantomSubject, out_dir: str | os.PathLike, *, meshes
     Layout: ``<image>.nii.gz`` (``t1``, or ``fat`` and ``water``, or ``ct``), ``labels.nii.gz``
     (+ ``labels.labels.json``), ``tissue_labels.nii.gz``, ``thickness_mm.nii.gz`` (true fat
     thickness under each skin and fat voxel), ``meshes/*.vtp`` and ``reference.yaml`` (when
-    ``meshes``), and ``phantom.json`` (parameters, true values, provenance) written last.
+    ``meshes``), and ``result.json`` (kind ``phantom``: parameters, true values, provenance).
+    The folder is written whole (:func:`~mri_anatomy.io.whole_folder`).
     """
     out = Path(out_dir)
-    (out / DONE_FILE).unlink(missing_ok=True)  # a folder being rewritten is not complete
-    with atomic_files(out, last=(DONE_FILE,)) as tmp:
+    with whole_folder(out) as tmp:
         for name, vol in subject.images.items():
             save_volume(vol, tmp / f"{name}.nii.gz")
         save_labels(subject.labels, tmp / "labels.nii.gz")
@@ -94,16 +84,12 @@ def write_subject(subject: PhantomSubject, out_dir: str | os.PathLike, *, meshes
             write_text(tmp / "reference.yaml",
                        yaml.safe_dump(manifest(subject.body), sort_keys=False))
             files += ["meshes/", "reference.yaml"]
-        record = {
+        write_record(tmp, "phantom", {
             "phantom": subject.params.to_dict(),
             "scan": subject.scan.to_dict(),
             "files": files,
             "truth": _truth_summary(subject),
-            "provenance": provenance(parameters={"phantom": subject.params,
-                                                 "scan": subject.scan,
-                                                 "meshes": meshes,
-                                                 "mesh_step_mm": mesh_step_mm},
-                                     command=command, step="phantom"),
-        }
-        write_json(tmp / DONE_FILE, record)
+        }, provenance=provenance(parameters={"phantom": subject.params, "scan": subject.scan,
+                                             "meshes": meshes, "mesh_step_mm": mesh_step_mm},
+                                 command=command, step="phantom"))
     return out

@@ -1,17 +1,22 @@
-"""Pictures: slices with contours (Matplotlib) and, elsewhere, 3-D views (PyVista, off screen).
+"""Pictures: slices with contours and fat maps (Matplotlib), 3-D views (PyVista, off screen), and
+the pictures and report page of a result folder.
 
-Nothing in the numerical stages imports this package.
+Nothing in the numerical stages imports this package; the library never chooses Matplotlib's
+backend (the ``mri-anatomy`` command does, for itself).
 """
 
-from .slices import (
-    VIEWS,
-    SlicePlane,
-    make_plane,
-    plot_orthogonal,
-    plot_slice,
-    plot_views,
-    sample_plane,
-)
+from .fatmaps import plot_fatmap
+from .overlays import (mesh_section, plot_montage, plot_overlay, plot_per_slice, plot_transfer,
+                       slice_viewer)
+from .report import (comparison_figures, fat_edit_figures, figure_png, plot_comparison,
+                     report_html, result_figures)
+from .render3d import render_surfaces
+from .slices import (VIEWS, SlicePlane, display_window, make_plane, plot_orthogonal, plot_slice,
+                     plot_thickness, plot_views, sample_plane)
 
-__all__ = ["VIEWS", "SlicePlane", "make_plane", "plot_orthogonal", "plot_slice", "plot_views",
-           "sample_plane"]
+__all__ = ["VIEWS", "SlicePlane", "comparison_figures", "display_window", "fat_edit_figures",
+           "figure_png",
+           "make_plane", "mesh_section", "plot_comparison", "plot_fatmap", "plot_montage",
+           "plot_orthogonal", "plot_overlay", "plot_per_slice", "plot_slice", "plot_thickness",
+           "plot_transfer", "plot_views", "render_surfaces", "report_html", "result_figures",
+           "sample_plane", "slice_viewer"]

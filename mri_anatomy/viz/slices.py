@@ -13,11 +13,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from ..tissue_classes import CLASS_COLORS, tissue_class_of
+from ..tissue_classes import CLASS_COLORS, SKIN, SUBCUTANEOUS_FAT, tissue_class_of
 from ..volume import LabelVolume, Volume
 
 __all__ = ["VIEWS", "SlicePlane", "make_plane", "plot_orthogonal", "plot_slice", "plot_thickness",
-           "plot_views", "sample_plane", "thickness_overlay"]
+           "plot_views", "sample_plane"]
 
 VIEWS = ("axial", "coronal", "sagittal")
 
@@ -230,30 +230,25 @@ def plot_orthogonal(volume: Volume, *, labels: LabelVolume | None = None,
                       title=title, window=window)
 
 
-def thickness_overlay(forest, shape) -> np.ndarray:
-    """A volume (float32) holding, at each subcutaneous fat voxel, the thickness of its tree's
-    root, and at each skin voxel its own thickness (mm); -1 elsewhere."""
-    values = np.full(int(np.prod(shape)), -1.0, np.float32)
-    root_pos = np.searchsorted(forest.skin_index, forest.root)
-    values[forest.fat_index] = forest.thickness_mm[root_pos]
-    values[forest.skin_index] = forest.thickness_mm
-    return values.reshape(shape)
-
-
-def plot_thickness(volume: Volume, labels: LabelVolume, forest, *, views=None,
+def plot_thickness(volume: Volume, labels: LabelVolume, thickness, *, views=None,
                    convention: str = "radiological", title: str = "fat thickness",
                    panel_size=(5.2, 5.2), vmax: float | None = None):
     """Slices with the subcutaneous fat coloured by the thickness under the skin (mm): each fat
-    voxel takes the colour of its tree's root. Axial views at a quarter, half and three
-    quarters of the scanned height, a coronal and a sagittal view through the centre."""
-    overlay = Volume(thickness_overlay(forest, volume.shape), volume.affine)
+    voxel takes the colour of its tree's root. ``thickness`` is the thickness volume of a
+    result (:meth:`~mri_anatomy.thickness.ThicknessForest.thickness_volume`) or the forest
+    itself. Axial views at a quarter, half and three quarters of the scanned height, a coronal
+    and a sagittal view through the centre."""
+    if hasattr(thickness, "thickness_volume"):
+        thickness = thickness.thickness_volume()
+    shown = np.isin(labels.data, (SKIN, SUBCUTANEOUS_FAT)) & (thickness.data > 0)
+    overlay = Volume(np.where(shown, thickness.data, -1.0).astype(np.float32), volume.affine)
     corners = volume.corners_ras()
     lo, hi = corners.min(0), corners.max(0)
     mid = 0.5 * (lo + hi)
     if views is None:
         views = [("axial", lo[2] + f * (hi[2] - lo[2])) for f in (0.25, 0.5, 0.75)] + \
             [("coronal", mid[1]), ("sagittal", mid[0])]
-    values = forest.thickness_mm[forest.thickness_mm > 0]
+    values = thickness.data[(labels.data == SKIN) & (thickness.data > 0)]
     top = vmax or (float(np.percentile(values, 99)) if values.size else 1.0)
     fig, axes = panel_grid(len(views), panel_size=panel_size, legend_width=1.5)
     window = display_window(volume)
