@@ -25,8 +25,19 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
 from .anatomy import Plane, ReferenceAnatomy, Structure  # noqa: E402
 from .errors import InputError, MissingInputError  # noqa: E402
 from .fatmap import FatMap  # noqa: E402
-from .io import (load_fatmap, load_labels, load_report, load_result, load_surface,  # noqa: E402
-                 load_volume, save_fatmap, save_labels, save_result, save_surface, save_volume)
+from .io import (  # noqa: E402
+    load_fatmap,
+    load_labels,
+    load_report,
+    load_result,
+    load_surface,
+    load_volume,
+    save_fatmap,
+    save_labels,
+    save_result,
+    save_surface,
+    save_volume,
+)
 from .params import PipelineParams  # noqa: E402
 from .pipeline import run  # noqa: E402
 from .reference import get_reference, load_reference, phantom_reference  # noqa: E402

@@ -43,8 +43,19 @@ from pathlib import Path
 
 from . import __version__
 from .errors import InputError, MissingInputError
-from .io import (check_folder, is_result_folder, load_labels, load_report, load_result,
-                 load_volume, read_record, save_report, save_result, write_json, write_text)
+from .io import (
+    check_folder,
+    is_result_folder,
+    load_labels,
+    load_report,
+    load_result,
+    load_volume,
+    read_record,
+    save_report,
+    save_result,
+    write_json,
+    write_text,
+)
 from .params import PipelineParams
 from .pipeline import check_fatmap_memory, run
 from .provenance import checksum

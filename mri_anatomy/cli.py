@@ -18,9 +18,20 @@ from .batch import BatchParams, run_batch
 from .demo import DemoParams, run_demo
 from .errors import InputError
 from .fat_editor import load_editor_params
-from .io import (SURFACE_SUFFIXES, check_folder, load_fatmap, load_labels, load_result,
-                 load_surface, load_volume, read_record, save_fat_edit, save_report, save_result,
-                 suffix_of)
+from .io import (
+    SURFACE_SUFFIXES,
+    check_folder,
+    load_fatmap,
+    load_labels,
+    load_result,
+    load_surface,
+    load_volume,
+    read_record,
+    save_fat_edit,
+    save_report,
+    save_result,
+    suffix_of,
+)
 from .params import PipelineParams
 from .phantom import PhantomParams, ScanParams, load_phantom_config, make_subject
 from .phantom._config import phantom_from_section
@@ -236,8 +247,7 @@ def _fatmap(args, argv) -> int:
     reference = get_reference(args.reference, structures=False) if args.reference else None
     result = run(target, reference=reference, params=params, transfer_anatomy=False,
                  source=args.scan)
-    save_result(result, args.out, figures=result_figures(result,
-                                                         title=f"fat thickness, {args.scan}"),
+    save_result(result, args.out, figures=result_figures(result, title=str(args.scan)),
                 inputs=inputs, command=["mri-anatomy", *argv])
     overall = result.summary["overall"]
     if overall.get("n"):

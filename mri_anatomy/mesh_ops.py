@@ -12,6 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from .errors import InputError
 from .surface import Surface
 from .volume import Volume
 
@@ -123,8 +124,6 @@ def skin_surface(surface: Surface, source, *, what: str = "skin mesh",
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
-
-    from .errors import InputError
 
     notes: list[str] = []
     n_in = surface.n_points

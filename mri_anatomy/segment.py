@@ -31,6 +31,7 @@ import numpy as np
 from scipy import ndimage
 
 from .affines import voxel_sizes
+from .itk import volume_to_sitk
 from .thickness import reachable_fat
 from .tissue_classes import INNER_BODY, MUSCLE, SKIN, SUBCUTANEOUS_FAT, TISSUE_LABELS
 from .volume import LabelVolume, Volume
@@ -357,17 +358,15 @@ def _n4(vol: Volume, mask: np.ndarray, *, shrink: int = 6) -> np.ndarray:
     """
     import SimpleITK as sitk
 
-    from .io._volumes import _itk_image
-
     data = np.asarray(vol.data, np.float32)
     factor = [max(1, min(shrink, n // 16)) for n in data.shape]
     small = data[::factor[0], ::factor[1], ::factor[2]]
     small_mask = mask[::factor[0], ::factor[1], ::factor[2]]
     affine = vol.affine.copy()
     affine[:3, :3] = affine[:3, :3] * np.asarray(factor, dtype=float)
-    image = sitk.Cast(_itk_image(Volume(np.ascontiguousarray(small), affine), "n4.nii"),
+    image = sitk.Cast(volume_to_sitk(Volume(np.ascontiguousarray(small), affine), "n4.nii"),
                       sitk.sitkFloat32)
-    mask_img = _itk_image(Volume(np.ascontiguousarray(small_mask).astype(np.uint8), affine),
+    mask_img = volume_to_sitk(Volume(np.ascontiguousarray(small_mask).astype(np.uint8), affine),
                           "mask.nii")
     mask_img.CopyInformation(image)
     n4 = sitk.N4BiasFieldCorrectionImageFilter()

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
+
 from .volume import LabelVolume, Volume
 
 __all__ = ["ForestParams", "ThicknessForest", "fat_forest", "reachable_fat", "thickness_forest",

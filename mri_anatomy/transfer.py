@@ -30,10 +30,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .affines import fit_affine, fit_similarity
+from .anatomy import Plane, ReferenceAnatomy, Structure
 from .field import DisplacementField, domain_jacobian
 from .interpolate import HarmonicParams, harmonic_fill
 from .mesh_ops import closest_points, surface_samples, voxelize
-from .anatomy import Plane, ReferenceAnatomy, Structure
 from .surface import Surface
 from .volume import LabelVolume, Volume
 
@@ -342,8 +342,6 @@ def reference_fat_thickness(reference: ReferenceAnatomy, *, skin_mm: float = 2.0
     dorsi, rectus abdominis), and there the gap is no fat: transferred into the CT torso its
     bones and muscles came out larger and further back with "gap" (mean Dice of the pelvic
     structures 0.35 against 0.39 with "lean")."""
-    from .mesh_ops import closest_points
-
     skin = reference.skin
     if "thickness_mm" in skin.point_data:
         return np.asarray(skin.point_data["thickness_mm"], float)

@@ -26,7 +26,7 @@ STAGES = {"mri_anatomy.segment", "mri_anatomy.thickness", "mri_anatomy.register"
 IO_MAY_IMPORT = {"mri_anatomy.errors", "mri_anatomy.config", "mri_anatomy.volume",
                  "mri_anatomy.surface", "mri_anatomy.anatomy", "mri_anatomy.fatmap",
                  "mri_anatomy.result", "mri_anatomy.params", "mri_anatomy.provenance",
-                 "mri_anatomy.tissue_classes", "mri_anatomy.affines"}
+                 "mri_anatomy.tissue_classes", "mri_anatomy.affines", "mri_anatomy.itk"}
 
 
 def _name(path: Path) -> str:

@@ -120,6 +120,7 @@ def test_real_scans_in_a_manifest(tmp_path):
     assert (out / "sub-ctabdomen" / "anat" / "thickness_mm.nii.gz").exists()
 
 
+@pytest.mark.slow
 def test_batch_transfers_and_validates_against_labels_on_another_grid(tmp_path):
     """--transfer with a manifest's labels: each subject's transfer is compared with labels
     stored on another grid (LPS, twice the slice spacing, cropped) as with the scan's own;

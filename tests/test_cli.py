@@ -33,6 +33,7 @@ def test_phantom_command_writes_scan_labels_truth_and_provenance(tmp_path, capsy
         float(np.median(thickness.data[skin])), rel=1e-5)
 
 
+@pytest.mark.slow
 def test_phantom_command_with_meshes_writes_a_reference_manifest(tmp_path):
     import yaml
 
@@ -61,6 +62,7 @@ def test_bad_arguments_exit_2_with_a_message_naming_the_parameter(tmp_path, caps
         main(["phantom", "--out", str(tmp_path / "x"), "--shape", "1,2"])
 
 
+@pytest.mark.slow
 def test_demo_writes_a_figure_and_its_record(tmp_path):
     from PIL import Image
 
@@ -210,6 +212,7 @@ def test_fatmap_with_a_reference_writes_the_texture(tmp_path, capsys):
         assert (out / name).stat().st_size > 10_000, name
 
 
+@pytest.mark.slow
 def test_transfer_command_on_a_scan_then_on_its_skin_mesh(tmp_path, capsys):
     """``transfer`` into a CT phantom (its fat map measured), with a small saved reference;
     then into the subject's skin mesh with the fat map the first run wrote."""

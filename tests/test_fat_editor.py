@@ -144,6 +144,7 @@ def test_editor_config_errors(tmp_path):
             load_editor_params(bad)
 
 
+@pytest.mark.slow
 def test_fat_edit_command(editor, tmp_path):
     import json
 

@@ -4,6 +4,7 @@ pelvis moves the transferred abdominal muscles inward by about that much."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from mri_anatomy.fat_editor import WeightsParams, bone_handles, fat_weights
 from mri_anatomy.mesh_ops import mask_surface
@@ -11,6 +12,9 @@ from mri_anatomy.phantom import PhantomBody, PhantomParams, ScanParams, make_sub
 from mri_anatomy.reference import phantom_reference
 from mri_anatomy.register import RegisterParams, register_skin
 from mri_anatomy.transfer import transfer
+
+#: whole transfers of phantoms: slow (deselect with -m 'not slow')
+pytestmark = pytest.mark.slow
 
 LANDMARKS = ("L1", "L5", "T10", "hip_right", "hip_left")
 MUSCLES = ("rectus_abdominis_left", "rectus_abdominis_right")

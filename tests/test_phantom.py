@@ -217,6 +217,7 @@ def test_bias_field_varies_fat_signal_smoothly(lean):
     assert np.percentile(ratio, 99) < np.exp(0.3) * 1.05
 
 
+@pytest.mark.slow
 def test_any_grid_gives_the_same_anatomy(lean):
     """Structure volumes measured on isotropic, anisotropic, flipped and oblique grids agree."""
     from .conftest import oblique_affine

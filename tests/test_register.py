@@ -168,6 +168,7 @@ def test_search_places_a_partial_skin_moved_across_and_along_the_body(reference)
     assert np.mean(err) < 8.0, np.mean(err)
 
 
+@pytest.mark.slow
 def test_controls_follow_a_coarse_scan(reference):
     """A scan of 11 mm voxels drives the reference skin by controls as far apart as its finest
     voxel (10.5 mm here), not 8 mm; a spacing the user sets is kept."""

@@ -16,6 +16,9 @@ from mri_anatomy.errors import InputError
 from mri_anatomy.io import check_folder, save_reference, save_result
 from mri_anatomy.phantom import PhantomParams, ScanParams, make_subject
 
+#: whole transfers of phantoms: slow (deselect with -m 'not slow')
+pytestmark = pytest.mark.slow
+
 NAMES = ["vertebrae_L3", "kidney_left", "kidney_right"]
 CONFIG = ("register:\n  init: identity\n  radii_mm: [80, 40]\n  iterations_per_radius: 3\n"
           "fatmap:\n  texture_size: 64\ntransfer:\n  repair_rounds: 1\n")

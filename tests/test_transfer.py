@@ -17,6 +17,9 @@ from mri_anatomy.register import RegisterParams, correspondence, register_skin
 from mri_anatomy.thickness import thickness_forest
 from mri_anatomy.transfer import TransferParams, erode_skin, transfer
 
+#: whole transfers of phantoms: slow (deselect with -m 'not slow')
+pytestmark = pytest.mark.slow
+
 VOXEL = 2.0
 BONES = ["vertebrae_L1", "vertebrae_L3", "vertebrae_L5", "sacrum"]
 ORGANS = ["liver", "kidney_left", "kidney_right", "spleen"]

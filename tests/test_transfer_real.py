@@ -15,7 +15,7 @@ import pytest
 
 from .conftest import REPO, data_path
 
-pytestmark = pytest.mark.data
+pytestmark = [pytest.mark.data, pytest.mark.slow]
 
 #: BodyParts3D structure -> TotalSegmentator names it is compared with.
 PAIRS = {

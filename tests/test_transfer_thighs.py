@@ -9,6 +9,9 @@ import pytest
 
 from .test_transfer import mean_surface_distance, phantom_case
 
+#: whole transfers of phantoms: slow (deselect with -m 'not slow')
+pytestmark = pytest.mark.slow
+
 VOXEL = 3.0
 BONES = ["femur_left", "femur_right", "hip_left", "hip_right"]
 LANDMARKS = ("hip_right", "hip_left", "knee_right", "knee_left", "L5")

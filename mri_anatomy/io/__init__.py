@@ -6,12 +6,23 @@ This package knows the data types (:mod:`~mri_anatomy.volume`, :mod:`~mri_anatom
 stage.
 """
 
-from ._atomic import (RECORD, RESULT_FORMAT, atomic_files, atomic_path, check_folder,
-                      is_result_folder, suffix_of, whole_folder, write_json, write_text)
+from ._atomic import (
+    RECORD,
+    RESULT_FORMAT,
+    atomic_files,
+    atomic_path,
+    check_folder,
+    is_result_folder,
+    read_json,
+    suffix_of,
+    whole_folder,
+    write_json,
+    write_text,
+)
 from ._fatmaps import load_fatmap, save_fatmap
 from ._records import read_record, write_record
-from ._results import load_report, load_result, save_fat_edit, save_report, save_result
 from ._references import read_manifest, read_saved_reference, save_reference, write_reference
+from ._results import load_report, load_result, save_fat_edit, save_report, save_result
 from ._surfaces import SURFACE_SUFFIXES, frame_to_ras, load_surface, save_surface
 from ._volumes import (
     VOLUME_SUFFIXES,
@@ -43,6 +54,7 @@ __all__ = [
     "load_surface",
     "load_volume",
     "read_dicom_series",
+    "read_json",
     "read_manifest",
     "read_record",
     "read_saved_reference",

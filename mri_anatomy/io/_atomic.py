@@ -11,10 +11,10 @@ import tempfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
-from ..errors import InputError
+from ..errors import InputError, MissingInputError
 
 __all__ = ["RECORD", "RESULT_FORMAT", "atomic_files", "atomic_path", "check_folder",
-           "is_result_folder",
+           "is_result_folder", "read_json",
            "suffix_of", "whole_folder", "write_json", "write_text"]
 
 #: the record every folder written by :func:`whole_folder` holds, and its format
@@ -178,6 +178,17 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def read_json(path: str | os.PathLike, *, what: str = "JSON file"):
+    """The JSON document in ``path``; a missing or unreadable file is refused, naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise MissingInputError(path)
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(path, f"not a readable {what} ({exc})") from None
 
 
 def write_text(path: str | os.PathLike, text: str) -> Path:

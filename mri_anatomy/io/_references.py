@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from ..anatomy import SIDES, Plane, ReferenceAnatomy, Structure
 from ..config import check_keys, read_yaml, to_plain
 from ..errors import InputError
 from ..provenance import provenance
-from ..anatomy import SIDES, Plane, ReferenceAnatomy, Structure
 from ._atomic import whole_folder, write_text
 from ._records import write_record
 from ._surfaces import load_surface, save_surface

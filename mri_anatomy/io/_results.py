@@ -63,6 +63,19 @@ PARAMS = "params.yaml"
 TABLE_COLUMNS = ("i", "j", "k", "x_mm", "y_mm", "z_mm", "thickness_mm", "own_tree")
 
 
+def _write_table(voxels: SkinVoxels, path: Path) -> None:
+    write_text(path, _table(voxels))
+
+
+def _parts():
+    """The result's fields that are one file each: (field, file, writer, reader, kind)."""
+    return (("tissue_labels", "tissue_labels.nii.gz", save_labels, load_labels, "volume"),
+            ("thickness", "thickness_mm.nii.gz", save_volume, load_volume, "volume"),
+            ("skin_voxels", "skin_thickness.csv", _write_table, _read_table, "volume"),
+            ("subject_skin", "subject_skin.vtp", save_surface, load_surface, "mesh"),
+            ("fatmap", "fatmap.npz", save_fatmap, load_fatmap, "map"))
+
+
 def save_result(result: PipelineResult, folder: str | os.PathLike, *,
                 figures: Mapping[str, bytes] | None = None, inputs: Iterable = (),
                 command: list[str] | None = None) -> Path:
@@ -73,21 +86,10 @@ def save_result(result: PipelineResult, folder: str | os.PathLike, *,
     with whole_folder(folder, inputs=inputs) as tmp:
         write_text(tmp / PARAMS, dump_config(result.params))
         files = [PARAMS]
-        if result.tissue_labels is not None:
-            save_labels(result.tissue_labels, tmp / "tissue_labels.nii.gz")
-            files.append("tissue_labels.nii.gz")
-        if result.thickness is not None:
-            save_volume(result.thickness, tmp / "thickness_mm.nii.gz")
-            files.append("thickness_mm.nii.gz")
-        if result.skin_voxels is not None:
-            write_text(tmp / "skin_thickness.csv", _table(result.skin_voxels))
-            files.append("skin_thickness.csv")
-        if result.subject_skin is not None:
-            save_surface(result.subject_skin, tmp / "subject_skin.vtp")
-            files.append("subject_skin.vtp")
-        if result.fatmap is not None:
-            save_fatmap(result.fatmap, tmp / "fatmap.npz")
-            files.append("fatmap.npz")
+        for field, name, write, _, _ in _parts():
+            if getattr(result, field) is not None:
+                write(getattr(result, field), tmp / name)
+                files.append(name)
         if result.anatomy is not None:
             write_reference(result.anatomy, tmp, skin_file="registered_skin.vtp",
                             surface_files={"eroded_skin": "eroded_skin.vtp"},
@@ -153,13 +155,10 @@ def load_result(folder: str | os.PathLike, *, volumes: bool = True, meshes: bool
                                                                 load_surface, meshes)
     return PipelineResult(
         params, requested, reference=record.get("reference"),
-        tissue_labels=maybe("tissue_labels.nii.gz", load_labels, volumes),
-        thickness=maybe("thickness_mm.nii.gz", load_volume, volumes),
-        skin_voxels=maybe("skin_thickness.csv", _read_table, volumes),
+        **{field: maybe(name, read, {"volume": volumes, "mesh": meshes}.get(kind, True))
+           for field, name, _, read, kind in _parts()},
         summary=record.get("summary") or {},
-        subject_skin=maybe("subject_skin.vtp", load_surface, meshes),
         registered_skin=registered,
-        fatmap=maybe("fatmap.npz", load_fatmap),
         anatomy=anatomy,
         eroded_skin=None if anatomy is None else anatomy.surfaces.get("eroded_skin"),
         transferred_labels=maybe("transferred_labels.nii.gz", load_labels, volumes),

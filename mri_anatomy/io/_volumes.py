@@ -9,7 +9,6 @@ this edge and nowhere else.
 from __future__ import annotations
 
 import gzip
-import json
 import os
 import zlib
 from collections.abc import Mapping
@@ -20,8 +19,10 @@ from numpy.typing import NDArray
 
 from ..affines import LPS_TO_RAS, check_affine, voxel_sizes
 from ..errors import InputError, MissingInputError
+from ..itk import sitk_module as _sitk
+from ..itk import sitk_to_array, volume_to_sitk
 from ..volume import LabelVolume, Volume
-from ._atomic import atomic_files, atomic_path, suffix_of, write_json
+from ._atomic import atomic_files, atomic_path, read_json, suffix_of, write_json
 
 __all__ = [
     "VOLUME_SUFFIXES",
@@ -122,12 +123,7 @@ def _label_names(path: Path, names) -> dict[int, str]:
         names = sidecar
     if isinstance(names, (str, os.PathLike)):
         src = Path(names)
-        if not src.exists():
-            raise MissingInputError(src)
-        try:
-            raw = json.loads(src.read_text(encoding="utf-8"))
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise InputError(src, f"not a JSON label table ({exc})") from None
+        raw = read_json(src, what="JSON label table")
         names = raw.get("labels", raw) if isinstance(raw, dict) else raw
         if not isinstance(names, dict):
             raise InputError(src, "label table must be a JSON object {id: name}")
@@ -230,33 +226,6 @@ def _read_nifti(path: Path) -> tuple[NDArray, NDArray, bool]:
     return data, affine, False
 
 
-def _sitk():
-    try:
-        import SimpleITK as sitk
-    except ImportError as exc:  # pragma: no cover - a hard dependency
-        raise ImportError("reading this format needs SimpleITK: pip install SimpleITK") from exc
-    return sitk
-
-
-def _image_to_array(img) -> tuple[NDArray, NDArray, bool]:
-    """SimpleITK image to an ``(i, j, k[, c])`` array, a RAS affine, and whether it is a vector
-    image."""
-    sitk = _sitk()
-    dim = img.GetDimension()
-    arr = sitk.GetArrayFromImage(img)  # (k, j, i[, c]) for 3-D
-    n_comp = img.GetNumberOfComponentsPerPixel()
-    spatial = arr.ndim - (1 if n_comp > 1 else 0)
-    order = tuple(range(spatial))[::-1] + ((spatial,) if n_comp > 1 else ())
-    arr = np.ascontiguousarray(np.transpose(arr, order))
-    if dim != 3:
-        return arr, np.eye(4), False
-    direction = np.asarray(img.GetDirection(), dtype=np.float64).reshape(3, 3)
-    lps = np.eye(4)
-    lps[:3, :3] = direction * np.asarray(img.GetSpacing(), dtype=np.float64)
-    lps[:3, 3] = img.GetOrigin()
-    return arr, LPS_TO_RAS @ lps, n_comp > 1
-
-
 def _read_itk(path: Path) -> tuple[NDArray, NDArray, bool]:
     sitk = _sitk()
     try:
@@ -264,7 +233,7 @@ def _read_itk(path: Path) -> tuple[NDArray, NDArray, bool]:
     except RuntimeError as exc:
         raise InputError(path, f"cannot read this image; not a valid "
                                f"{suffix_of(path)} file or truncated ({_itk_reason(exc)})") from None
-    return _image_to_array(img)
+    return sitk_to_array(img)
 
 
 def _itk_reason(exc: Exception) -> str:
@@ -316,7 +285,7 @@ def _read_dicom(path: Path, series_uid: str | None) -> tuple[NDArray, NDArray, b
         img = reader.Execute()
     except RuntimeError as exc:
         raise InputError(folder, f"cannot read the DICOM series ({_itk_reason(exc)})") from None
-    return _image_to_array(img)
+    return sitk_to_array(img)
 
 
 def _dicom_tag(sitk, path: Path, tag: str) -> str | None:
@@ -345,7 +314,7 @@ def save_volume(vol: Volume, path: str | os.PathLike) -> Path:
         with atomic_path(path) as tmp:
             _nifti_image(vol).to_filename(tmp)
     elif suffix in _ITK:
-        img = _itk_image(vol, path)
+        img = volume_to_sitk(vol, path)
         sitk = _sitk()
         if suffix in _MULTIFILE:
             with atomic_files(path.parent, last=(path.name,)) as tmp:
@@ -386,26 +355,6 @@ def _nifti_image(vol: Volume):
     img.set_qform(vol.affine, code="scanner")
     if vol.n_components > 1:
         img.header.set_intent("vector")
-    return img
-
-
-def _itk_image(vol: Volume, path: Path):
-    sitk = _sitk()
-    lps = LPS_TO_RAS @ vol.affine
-    spacing = voxel_sizes(lps)
-    direction = lps[:3, :3] / spacing
-    if not np.allclose(direction.T @ direction, np.eye(3), atol=1e-5):
-        raise ValueError(f"{path}: the affine has shear, which {suffix_of(path)} cannot store; "
-                         f"save as NIfTI instead")
-    data = vol.data
-    if data.dtype == np.bool_:
-        data = data.astype(np.uint8)
-    order = (2, 1, 0, 3) if vol.n_components > 1 else (2, 1, 0)
-    img = sitk.GetImageFromArray(np.ascontiguousarray(np.transpose(data, order)),
-                                 isVector=vol.n_components > 1)
-    img.SetSpacing(spacing.tolist())
-    img.SetDirection(direction.ravel().tolist())
-    img.SetOrigin(lps[:3, 3].tolist())
     return img
 
 

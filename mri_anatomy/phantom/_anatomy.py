@@ -19,10 +19,22 @@ from functools import cached_property
 import numpy as np
 
 from . import _sdf as sdf
-from ._frame import (_TRUNK_FN, ANKLE, HIP, KNEE, REF_HEIGHT, SHOULDER, Z_TRUNK_BOTTOM,
-                     Z_TRUNK_TOP, Array, Structure, spine_y)
+from ._frame import (
+    _TRUNK_FN,
+    ANKLE,
+    HIP,
+    KNEE,
+    REF_HEIGHT,
+    SHOULDER,
+    Z_TRUNK_BOTTOM,
+    Z_TRUNK_TOP,
+    Array,
+    Structure,
+    spine_y,
+)
 from ._params import PhantomParams
 from ._structures import build_structures
+
 
 # ============================================================================================
 # The anatomy of one subject

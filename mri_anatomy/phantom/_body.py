@@ -23,6 +23,7 @@ from scipy.spatial import cKDTree
 
 from ._anatomy import Anatomy
 from ._params import PhantomParams
+from ._sdf import rotation
 from ._structures import abdominal_cavity, vertebra_table
 
 Array = np.ndarray
@@ -64,8 +65,6 @@ class PhantomBody:
     @cached_property
     def world_from_body(self) -> Array:
         """4x4 rigid transform from the body frame to world RAS mm."""
-        from ._sdf import rotation
-
         rot = rotation(*self.params.rotation_deg)
         m = np.eye(4)
         m[:3, :3] = rot

@@ -14,7 +14,7 @@ import numpy as np
 from skimage.measure import marching_cubes
 
 from ..surface import Surface
-from ._body import PhantomBody
+from ._body import PhantomBody, _upsample2
 
 Array = np.ndarray
 
@@ -72,8 +72,6 @@ def _narrow_band(fn, lo: Array, hi: Array, step: float):
     axes = [origin[i] + 2 * step * np.arange(coarse_shape[i]) for i in range(3)]
     coarse = fn(np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3))
     coarse = coarse.reshape(coarse_shape).astype(np.float32)
-    from ._body import _upsample2
-
     phi = np.ascontiguousarray(_upsample2(coarse)[:shape[0], :shape[1], :shape[2]])
     band = np.flatnonzero(np.abs(phi) < 3.0 * step)
     if band.size:

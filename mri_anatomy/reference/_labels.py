@@ -11,8 +11,14 @@ from ..mesh_ops import mask_surface
 from ..provenance import provenance
 from ..segment import SegmentParams, segment
 from ..tissue_classes import tissue_class_of
-from ._names import is_axial, limb_charts, mirror_name, sagittal_plane_from_pairs, side_of, \
-    with_atlas
+from ._names import (
+    is_axial,
+    limb_charts,
+    mirror_name,
+    sagittal_plane_from_pairs,
+    side_of,
+    with_atlas,
+)
 
 __all__ = ["reference_from_labels"]
 

@@ -4,7 +4,6 @@ reference config (a ``reference:`` section pointing at a mesh folder or a label 
 from __future__ import annotations
 
 import csv
-import json
 import os
 import re
 from dataclasses import dataclass
@@ -13,14 +12,27 @@ from pathlib import Path
 from ..anatomy import SIDES, TISSUE_CLASSES, Plane, ReferenceAnatomy, Structure
 from ..config import from_mapping, load_config, read_yaml
 from ..errors import InputError, MissingInputError
-from ..io import (SURFACE_SUFFIXES, load_labels, load_surface, load_volume, read_manifest,
-                  suffix_of)
+from ..io import (
+    SURFACE_SUFFIXES,
+    load_labels,
+    load_surface,
+    load_volume,
+    read_json,
+    read_manifest,
+    suffix_of,
+)
 from ..mesh_ops import weld
 from ..provenance import checksum
 from ..tissue_classes import tissue_class_of
 from ._labels import reference_from_labels
-from ._names import is_axial, limb_charts, mirror_name, sagittal_plane_from_pairs, side_of, \
-    with_atlas
+from ._names import (
+    is_axial,
+    limb_charts,
+    mirror_name,
+    sagittal_plane_from_pairs,
+    side_of,
+    with_atlas,
+)
 
 __all__ = ["ReferenceConfig", "load_reference"]
 
@@ -128,12 +140,7 @@ def _names_table(file: Path, key: str | None, config: Path) -> dict | Path:
     """The id-to-name table for a label volume: the JSON file itself, or, when it holds
     several maps (TotalSegmentator's class maps file: ``total``, ``body``...), the one ``key``
     picks (``total`` by default); :func:`~mri_anatomy.io.load_labels` checks the ids."""
-    if not file.exists():
-        raise MissingInputError(file)
-    try:
-        raw = json.loads(file.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(file, f"not a JSON label table ({exc})") from None
+    raw = read_json(file, what="JSON label table")
     if not (isinstance(raw, dict) and raw and all(isinstance(v, dict) for v in raw.values())):
         return file
     key = key or ("total" if "total" in raw else None)

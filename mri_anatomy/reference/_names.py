@@ -10,9 +10,9 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from ..anatomy import Plane, Structure
 from ..surface import Surface
 from ..uv_atlas import CHARTS, segment_atlas
-from ..anatomy import Plane, Structure
 
 __all__ = ["is_axial", "limb_charts", "mirror_name", "sagittal_plane_from_pairs", "side_of",
            "with_atlas"]

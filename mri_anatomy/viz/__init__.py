@@ -6,13 +6,34 @@ backend (the ``mri-anatomy`` command does, for itself).
 """
 
 from .fatmaps import plot_fatmap
-from .overlays import (mesh_section, plot_montage, plot_overlay, plot_per_slice, plot_transfer,
-                       slice_viewer)
-from .report import (comparison_figures, fat_edit_figures, figure_png, plot_comparison,
-                     report_html, result_figures)
+from .overlays import (
+                       mesh_section,
+                       plot_montage,
+                       plot_overlay,
+                       plot_per_slice,
+                       plot_transfer,
+                       slice_viewer,
+)
 from .render3d import render_surfaces
-from .slices import (VIEWS, SlicePlane, display_window, make_plane, plot_orthogonal, plot_slice,
-                     plot_thickness, plot_views, sample_plane)
+from .report import (
+                       comparison_figures,
+                       fat_edit_figures,
+                       figure_png,
+                       plot_comparison,
+                       report_html,
+                       result_figures,
+)
+from .slices import (
+                       VIEWS,
+                       SlicePlane,
+                       display_window,
+                       make_plane,
+                       plot_orthogonal,
+                       plot_slice,
+                       plot_thickness,
+                       plot_views,
+                       sample_plane,
+)
 
 __all__ = ["VIEWS", "SlicePlane", "comparison_figures", "display_window", "fat_edit_figures",
            "figure_png",

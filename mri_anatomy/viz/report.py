@@ -11,12 +11,20 @@ from collections.abc import Mapping
 
 import matplotlib.pyplot as plt
 import numpy as np
+from PIL import Image
 
 from ..result import Comparison, FatEditResult, PipelineResult
 from ..volume import Volume
 from .fatmaps import plot_fatmap
-from .overlays import (legend, plot_montage, plot_overlay, plot_per_slice, plot_transfer,
-                       slice_positions)
+from .overlays import (
+    legend,
+    plot_montage,
+    plot_overlay,
+    plot_per_slice,
+    plot_transfer,
+    slice_positions,
+)
+from .render3d import render_surfaces
 from .slices import display_window, panel_grid, plot_thickness
 
 __all__ = ["comparison_figures", "fat_edit_figures", "figure_png", "plot_comparison",
@@ -34,17 +42,18 @@ def figure_png(fig, *, dpi: int = 90) -> bytes:
 def result_figures(result: PipelineResult, *, title: str | None = None) -> dict[str, bytes]:
     """The pictures of a result: ``fatmap_slices.png`` (the scan with its fat coloured by
     thickness), ``fatmap.png`` (the (u,v) map) and ``transfer_slices.png`` (the transferred
-    structures, the registered and the eroded skin on the scan), those the result has."""
+    structures, the registered and the eroded skin on the scan), those the result has;
+    ``title`` names the subject (a file, a subject id)."""
     out = {}
     scan = result.scan
-    what = title or "fat thickness"
+    of = f" of {title}" if title else ""
     if scan is not None and result.tissue_labels is not None and result.thickness is not None:
-        out["fatmap_slices.png"] = figure_png(plot_thickness(scan, result.tissue_labels,
-                                                             result.thickness, title=what))
+        out["fatmap_slices.png"] = figure_png(plot_thickness(
+            scan, result.tissue_labels, result.thickness, title=f"fat thickness{of}"))
     if result.fatmap is not None:
         out["fatmap.png"] = figure_png(plot_fatmap(
-            result.fatmap, title=f"{what} on {result.reference}'s (u,v) (dimmed: filled in, "
-                                 f"not measured)"), dpi=100)
+            result.fatmap, title=f"fat thickness{of} on {result.reference}'s (u,v) (dimmed: "
+                                 f"filled in, not measured)"), dpi=100)
     if scan is not None and result.anatomy is not None:
         out["transfer_slices.png"] = figure_png(plot_transfer(
             scan, result.anatomy.structures, registered_skin=result.registered_skin,
@@ -59,10 +68,6 @@ def fat_edit_figures(edit: FatEditResult) -> dict[str, bytes]:
     out = {"fatmap.png": figure_png(plot_fatmap(edit.fatmap, title="edited fat map"),
                                     dpi=100)}
     try:
-        from PIL import Image
-
-        from .render3d import render_surfaces
-
         rgb = render_surfaces({"skin": edit.skin}, opacity={"skin": 1.0},
                               scalars="thickness_mm",
                               title="fat thickness (mm) set by the editor")
@@ -103,8 +108,9 @@ def plot_comparison(comparison: Comparison, volume: Volume | None = None, *,
     ax.set_ylabel("slice height z (mm, RAS)")
     ax.grid(alpha=0.3)
     ax.set_title("Dice by slice height")
-    if len(comparison.per_slice) <= 12:
-        ax.legend(fontsize=7, loc="best")
+    if len(comparison.per_slice) <= 24:
+        ax.legend(fontsize=6 if len(comparison.per_slice) > 8 else 7, loc="lower left",
+                  ncol=1 if len(comparison.per_slice) <= 8 else 2, framealpha=0.8)
     legend(fig, drawn, meshes=True, labels=True)
     fig.suptitle(f"reconstruction (solid) against the labels (dashed): mean Dice "
                  f"{comparison.mean.get('dice', float('nan')):.2f}, mean surface distance "
@@ -139,10 +145,6 @@ def comparison_figures(comparison: Comparison, backdrop: Volume | None = None, *
     }
     if render3d:
         try:  # a 3-D view of the reconstruction, off screen; the report stands without it
-            from PIL import Image
-
-            from .render3d import render_surfaces
-
             rgb = render_surfaces({n: m for n, (m, _) in meshes.items()},
                                   classes={n: c for n, (_, c) in meshes.items()},
                                   window_size=(700, 800),
