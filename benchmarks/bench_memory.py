@@ -107,7 +107,7 @@ def main(argv=None) -> None:
         if status != 0:
             sys.exit(f"the fat map failed (wait status {status}):\n{stdout}")
         report = json.loads(stdout.strip().splitlines()[-1])
-        summary = json.loads((Path(out) / "fatmap.json").read_text())
+        summary = json.loads((Path(out) / "result.json").read_text())
     shape = tuple(int(v) for v in args.shape.split(","))
     voxels = shape[0] * shape[1] * shape[2]
     peak = usage.ru_maxrss / 1024

@@ -206,6 +206,9 @@ class Comparison:
         The label map (None when read from a folder).
     meshes : dict of str to (Surface, str)
         The reconstruction's meshes and tissue classes (empty when read from a folder).
+    outside : tuple of str
+        Structures of the name map that neither the labels nor the reconstruction hold on the
+        labels' grid (beyond its field of view): not scored.
     """
 
     metrics: Mapping[str, Mapping]
@@ -214,6 +217,7 @@ class Comparison:
     name_map: Mapping[str, list[int]]
     labels: LabelVolume | None = None
     meshes: Mapping[str, tuple[Surface, str]] = field(default_factory=dict)
+    outside: tuple[str, ...] = ()
 
     COLUMNS = ("dice", "assd_mm", "hd95_mm", "centroid_distance_mm", "volume_ml",
                "reference_volume_ml", "volume_difference_ml", "volume_difference_rel")
@@ -231,6 +235,9 @@ class Comparison:
                     f"{_num(self.mean.get('assd_mm'), 8, 2)} "
                     f"{_num(self.mean.get('hd95_mm'), 8, 2)} "
                     f"{_num(self.mean.get('centroid_distance_mm'), 11, 1)}")
+        if self.outside:
+            rows.append(f"not in the labels' field of view (not scored): "
+                        f"{', '.join(self.outside)}")
         return "\n".join(rows)
 
     def __repr__(self) -> str:

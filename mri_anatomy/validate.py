@@ -67,6 +67,12 @@ def compare(reconstruction, labels: LabelVolume | str | os.PathLike,
                                  f"({len(meshes)} structures, e.g. {sorted(meshes)[:5]})")
     masks = {name: voxelize(meshes[name][0], labels.affine, labels.shape, centres=True)
              for name in wanted}
+    # a structure neither the labels nor the reconstruction has on the labels' grid (outside
+    # their field of view) says nothing: it is not scored (Dice would call it a perfect 1)
+    outside = tuple(n for n in wanted if not masks[n].any()
+                    and not np.isin(labels.data, name_map[n]).any())
+    wanted = [n for n in wanted if n not in outside]
+    masks = {n: masks[n] for n in wanted}
     metrics = compare_labels(masks, labels, name_map)
     per_slice = {name: per_slice_metrics(masks[name], np.isin(labels.data, name_map[name]),
                                          labels.affine) for name in metrics}
@@ -75,7 +81,7 @@ def compare(reconstruction, labels: LabelVolume | str | os.PathLike,
                 if any(np.isfinite(m[c]) for m in metrics.values()) else float("nan")
                 for c in ("dice", "assd_mm", "hd95_mm", "centroid_distance_mm")}
     return Comparison(metrics, per_slice, mean, {n: name_map[n] for n in wanted}, labels,
-                      {n: meshes[n] for n in wanted})
+                      {n: meshes[n] for n in wanted}, outside)
 
 
 def _meshes(reconstruction) -> dict[str, tuple[Surface, str]]:

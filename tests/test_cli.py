@@ -116,6 +116,17 @@ def test_bad_configs_name_the_file_and_the_key(tmp_path, text, message, capsys):
     assert "bad.yaml" in err and message in err
 
 
+def test_a_phantom_folder_records_the_parameters_that_remake_it(tmp_path):
+    first, again = tmp_path / "a", tmp_path / "b"
+    assert main(["phantom", "--out", str(first), "--no-meshes", "--shape", "24,20,12",
+                 "--preset", "gynoid", "--set", "fat_mm=5", "--contrast", "ct",
+                 "--seed", "4"]) == 0
+    assert main(["phantom", "--out", str(again), "--no-meshes", "--config",
+                 str(first / "params.yaml")]) == 0
+    assert (again / "params.yaml").read_text() == (first / "params.yaml").read_text()
+    assert (again / "ct.nii.gz").read_bytes() == (first / "ct.nii.gz").read_bytes()
+
+
 def test_config_with_flag_overrides(tmp_path):
     from pathlib import Path
 

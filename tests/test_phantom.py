@@ -301,7 +301,7 @@ def test_bad_scan_parameters_and_unknown_keys():
         ScanParams(contrast="pet")
     with pytest.raises(ValueError, match="axcodes"):
         ScanParams(axcodes="RRS")
-    with pytest.raises(ValueError, match="unknown phantom parameters"):
+    with pytest.raises(ValueError, match="section .phantom.: unknown key .fatness."):
         PhantomParams.preset("lean", fatness=3)
     with pytest.raises(ValueError, match="spacing_mm"):
         ScanParams(spacing_mm=(1, 0, 1))

@@ -118,10 +118,12 @@ def result_folder(tmp_path):
                 tmp_path / "scan.nii.gz")
     save_transfer(tmp_path / "transfer", {
         "organ_liver": sphere(balls[5][1], 18.0),
-        "organ_kidney_L": sphere(balls[2][1] + [4.0, 0, 0], 10.0)},
+        "organ_kidney_L": sphere(balls[2][1] + [4.0, 0, 0], 10.0),
+        "organ_heart": sphere((0.0, 0.0, 400.0), 30.0)},        # beyond the labels' grid
         inputs=[tmp_path / "scan.nii.gz"])
     (tmp_path / "map.yaml").write_text("structures:\n  organ_liver: [liver]\n"
-                                       "  organ_kidney_L: [2]\n  organ_spleen: [1]\n")
+                                       "  organ_kidney_L: [2]\n  organ_spleen: [1]\n"
+                                       "  organ_heart: [9]\n")
     return tmp_path
 
 
@@ -142,6 +144,10 @@ def test_validate_writes_a_report_with_honest_metrics(result_folder):
     assert kidney["dice"] == pytest.approx(lens / (4 / 3 * np.pi * r ** 3), abs=0.05)
     assert 1.5 < kidney["assd_mm"] < 4.0 and kidney["hd95_mm"] == pytest.approx(d, abs=1.5)
     assert "organ_spleen" not in record["structures"]           # no mesh: not compared
+    # neither labelled nor reconstructed in the labels' field of view: not scored as a Dice 1
+    assert record["outside_field_of_view"] == ["organ_heart"]
+    assert "organ_heart" not in record["structures"]
+    assert record["mean"]["dice"] == pytest.approx(np.mean([liver["dice"], kidney["dice"]]))
     assert record["provenance"]["inputs"][0]["sha256"]
     csv = (out / "metrics.csv").read_text().splitlines()
     assert csv[0].startswith("structure,dice") and len(csv) == 3

@@ -193,6 +193,7 @@ def save_report(comparison: Comparison, folder: str | os.PathLike, *,
         write_record(tmp, "validation", {
             "structures": {k: dict(v) for k, v in comparison.metrics.items()},
             "mean": dict(comparison.mean), "name_map": dict(comparison.name_map),
+            "outside_field_of_view": list(comparison.outside),
             "definitions": "see mri_anatomy.metrics: Dice, ASSD pooled over both surfaces' "
                            "voxels, Hausdorff 95 = larger directed 95th percentile, mm",
             "files": files,
@@ -218,7 +219,8 @@ def load_report(folder: str | os.PathLike) -> Comparison:
         raise InputError(folder / "per_slice.csv", f"cannot read it: {exc}") from None
     return Comparison(record["structures"],
                       {n: {k: np.asarray(v) for k, v in s.items()} for n, s in per_slice.items()},
-                      record["mean"], record["name_map"])
+                      record["mean"], record["name_map"],
+                      outside=tuple(record.get("outside_field_of_view", ())))
 
 
 def save_fat_edit(edit: FatEditResult, folder: str | os.PathLike, *,

@@ -7,6 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..config import from_mapping
+
 __all__ = ["PhantomParams", "ScanParams", "REGIONS", "FAT_PATTERNS", "CONTRASTS"]
 
 FAT_PATTERNS = ("android", "gynoid", "uniform")
@@ -25,11 +27,9 @@ REGIONS = {
 
 
 def _from_dict(cls, values: dict, what: str):
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - known)
-    if unknown:
-        raise ValueError(f"unknown {what} parameters {unknown}; known: {sorted(known)}")
-    return cls(**values)
+    """``cls`` from a mapping, checked and converted like a config section (a ``ValueError``
+    naming the unknown key or the wrong value)."""
+    return from_mapping(cls, values, source="parameters", where=what)
 
 
 def _check_range(name, value, lo, hi):

@@ -9,6 +9,7 @@ import numpy as np
 import yaml
 
 from ..io import save_labels, save_surface, save_volume, whole_folder, write_record, write_text
+from ..config import dump_config
 from ..provenance import provenance
 from ..volume import Volume
 from ._body import SKIN, PhantomBody, sagittal_plane
@@ -65,7 +66,8 @@ def write_subject(subject: PhantomSubject, out_dir: str | os.PathLike, *, meshes
     Layout: ``<image>.nii.gz`` (``t1``, or ``fat`` and ``water``, or ``ct``), ``labels.nii.gz``
     (+ ``labels.labels.json``), ``tissue_labels.nii.gz``, ``thickness_mm.nii.gz`` (true fat
     thickness under each skin and fat voxel), ``meshes/*.vtp`` and ``reference.yaml`` (when
-    ``meshes``), and ``result.json`` (kind ``phantom``: parameters, true values, provenance).
+    ``meshes``), ``params.yaml`` (the phantom's and the scan's parameters: ``--config`` takes
+    it back) and ``result.json`` (kind ``phantom``: parameters, true values, provenance).
     The folder is written whole (:func:`~mri_anatomy.io.whole_folder`).
     """
     out = Path(out_dir)
@@ -76,6 +78,9 @@ def write_subject(subject: PhantomSubject, out_dir: str | os.PathLike, *, meshes
         save_labels(subject.tissue_labels(), tmp / "tissue_labels.nii.gz")
         save_volume(Volume(subject.thickness.data.astype(np.float32), subject.affine),
                     tmp / "thickness_mm.nii.gz")
+        # the parameters, which ``mri-anatomy phantom --config`` takes back
+        write_text(tmp / "params.yaml", dump_config({"phantom": subject.params,
+                                                     "scan": subject.scan}))
         files = sorted(p.name for p in tmp.iterdir())
         if meshes:
             for name, surf in all_meshes(subject.body, step_mm=mesh_step_mm).items():

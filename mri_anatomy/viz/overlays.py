@@ -84,16 +84,18 @@ def _as_meshes(meshes) -> dict[str, tuple[Surface, str]]:
 def plot_overlay(ax, volume: Volume, view: str = "axial", *, position_mm: float | None = None,
                  meshes=None, labels: LabelVolume | None = None, label_ids=None,
                  convention: str = "radiological", window=None, linewidth: float = 1.2,
-                 title: str | None = None) -> set[str]:
+                 title: str | None = None, label_classes=None) -> set[str]:
     """One slice of ``volume`` with the contours of ``meshes`` (solid; a mapping of name to a
     Structure, a Surface or ``(Surface, tissue class)``) and of ``labels`` (dashed), coloured
-    by tissue class. Returns the tissue classes drawn."""
+    by tissue class (a label's from its name, or from ``label_classes``: label name -> class).
+    Returns the tissue classes drawn."""
     drawn = plot_slice(ax, volume, view, position_mm=position_mm, convention=convention,
                        window=window, title=title)
     plane = make_plane(volume, view, position_mm=position_mm, convention=convention)
     if labels is not None:
         drawn |= draw_label_contours(ax, labels, plane, label_ids=label_ids,
-                                     linewidth=0.8 * linewidth, linestyle=(0, (3, 2)))
+                                     classes=label_classes, linewidth=0.8 * linewidth,
+                                     linestyle=(0, (3, 2)))
     for _, (mesh, cls) in _as_meshes(meshes).items():
         seg = mesh_section(mesh, plane)
         if len(seg):
@@ -142,7 +144,7 @@ def slice_positions(volume: Volume, view: str, n: int, within: NDArray | None = 
 def plot_montage(volume: Volume, view: str = "axial", *, n: int = 9, positions=None,
                  meshes=None, labels: LabelVolume | None = None, label_ids=None,
                  convention: str = "radiological", ncols: int = 3, panel_size=(4.6, 4.6),
-                 title: str | None = None):
+                 title: str | None = None, label_classes=None):
     """A figure of ``n`` slices of ``view`` evenly through the reconstruction's extent (the
     meshes' when given, else the volume's), or at ``positions`` (mm), with a legend."""
 
@@ -159,7 +161,8 @@ def plot_montage(volume: Volume, view: str = "axial", *, n: int = 9, positions=N
     drawn = set()
     for ax, pos in zip(axes, positions):
         drawn |= plot_overlay(ax, volume, view, position_mm=pos, meshes=m, labels=labels,
-                              label_ids=label_ids, convention=convention, window=window)
+                              label_ids=label_ids, convention=convention, window=window,
+                              label_classes=label_classes)
     legend(fig, drawn, meshes=bool(m), labels=labels is not None)
     side = "patient's right on the left" if convention == "radiological" else \
         "patient's right on the right"

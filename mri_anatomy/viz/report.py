@@ -79,6 +79,14 @@ def fat_edit_figures(edit: FatEditResult) -> dict[str, bytes]:
     return out
 
 
+def _label_classes(comparison: Comparison) -> dict[str, str]:
+    """Each compared label's tissue class, from the structure it is compared with (a label map
+    may name its labels ``label_5`` only)."""
+    names = comparison.labels.names if comparison.labels is not None else {}
+    return {names.get(i, f"label_{i}"): comparison.meshes[s][1]
+            for s, ids in comparison.name_map.items() if s in comparison.meshes for i in ids}
+
+
 def plot_comparison(comparison: Comparison, volume: Volume | None = None, *,
                     view: str = "axial", n: int = 5, convention: str = "radiological"):
     """A comparison slice by slice, in one figure: ``n`` slices of ``view`` with the
@@ -96,9 +104,11 @@ def plot_comparison(comparison: Comparison, volume: Volume | None = None, *,
     fig, axes = panel_grid(n + 1, ncols=3, panel_size=(4.6, 4.6), legend_width=2.2)
     window = display_window(backdrop)
     drawn = set()
+    classes = _label_classes(comparison)
     for ax, pos in zip(axes[:-1], positions):
         drawn |= plot_overlay(ax, backdrop, view, position_mm=pos, meshes=meshes, labels=labels,
-                              label_ids=ids, convention=convention, window=window)
+                              label_ids=ids, convention=convention, window=window,
+                              label_classes=classes)
     ax = axes[-1]
     cmap = plt.get_cmap("tab20")
     for i, (name, rows) in enumerate(comparison.per_slice.items()):
@@ -131,15 +141,16 @@ def comparison_figures(comparison: Comparison, backdrop: Volume | None = None, *
         backdrop = Volume(labels.data.astype(np.float32), labels.affine)
     meshes = dict(comparison.meshes)
     ids = sorted({i for name in comparison.metrics for i in comparison.name_map[name]})
+    classes = _label_classes(comparison)
     pngs = {
         "axial.png": figure_png(plot_montage(backdrop, "axial", n=9, meshes=meshes,
                                              labels=labels, label_ids=ids,
-                                             convention=convention, title="axial slices"),
-                                dpi=80),
+                                             convention=convention, title="axial slices",
+                                             label_classes=classes), dpi=80),
         "coronal.png": figure_png(plot_montage(backdrop, "coronal", n=3, meshes=meshes,
                                                labels=labels, label_ids=ids,
-                                               convention=convention, title="coronal slices"),
-                                  dpi=80),
+                                               convention=convention, title="coronal slices",
+                                               label_classes=classes), dpi=80),
         "per_slice.png": figure_png(plot_per_slice(
             comparison.per_slice, title="Dice and surface distance by slice height"), dpi=80),
     }
