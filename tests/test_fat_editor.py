@@ -6,9 +6,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mri_anatomy.fat_editor import (Handle, WeightsParams, bone_handles,
-                                    bounded_biharmonic_weights, edit_fatmap, fat_weights,
-                                    load_editor_params)
+from mri_anatomy.fat_editor import (
+    Handle,
+    WeightsParams,
+    bone_handles,
+    bounded_biharmonic_weights,
+    edit_fatmap,
+    fat_weights,
+    load_editor_params,
+)
+from mri_anatomy.surface import Surface
 
 
 def test_weights_along_a_bar_fall_smoothly_and_symmetrically():
@@ -174,3 +181,30 @@ def test_fat_edit_command(editor, tmp_path):
                  str(tmp_path / "o2")]) == 2
     assert main(["fat-edit", str(tmp_path), "--params", str(params), "--out",
                  str(tmp_path / "o3")]) == 2
+
+
+@pytest.mark.slow
+def test_fat_edit_of_a_skin_mesh_registers_and_transfers_the_bones(editor, tmp_path):
+    """A character known by its skin alone: the built-in reference's bones are registered and
+    transferred into it with no fat, and the editor works on those."""
+    import json
+
+    from mri_anatomy.cli import main
+    from mri_anatomy.io import load_fatmap, load_surface, save_surface
+
+    ref = editor[0]
+    moved = ref.skin.with_points(ref.skin.points_ras_mm * [1.05, 1.0, 1.0] + [4.0, -6.0, 10.0])
+    save_surface(Surface(moved.points_ras_mm, moved.faces), tmp_path / "character.vtp")
+    params = tmp_path / "p.yaml"
+    params.write_text("parameters:\n  '*': 0.1\n  pelvis: 0.4\nweights:\n  grid_mm: 16\n"
+                      "  texture_size: 64\n")
+    out = tmp_path / "fe"
+    assert main(["fat-edit", str(tmp_path / "character.vtp"), "--params", str(params),
+                 "--out", str(out)]) == 0
+    record = json.loads((out / "result.json").read_text())
+    assert record["reference"] == ref.name and "pelvis" in record["handles"]
+    assert load_fatmap(out / "fatmap.npz").reference == ref.name
+    skin = load_surface(out / "skin_thickness.vtp")
+    # the registered skin lies on the character's
+    assert np.abs(skin.points_ras_mm - moved.points_ras_mm).max() < 15.0
+    assert float(np.median(skin.point_data["thickness_mm"])) > 0
