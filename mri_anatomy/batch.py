@@ -261,7 +261,7 @@ def _one_subject(subject: BatchSubject, folder: Path, report: Path, params: Pipe
         check_overlap(labels, image, subject.labels, subject.scan)
     command = ["mri-anatomy", "batch"]
     reference = _reference(batch.reference) if batch.transfer else None
-    result = run(image, reference=reference, params=params, transfer_anatomy=batch.transfer,
+    result = run(image, reference=reference, params=params, transfer=batch.transfer,
                  source=subject.scan)
     save_result(result, folder, figures=result_figures(result, title=f"sub-{subject.subject}"),
                 inputs=[subject.scan], command=command)

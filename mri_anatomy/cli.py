@@ -245,7 +245,7 @@ def _fatmap(args, argv) -> int:
     check_folder(args.out, inputs=inputs)
     _, target = _scan(args.scan, args, params)
     reference = get_reference(args.reference, structures=False) if args.reference else None
-    result = run(target, reference=reference, params=params, transfer_anatomy=False,
+    result = run(target, reference=reference, params=params, transfer=False,
                  source=args.scan)
     save_result(result, args.out, figures=result_figures(result, title=str(args.scan)),
                 inputs=inputs, command=["mri-anatomy", *argv])
@@ -293,7 +293,7 @@ def _transfer(args, argv) -> int:
         raise InputError(args.fatmap, f"was baked on reference {fatmap.reference!r}, not "
                                       f"{reference.name!r}")
     result = run(target, reference=reference, params=params, fatmap=fatmap,
-                 transfer_anatomy=True, source=args.target)
+                 transfer=True, source=args.target)
     for note in result.diagnostics.get("target_repairs", []):
         print(f"{args.target}: {note}", file=sys.stderr)
     save_result(result, args.out, figures=result_figures(result, title=str(args.target)),

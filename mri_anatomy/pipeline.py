@@ -41,7 +41,8 @@ from .result import FatEditResult, PipelineResult, SkinVoxels
 from .segment import segment
 from .surface import Surface
 from .thickness import thickness_forest, thickness_summary
-from .transfer import GRID_MM, anatomy_labels, transfer, transfer_checks
+from .transfer import GRID_MM, anatomy_labels, transfer_checks
+from .transfer import transfer as transfer_anatomy
 from .volume import Volume
 
 __all__ = ["FATMAP_BASE_BYTES", "FATMAP_BYTES_PER_VOXEL", "check_fatmap_memory", "fat_edit",
@@ -115,7 +116,7 @@ def resolve_params(params: PipelineParams, *, spacing=None) -> PipelineParams:
 def run(target: Volume | Mapping[str, Volume] | Surface, *,
         reference: ReferenceAnatomy | str | os.PathLike | None = None,
         params: PipelineParams | None = None, contrast: str | None = None,
-        fatmap: FatMap | None = None, transfer_anatomy: bool | None = None,
+        fatmap: FatMap | None = None, transfer: bool | None = None,
         source: str | os.PathLike = "target") -> PipelineResult:
     """Fat map, and with a reference the registration, the (u,v) fat map and the transfer.
 
@@ -136,9 +137,9 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
     fatmap : FatMap, optional
         The target's fat map on ``reference`` (a skin mesh target's; for a scan, used instead
         of the one measured).
-    transfer_anatomy : bool, optional
+    transfer : bool, optional
         Transfer the reference's structures into the target. Default: when the reference has
-        structures.
+        structures (a fat map alone with ``False``).
     source : str or path
         What the target is called in error messages (its file).
     """
@@ -146,12 +147,12 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
     if contrast is not None:
         params = params.updated({"segment": {"contrast": contrast}}, source="contrast")
     if isinstance(reference, (str, os.PathLike)):
-        reference = get_reference(reference, structures=transfer_anatomy is not False)
-    if reference is None and (transfer_anatomy or fatmap is not None):
+        reference = get_reference(reference, structures=transfer is not False)
+    if reference is None and (transfer or fatmap is not None):
         raise ValueError("a transfer, or a given fat map, needs a reference")
-    if transfer_anatomy is None:
-        transfer_anatomy = reference is not None and bool(reference.structures)
-    if transfer_anatomy and not reference.structures:
+    if transfer is None:
+        transfer = reference is not None and bool(reference.structures)
+    if transfer and not reference.structures:
         raise InputError(reference.name, "the reference holds no structures to transfer")
     if fatmap is not None and fatmap.reference != reference.name:
         raise InputError(source, f"its fat map was baked on reference {fatmap.reference!r}, "
@@ -188,9 +189,9 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
     parts["registered_skin"] = registration.deformed
     diagnostics["registration"] = {k: v for k, v in registration.diagnostics.items()
                                    if k != "timings"}
-    if transfer_anatomy:
-        moved = transfer(reference, registration, parts["fatmap"], resolved.transfer,
-                         forest=parts.get("forest"))
+    if transfer:
+        moved = transfer_anatomy(reference, registration, parts["fatmap"], resolved.transfer,
+                                 forest=parts.get("forest"))
         timings.update({k: round(v, 3) for k, v in moved.timings.items()})
         t0 = time.perf_counter()
         labels = parts.get("tissue_labels")
@@ -252,7 +253,7 @@ def fat_edit(target: PipelineResult | Surface, params: EditorParams, *,
             reference = get_reference(reference, structures=True, tissue_classes=("bone",),
                                       step_mm=4.0)
         target = run(target, reference=reference, fatmap=FatMap.zeros(reference.name),
-                     transfer_anatomy=True, source=source)
+                     transfer=True, source=source)
         notes += [f"{source}: {n}" for n in target.diagnostics.get("target_repairs", [])]
     if target.registered_skin is None or "uv" not in target.registered_skin.point_data:
         raise InputError(source, "holds no registered reference skin with (u,v) (not a "

@@ -185,7 +185,7 @@ def test_controls_follow_a_coarse_scan(reference):
     for spacing in (None, 8.0):
         fm = run(subject.image, reference=reference, params=PipelineParams(
             segment=SegmentParams(contrast="t1"),
-            register=RegisterParams(control_spacing_mm=spacing)), transfer_anatomy=False)
+            register=RegisterParams(control_spacing_mm=spacing)), transfer=False)
         d = fm.registration.diagnostics
         seen[spacing] = d["controls"]
         assert d["control_spacing_mm"] == (min(subject.image.spacing) if spacing is None
