@@ -106,7 +106,7 @@ def save_result(result: PipelineResult, folder: str | os.PathLike, *,
         if result.transferred_labels is not None:
             labels = result.transferred_labels
             save_labels(labels, tmp / "transferred_labels.nii.gz")
-            classes = {s.name: s.tissue_class for s in result.anatomy.structures}
+            classes = {s.name: s.tissue_class for s in result.structures.values()}
             slicer, snap = colour_tables(labels, classes)
             write_text(tmp / "transferred_labels.ctbl", slicer)
             write_text(tmp / "transferred_labels_itksnap.txt", snap)
