@@ -34,8 +34,8 @@ from .surface import Surface
 from .tissue_classes import tissue_class_of
 from .volume import LabelVolume, Volume
 
-__all__ = ["check_name_map", "check_overlap", "compare", "compare_labels", "load_name_map",
-           "per_slice_metrics"]
+__all__ = ["as_meshes", "check_name_map", "check_overlap", "compare", "compare_labels",
+           "load_name_map", "per_slice_metrics"]
 
 
 def compare(reconstruction, labels: LabelVolume | str | os.PathLike,
@@ -60,22 +60,21 @@ def compare(reconstruction, labels: LabelVolume | str | os.PathLike,
         name_map = load_name_map(name_map, labels)
     else:
         name_map = _resolve_names(name_map, labels, source)
-    meshes = _meshes(reconstruction)
+    meshes = as_meshes(reconstruction)
     wanted = [name for name in name_map if name in meshes]
     if not wanted:
         raise InputError(source, f"none of its structures is among the reconstruction's "
                                  f"({len(meshes)} structures, e.g. {sorted(meshes)[:5]})")
     masks = {name: voxelize(meshes[name][0], labels.affine, labels.shape, centres=True)
              for name in wanted}
+    truth = {name: np.isin(labels.data, name_map[name]) for name in wanted}
     # a structure neither the labels nor the reconstruction has on the labels' grid (outside
     # their field of view) says nothing: it is not scored (Dice would call it a perfect 1)
-    outside = tuple(n for n in wanted if not masks[n].any()
-                    and not np.isin(labels.data, name_map[n]).any())
+    outside = tuple(n for n in wanted if not masks[n].any() and not truth[n].any())
     wanted = [n for n in wanted if n not in outside]
-    masks = {n: masks[n] for n in wanted}
-    metrics = compare_labels(masks, labels, name_map)
-    per_slice = {name: per_slice_metrics(masks[name], np.isin(labels.data, name_map[name]),
-                                         labels.affine) for name in metrics}
+    spacing = voxel_spacing(labels.affine)
+    metrics = {n: compare_masks(masks[n], truth[n], spacing) for n in wanted}
+    per_slice = {n: per_slice_metrics(masks[n], truth[n], labels.affine) for n in wanted}
     with np.errstate(all="ignore"):
         mean = {c: float(np.nanmean([m[c] for m in metrics.values()]))
                 if any(np.isfinite(m[c]) for m in metrics.values()) else float("nan")
@@ -84,7 +83,12 @@ def compare(reconstruction, labels: LabelVolume | str | os.PathLike,
                       {n: meshes[n] for n in wanted}, outside)
 
 
-def _meshes(reconstruction) -> dict[str, tuple[Surface, str]]:
+def as_meshes(reconstruction) -> dict[str, tuple[Surface, str]]:
+    """``{name: (surface, tissue class)}`` from a result (its transferred structures), an
+    anatomy, or a mapping of name to a Structure, a Surface (class from the name) or
+    ``(Surface, class)``."""
+    if reconstruction is None:
+        return {}
     if isinstance(reconstruction, PipelineResult):
         if reconstruction.anatomy is None:
             raise ValueError("this result holds no transferred anatomy to compare (a fat map "

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from ..io import save_labels, save_surface, save_volume, whole_folder, write_record, write_text
 from ..config import dump_config
+from ..io import save_labels, save_surface, save_volume, whole_folder, write_record, write_text
 from ..provenance import provenance
 from ..volume import Volume
 from ._body import SKIN, PhantomBody, sagittal_plane

@@ -23,7 +23,8 @@ from matplotlib.lines import Line2D
 from numpy.typing import NDArray
 
 from ..surface import Surface
-from ..tissue_classes import CLASS_COLORS, tissue_class_of
+from ..tissue_classes import CLASS_COLORS
+from ..validate import as_meshes
 from ..volume import LabelVolume, Volume
 from .slices import VIEWS, display_window, draw_label_contours, make_plane, panel_grid, plot_slice
 
@@ -68,19 +69,6 @@ def mesh_section(surface: Surface, plane) -> NDArray:
     return np.stack([cut(a, b), cut(a, c)], axis=1)
 
 
-def _as_meshes(meshes) -> dict[str, tuple[Surface, str]]:
-    """``{name: (surface, tissue class)}`` from Structures, Surfaces or (surface, class)."""
-    out = {}
-    for name, item in (meshes or {}).items():
-        if isinstance(item, tuple):
-            out[name] = item
-        elif isinstance(item, Surface):
-            out[name] = (item, tissue_class_of(name))
-        else:                                 # a reference Structure
-            out[name] = (item.mesh, item.tissue_class)
-    return out
-
-
 def plot_overlay(ax, volume: Volume, view: str = "axial", *, position_mm: float | None = None,
                  meshes=None, labels: LabelVolume | None = None, label_ids=None,
                  convention: str = "radiological", window=None, linewidth: float = 1.2,
@@ -96,7 +84,7 @@ def plot_overlay(ax, volume: Volume, view: str = "axial", *, position_mm: float 
         drawn |= draw_label_contours(ax, labels, plane, label_ids=label_ids,
                                      classes=label_classes, linewidth=0.8 * linewidth,
                                      linestyle=(0, (3, 2)))
-    for _, (mesh, cls) in _as_meshes(meshes).items():
+    for _, (mesh, cls) in as_meshes(meshes).items():
         seg = mesh_section(mesh, plane)
         if len(seg):
             colour = CLASS_COLORS.get(cls, CLASS_COLORS["other"])
@@ -150,7 +138,7 @@ def plot_montage(volume: Volume, view: str = "axial", *, n: int = 9, positions=N
 
     if view not in VIEWS:
         raise ValueError(f"view must be one of {VIEWS}, got {view!r}")
-    m = _as_meshes(meshes)
+    m = as_meshes(meshes)
     if positions is None:
         pts = np.vstack([s.points_ras_mm for s, _ in m.values()]) if m else None
         positions = slice_positions(volume, view, n, pts)
@@ -180,7 +168,7 @@ def slice_viewer(volume: Volume, view: str = "axial", *, meshes=None,
     except ImportError:
         return plot_montage(volume, view, n=n_static, meshes=meshes, labels=labels,
                             label_ids=label_ids, convention=convention)
-    m = _as_meshes(meshes)
+    m = as_meshes(meshes)
     axis = _FIXED[view]
     corners = volume.corners_ras()
     lo, hi = float(corners[:, axis].min()), float(corners[:, axis].max())
@@ -241,7 +229,7 @@ def plot_transfer(volume: Volume, structures, *, registered_skin: Surface | None
     centre)."""
     if not isinstance(structures, Mapping):
         structures = {s.name: s for s in structures}
-    meshes = _as_meshes(structures)
+    meshes = as_meshes(structures)
     if registered_skin is not None:
         meshes["registered skin"] = (registered_skin, "skin")
     if eroded_skin is not None:
