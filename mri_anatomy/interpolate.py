@@ -272,7 +272,9 @@ def harmonic_fill(values: NDArray, fixed: NDArray[np.bool_], domain: NDArray[np.
     rz = _dot(r, z)
     history = [float(np.sqrt(_dot(r, r).sum()))]
     estimate, it = np.inf, 0
-    for it in range(1, params.max_iterations + 1):
+    if history[0] <= 1e-7 * norm_b or history[0] == 0.0:
+        estimate = 0.0            # the start is the solution (e.g. every boundary value 0)
+    for it in range(1, params.max_iterations + 1 if estimate else 1):
         ap = a @ p
         alpha = (rz / np.maximum(_dot(p, ap), 1e-300)).astype(np.float32)
         step = p * alpha
@@ -280,8 +282,11 @@ def harmonic_fill(values: NDArray, fixed: NDArray[np.bool_], domain: NDArray[np.
         r -= ap * alpha
         del ap
         history.append(float(np.sqrt(_dot(r, r).sum())))
-        rho = min((history[-1] / history[-4]) ** (1 / 3) if len(history) > 3
-                  else history[-1] / history[-2], 0.99)
+        if history[-1] == 0.0:
+            estimate = 0.0
+            break
+        rho = min((history[-1] / max(history[-4], 1e-300)) ** (1 / 3) if len(history) > 3
+                  else history[-1] / max(history[-2], 1e-300), 0.99)
         estimate = float(np.abs(step).max()) * rho / (1.0 - rho)
         del step
         if estimate < 0.5 * params.tol or history[-1] <= 1e-7 * norm_b:

@@ -90,3 +90,16 @@ def test_a_piece_of_the_domain_no_fixed_voxel_reaches_is_left_as_given():
     assert np.all(with_piece.values[alone] == -7.0)
     np.testing.assert_allclose(with_piece.values[domain], without.values[domain], atol=1e-6)
     np.testing.assert_allclose(with_piece.values[domain], 5.0, atol=0.01)
+
+
+@pytest.mark.parametrize("start", [None, "solution"])
+def test_a_system_solved_at_the_start_returns_at_once(start):
+    """Boundary values all 0 (a fat map with no fat: CHAOS read as T1 did this), or a start
+    that is already the solution: the residual is 0 from the first step; the fill returns the
+    solution instead of dividing by it (a ZeroDivisionError before)."""
+    shape = (10, 9, 8)
+    fixed = _box(shape)
+    values = np.zeros(shape)
+    initial = np.zeros(shape) if start else None
+    out = harmonic_fill(values, fixed, np.ones(shape, bool), (1.0, 1.0, 2.0), initial=initial)
+    assert np.all(out.values == 0.0) and out.iterations <= 1
