@@ -91,7 +91,7 @@ def _parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="run the built-in demo on the phantom (no data needed)")
     demo.add_argument("--out", required=True, help="output folder")
     demo.add_argument("--preset", default="android", help="phantom preset (default: android)")
-    demo.add_argument("--contrast", default="t1", choices=["t1", "dixon", "ct"])
+    demo.add_argument("--contrast", default="t1", choices=["t1", "dixon", "ct", "t2fs"])
     demo.add_argument("--shape", type=_triple(int), default=(192, 128, 160),
                       help="grid size I,J,K (default: 192,128,160)")
     demo.add_argument("--seed", type=int, default=0)
@@ -109,7 +109,7 @@ def _parser() -> argparse.ArgumentParser:
     ph.add_argument("--random", type=int, metavar="SEED",
                     help="draw a random adult subject with this seed instead of a preset")
     ph.add_argument("--seed", type=int, help="noise and bias-field seed (default 0)")
-    ph.add_argument("--contrast", choices=["t1", "dixon", "ct"], help="default t1")
+    ph.add_argument("--contrast", choices=["t1", "dixon", "ct", "t2fs"], help="default t1")
     ph.add_argument("--shape", type=_triple(int), help="grid size I,J,K (default 128,128,160)")
     ph.add_argument("--spacing", type=_triple(float),
                     help="voxel size in mm, e.g. 1,1,3 (default: fit the region to the shape)")
@@ -128,7 +128,7 @@ def _parser() -> argparse.ArgumentParser:
     fm.add_argument("scan", help="NIfTI, NRRD, MetaImage or DICOM folder (for Dixon: the fat "
                                  "image)")
     fm.add_argument("--out", required=True, help="output folder")
-    _chain_options(fm, contrasts=["t1", "dixon", "ct", "fat"])
+    _chain_options(fm, contrasts=["t1", "dixon", "ct", "fat", "t2fs"])
     fm.add_argument("--skin-mm", type=float, help="skin thickness (default 2)")
     fm.add_argument("--no-bias-correction", dest="bias_correction", action="store_const",
                     const=False, help="skip N4 bias-field correction (MRI)")
@@ -147,7 +147,7 @@ def _parser() -> argparse.ArgumentParser:
     tr.add_argument("--fatmap", help="the target's fat map (.npz) on this reference (a mesh "
                                      "target needs one; a scan's is measured)")
     tr.add_argument("--out", required=True, help="output folder")
-    _chain_options(tr, contrasts=["t1", "dixon", "ct", "fat"])
+    _chain_options(tr, contrasts=["t1", "dixon", "ct", "fat", "t2fs"])
     tr.add_argument("--mesh-step", type=float, default=2.0,
                     help="grid step (mm) of the built-in reference's structure meshes")
 

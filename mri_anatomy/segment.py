@@ -38,7 +38,7 @@ from .volume import LabelVolume, Volume
 
 __all__ = ["SegmentParams", "body_mask", "segment", "skin_shell"]
 
-CONTRASTS = ("t1", "dixon", "ct", "fat")
+CONTRASTS = ("t1", "dixon", "ct", "fat", "t2fs")
 
 
 @dataclass(frozen=True)
@@ -47,10 +47,12 @@ class SegmentParams:
 
     Parameters
     ----------
-    contrast : {"t1", "dixon", "ct", "fat"}
+    contrast : {"t1", "dixon", "ct", "fat", "t2fs"}
         ``fat`` is a fat-only image (a Dixon fat image on its own, a fat-selective sequence):
         muscle and skin read almost as dark as air there, so the skin is the dark tissue
-        between the body's edge and the fat, up to ``dermis_mm`` deep.
+        between the body's edge and the fat, up to ``dermis_mm`` deep. ``t2fs`` is a
+        fat-suppressed T2 (T2-SPIR, STIR): fat reads dark, darker than muscle, and the skin
+        and the body's outline stay visible.
     bias_correction : bool
         N4 bias-field correction (SimpleITK) before thresholding MRI signals.
     skin_mm : float
@@ -484,6 +486,13 @@ def _mr_body(signal: np.ndarray, raw: np.ndarray, affine, params):
     return _fill_holes(refine_edge(body, raw), _slice_axis(affine), frame=frame), frame
 
 
+def _mode(values: np.ndarray, bins: int = 64) -> float:
+    """The peak of a lightly smoothed histogram of ``values``."""
+    hist, edges = np.histogram(values, bins=bins)
+    i = int(np.argmax(ndimage.gaussian_filter1d(hist.astype(float), 1.5)))
+    return float(0.5 * (edges[i] + edges[i + 1]))
+
+
 def _fat_threshold(values: np.ndarray) -> float:
     """Halfway between the muscle and the fat peaks of the body's T1 histogram, where a voxel
     half muscle and half fat (one on the fascia) falls. The fat peak is the mode of the upper
@@ -491,11 +500,7 @@ def _fat_threshold(values: np.ndarray) -> float:
     (muscle reads about a third of fat on T1)."""
     from skimage.filters import threshold_multiotsu
 
-    def mode(chosen):
-        hist, edges = np.histogram(chosen, bins=64)
-        i = int(np.argmax(ndimage.gaussian_filter1d(hist.astype(float), 1.5)))
-        return 0.5 * (edges[i] + edges[i + 1])
-
+    mode = _mode
     t_high = threshold_multiotsu(values, classes=3)[1]
     bright = values[values > t_high]
     if bright.size < 10:
@@ -554,6 +559,47 @@ def _segment_fat_image(vol: Volume, params: SegmentParams) -> np.ndarray:
     return _assemble(body, skin, fat, body & ~fat, vol.affine, params)
 
 
+def _segment_t2fs(vol: Volume, params: SegmentParams) -> np.ndarray:
+    """Fat-suppressed T2: the body from the air/tissue valley (as T1); fat the darkest tissue
+    class of the body: below halfway between the modes of the lower and the middle classes
+    of a three-class Otsu split of its log signal (or ``fat_threshold``), above a third of
+    the fat mode; soft tissue the rest."""
+    from skimage.filters import threshold_multiotsu
+
+    signal, body = _mr_signal(vol, params)
+    values = signal[body]
+    values = values[:: max(1, values.size // 400000)]
+    logs = np.log1p(np.maximum(values, 0))
+    t_low, t_high = threshold_multiotsu(logs, classes=3)
+    fat_level = float(np.expm1(_mode(logs[logs < t_low])))
+    if params.fat_threshold is not None:
+        t_fat = float(params.fat_threshold)
+    else:
+        # halfway between the fat and the soft-tissue modes (a voxel half fat, half muscle)
+        soft_level = float(np.expm1(_mode(logs[(logs >= t_low) & (logs < t_high)])))
+        t_fat = 0.5 * (fat_level + soft_level)
+    skin = _skin(body, vol.affine, params)
+    # darker than a third of fat is air, cortical bone or flowing blood, not fat
+    floor = 0.35 * fat_level
+    if params.fat_threshold is None:
+        # the tissue the subcutaneous fat borders (2-3 voxels past it) may be brighter than
+        # muscle (fascia, organs): the threshold is halfway to what is really there
+        subq = reachable_fat(skin, body & ~skin & (signal < t_fat) & (signal > floor),
+                             vol.affine, max_depth_mm=params.max_fat_depth_mm)
+        near = ndimage.binary_dilation(subq | skin, iterations=3) & \
+            ~ndimage.binary_dilation(subq | skin, iterations=1) & body
+        if near.sum() > 100:
+            t_fat = 0.5 * (fat_level + float(np.median(signal[near])))
+    fat = body & (signal < t_fat) & (signal > floor)
+    # the skin reads bright: the voxel under it, half skin and half fat, is fat when darker
+    # than halfway between the two
+    under = ndimage.binary_dilation(skin) & body & ~skin
+    skin_level = float(np.median(signal[skin])) if skin.any() else t_fat
+    fat |= under & (signal < 0.5 * (fat_level + max(skin_level, t_fat))) & (signal > floor)
+    soft = body & ~fat
+    return _assemble(body, skin, fat, soft, vol.affine, params)
+
+
 def _segment_dixon(fat_img: Volume, water_img: Volume, params: SegmentParams) -> np.ndarray:
     if not fat_img.same_grid(water_img):
         raise ValueError("Dixon fat and water images must be on the same grid")
@@ -610,6 +656,7 @@ def segment(image: Volume | Mapping[str, Volume], *,
         if ref.n_components != 1:
             raise ValueError(f"segmentation needs a scalar image, got {ref.n_components} "
                              f"components")
-        data = {"t1": _segment_t1, "ct": _segment_ct, "fat": _segment_fat_image}[
+        data = {"t1": _segment_t1, "ct": _segment_ct, "fat": _segment_fat_image,
+                "t2fs": _segment_t2fs}[
             params.contrast](ref, params)
     return LabelVolume(data, ref.affine, TISSUE_LABELS)

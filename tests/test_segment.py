@@ -42,7 +42,7 @@ def subjects():
     return get
 
 
-CASES = [("android", "abdomen", c, g) for c in ("t1", "dixon", "ct") for g in GRIDS] + \
+CASES = [("android", "abdomen", c, g) for c in ("t1", "dixon", "ct", "t2fs") for g in GRIDS] + \
     [("gynoid", "pelvis", "t1", g) for g in GRIDS]
 
 

@@ -12,7 +12,7 @@ from ..config import from_mapping
 __all__ = ["PhantomParams", "ScanParams", "REGIONS", "FAT_PATTERNS", "CONTRASTS"]
 
 FAT_PATTERNS = ("android", "gynoid", "uniform")
-CONTRASTS = ("t1", "dixon", "ct")
+CONTRASTS = ("t1", "dixon", "ct", "t2fs")
 #: Field-of-view presets: superior-inferior extent as fractions of body height (0 = soles).
 REGIONS = {
     "whole": (0.0, 1.0),
@@ -173,9 +173,10 @@ class ScanParams:
 
     Parameters
     ----------
-    contrast : {"t1", "dixon", "ct"}
+    contrast : {"t1", "dixon", "ct", "t2fs"}
         ``t1``: fat-bright T1-weighted MRI (Rician noise, smooth bias field); ``dixon``: fat and
-        water images; ``ct``: Hounsfield units (Gaussian noise, a scanner table under the back).
+        water images; ``ct``: Hounsfield units (Gaussian noise, a scanner table under the back);
+        ``t2fs``: fat-suppressed T2 (fat dark, fluid bright; noise and bias as T1).
     shape : three ints
         Grid size (i, j, k).
     spacing_mm : three floats or None

@@ -1,7 +1,8 @@
-"""Synthetic images from the phantom's tissue map: T1-weighted MRI, Dixon fat/water, CT.
+"""Synthetic images from the phantom's tissue map: T1-weighted MRI, Dixon fat/water, CT, and
+fat-suppressed T2 (``t2fs``).
 
 Each tissue has a nominal T1-weighted signal (fat-bright, fat = 1), a fat fraction and a proton
-density (Dixon), and a Hounsfield value. The image is the tissue map's nominal values times a
+density (Dixon), a Hounsfield value and a fat-suppressed T2 signal (fluid bright, fat dark). The image is the tissue map's nominal values times a
 mild per-tissue texture, blurred by a point spread function of half a voxel (partial volume),
 then, for MRI, multiplied by a smooth bias field with Rician noise, and for CT given Gaussian
 noise and a scanner table under the back.
@@ -14,32 +15,32 @@ from scipy import ndimage
 
 from ._body import TISSUE_CODE, TISSUES
 
-# name: (T1 signal, fat fraction, proton density, HU)
+# name: (T1 signal, fat fraction, proton density, HU, fat-suppressed T2 signal)
 TISSUE_PROPERTIES = {
-    "air": (0.0, 0.0, 0.0, -1000.0),
-    "skin": (0.45, 0.10, 0.75, 30.0),
-    "fat": (1.00, 0.92, 1.00, -100.0),
-    "visceral_fat": (0.95, 0.90, 1.00, -95.0),
-    "soft_tissue": (0.40, 0.15, 0.75, 25.0),
-    "muscle": (0.30, 0.03, 0.75, 50.0),
-    "cortical_bone": (0.04, 0.00, 0.05, 1100.0),
-    "marrow": (0.62, 0.50, 0.80, 230.0),
-    "disc": (0.30, 0.02, 0.75, 85.0),
-    "csf": (0.10, 0.00, 1.00, 8.0),
-    "cord": (0.34, 0.00, 0.80, 35.0),
-    "lung": (0.03, 0.00, 0.08, -850.0),
-    "heart": (0.22, 0.00, 0.90, 40.0),
-    "liver": (0.45, 0.04, 0.80, 60.0),
-    "spleen": (0.33, 0.01, 0.85, 48.0),
-    "kidney": (0.33, 0.01, 0.85, 35.0),
-    "urine": (0.07, 0.00, 1.00, 6.0),
-    "bowel": (0.38, 0.05, 0.80, 32.0),
-    "stomach": (0.30, 0.03, 0.85, 20.0),
-    "blood": (0.06, 0.00, 0.90, 42.0),
-    "brain": (0.50, 0.00, 0.80, 35.0),
-    "airway": (0.0, 0.0, 0.0, -1000.0),
-    "cartilage": (0.28, 0.00, 0.70, 140.0),
-    "table": (0.0, 0.0, 0.0, -300.0),
+    "air": (0.0, 0.0, 0.0, -1000.0, 0.00),
+    "skin": (0.45, 0.10, 0.75, 30.0, 0.45),
+    "fat": (1.00, 0.92, 1.00, -100.0, 0.10),
+    "visceral_fat": (0.95, 0.90, 1.00, -95.0, 0.10),
+    "soft_tissue": (0.40, 0.15, 0.75, 25.0, 0.35),
+    "muscle": (0.30, 0.03, 0.75, 50.0, 0.22),
+    "cortical_bone": (0.04, 0.00, 0.05, 1100.0, 0.03),
+    "marrow": (0.62, 0.50, 0.80, 230.0, 0.18),
+    "disc": (0.30, 0.02, 0.75, 85.0, 0.55),
+    "csf": (0.10, 0.00, 1.00, 8.0, 1.00),
+    "cord": (0.34, 0.00, 0.80, 35.0, 0.45),
+    "lung": (0.03, 0.00, 0.08, -850.0, 0.04),
+    "heart": (0.22, 0.00, 0.90, 40.0, 0.30),
+    "liver": (0.45, 0.04, 0.80, 60.0, 0.30),
+    "spleen": (0.33, 0.01, 0.85, 48.0, 0.60),
+    "kidney": (0.33, 0.01, 0.85, 35.0, 0.62),
+    "urine": (0.07, 0.00, 1.00, 6.0, 1.00),
+    "bowel": (0.38, 0.05, 0.80, 32.0, 0.50),
+    "stomach": (0.30, 0.03, 0.85, 20.0, 0.60),
+    "blood": (0.06, 0.00, 0.90, 42.0, 0.20),
+    "brain": (0.50, 0.00, 0.80, 35.0, 0.50),
+    "airway": (0.0, 0.0, 0.0, -1000.0, 0.00),
+    "cartilage": (0.28, 0.00, 0.70, 140.0, 0.35),
+    "table": (0.0, 0.0, 0.0, -300.0, 0.00),
 }
 assert set(TISSUE_PROPERTIES) == set(TISSUES)
 _TABLE = np.array([TISSUE_PROPERTIES[name] for name in TISSUES])
@@ -79,8 +80,9 @@ def synthesize(tissue: np.ndarray, points_ras_mm: np.ndarray, spacing_mm, *, con
                noise: float, bias: float, rng: np.random.Generator) -> dict[str, np.ndarray]:
     """Images (float32, on the tissue map's grid) for one contrast.
 
-    Returns ``{"t1": ...}``, ``{"fat": ..., "water": ...}`` or ``{"ct": ...}``. MRI signals are
-    scaled so that subcutaneous fat reads about 1000.
+    Returns ``{"t1": ...}``, ``{"t2fs": ...}``, ``{"fat": ..., "water": ...}`` or
+    ``{"ct": ...}``. MRI signals are scaled so that subcutaneous fat (for ``t2fs``, fluid)
+    reads about 1000.
     """
     shape = tissue.shape
     texture = 1.0 + 0.04 * _smooth_noise(shape, rng, 1.5)
@@ -105,6 +107,8 @@ def synthesize(tissue: np.ndarray, points_ras_mm: np.ndarray, spacing_mm, *, con
 
     if contrast == "t1":
         return {"t1": mr(_TABLE[tissue, 0])}
+    if contrast == "t2fs":
+        return {"t2fs": mr(_TABLE[tissue, 4])}
     ff, pd = _TABLE[tissue, 1], _TABLE[tissue, 2]
     return {"fat": mr(ff * pd), "water": mr((1.0 - ff) * pd)}
 
