@@ -81,7 +81,7 @@ def main(argv=None):
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scans", nargs="+", default=["ct_torso", "chaos"],
                         choices=["ct_torso", "chaos"])
-    parser.add_argument("--chaos-contrast", default="t1", choices=["t1", "fat", "ct"])
+    parser.add_argument("--chaos-contrast", default="t2fs", choices=["t2fs", "t1", "fat", "ct"])
     parser.add_argument("--reference", default=str(REPO / "sample_configs" /
                                                    "reference_bodyparts3d.yaml"))
     parser.add_argument("--config", help="a PipelineParams config for every run")

@@ -125,7 +125,7 @@ class BatchSubject:
 def read_cohort(path: str | os.PathLike) -> list[BatchSubject]:
     """Subjects of a BIDS dataset folder (``sub-*/[ses-*/]anat/*_T1w.nii[.gz]`` and
     ``*_CT.nii[.gz]``) or a CSV manifest with columns ``subject``, ``scan`` and optionally
-    ``contrast`` (t1, ct, fat; default t1), ``session`` and ``labels`` (paths relative to the
+    ``contrast`` (auto, t1, t2fs, ct, fat; default t1), ``session`` and ``labels`` (paths relative to the
     manifest's folder)."""
     path = Path(path)
     if not path.exists():
@@ -150,8 +150,9 @@ def read_cohort(path: str | os.PathLike) -> list[BatchSubject]:
             raise InputError(path, f"line {n}: subject {sid!r} appears twice")
         seen.add((sid, session))
         contrast = (row.get("contrast") or "t1").strip().lower()
-        if contrast not in ("t1", "ct", "fat"):
-            raise InputError(path, f"line {n}: contrast must be t1, ct or fat, got {contrast!r}")
+        if contrast not in ("auto", "t1", "ct", "fat", "t2fs"):
+            raise InputError(path, f"line {n}: contrast must be auto, t1, t2fs, ct or fat, got "
+                                   f"{contrast!r}")
         scan = (row.get("scan") or "").strip()
         if not scan:
             raise InputError(path, f"line {n}: no scan path")

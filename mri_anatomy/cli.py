@@ -68,8 +68,9 @@ def _key_value(text):
 def _chain_options(p, *, contrasts):
     """The options every command that runs the chain shares."""
     p.add_argument("--contrast", choices=contrasts,
-                   help="the scan's contrast: t1 (fat-bright MRI, the default), dixon (with "
-                        "--water), ct, or fat (a fat-only image)")
+                   help="the scan's contrast: t1 (fat-bright MRI), t2fs (fat-suppressed T2), "
+                        "dixon (with --water), ct, or fat (a fat-only image); default: "
+                        "recognised from the image (dixon with --water)")
     p.add_argument("--water", help="the Dixon water image (the scan is the fat image)")
     p.add_argument("--volume", type=int, help="for a 4-D scan, the volume to use")
     p.add_argument("--config", help="YAML with any of the sections segment:, forest:, "
@@ -128,7 +129,7 @@ def _parser() -> argparse.ArgumentParser:
     fm.add_argument("scan", help="NIfTI, NRRD, MetaImage or DICOM folder (for Dixon: the fat "
                                  "image)")
     fm.add_argument("--out", required=True, help="output folder")
-    _chain_options(fm, contrasts=["t1", "dixon", "ct", "fat", "t2fs"])
+    _chain_options(fm, contrasts=["auto", "t1", "dixon", "ct", "fat", "t2fs"])
     fm.add_argument("--skin-mm", type=float, help="skin thickness (default 2)")
     fm.add_argument("--no-bias-correction", dest="bias_correction", action="store_const",
                     const=False, help="skip N4 bias-field correction (MRI)")
@@ -147,7 +148,7 @@ def _parser() -> argparse.ArgumentParser:
     tr.add_argument("--fatmap", help="the target's fat map (.npz) on this reference (a mesh "
                                      "target needs one; a scan's is measured)")
     tr.add_argument("--out", required=True, help="output folder")
-    _chain_options(tr, contrasts=["t1", "dixon", "ct", "fat", "t2fs"])
+    _chain_options(tr, contrasts=["auto", "t1", "dixon", "ct", "fat", "t2fs"])
     tr.add_argument("--mesh-step", type=float, default=2.0,
                     help="grid step (mm) of the built-in reference's structure meshes")
 
@@ -204,7 +205,11 @@ def _params(args) -> PipelineParams:
     """The run's parameters: ``--config`` (every section optional), then the options."""
     params = PipelineParams.from_file(args.config) if args.config else PipelineParams()
     changes: dict[str, dict] = {}
-    for section, key, value in (("segment", "contrast", getattr(args, "contrast", None)),
+    contrast = getattr(args, "contrast", None)
+    if contrast is None and getattr(args, "water", None) and \
+            params.segment.contrast == "auto":
+        contrast = "dixon"                # a water image says so
+    for section, key, value in (("segment", "contrast", contrast),
                                 ("segment", "skin_mm", getattr(args, "skin_mm", None)),
                                 ("segment", "bias_correction",
                                  getattr(args, "bias_correction", None)),
@@ -257,6 +262,7 @@ def _fatmap(args, argv) -> int:
               f"{result.timings['forest_s']:.1f} s)")
     else:
         print("no subcutaneous fat found")
+    _say_placement(result, args.scan)
     if result.registration is not None:
         d = result.diagnostics["registration"]
         print(f"registered {result.reference} ({d['init']} start): mean distance "
@@ -264,6 +270,17 @@ def _fatmap(args, argv) -> int:
               f"skin; fat map {result.fatmap}")
     print(f"wrote {args.out}")
     return 0
+
+
+def _say_placement(result, source) -> None:
+    """The placement on stdout, what it warns of on stderr."""
+    placed = result.diagnostics.get("placement")
+    if placed:
+        print(f"placed {result.reference} from the image: its height {placed['height_mm']:.0f} "
+              f"mm at the scan's centre (confidence {placed['confidence']:.2f}, runner-up "
+              f"{placed['runner_up_height_mm']:.0f} mm; {placed['seconds']:.1f} s)")
+    for note in result.diagnostics.get("notes", []):
+        print(f"{source}: warning: {note}", file=sys.stderr)
 
 
 def _transfer(args, argv) -> int:
@@ -296,6 +313,7 @@ def _transfer(args, argv) -> int:
                  transfer=True, source=args.target)
     for note in result.diagnostics.get("target_repairs", []):
         print(f"{args.target}: {note}", file=sys.stderr)
+    _say_placement(result, args.target)
     save_result(result, args.out, figures=result_figures(result, title=str(args.target)),
                 inputs=inputs, command=["mri-anatomy", *argv])
     fold = result.diagnostics["transfer"]["foldovers"]

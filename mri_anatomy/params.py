@@ -1,7 +1,7 @@
 """Every parameter of a run: one frozen dataclass per stage, gathered in :class:`PipelineParams`.
 
-The sections of a config file are its fields (``segment:``, ``forest:``, ``register:``,
-``fatmap:``, ``transfer:``); every command that runs the chain (``fatmap``, ``transfer``,
+The sections of a config file are its fields (``segment:``, ``forest:``, ``place:``,
+``register:``, ``fatmap:``, ``transfer:``); every command that runs the chain (``fatmap``, ``transfer``,
 ``batch``) reads the same sections with the same strict loader (:mod:`mri_anatomy.config`).
 A field left ``None`` is decided from the scan by :func:`mri_anatomy.pipeline.resolve_params`
 (the interpolation grid, the registration's control spacing, the transfer's skin thickness,
@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 from .config import from_mapping, load_params, to_plain
 from .fatmap import FatmapParams
+from .placement import PlaceParams
 from .register import RegisterParams
 from .segment import SegmentParams
 from .thickness import ForestParams
@@ -32,9 +33,11 @@ class PipelineParams:
     Parameters
     ----------
     segment : SegmentParams
-        Skin and fat segmentation (its ``contrast``: t1, dixon, ct, fat).
+        Skin and fat segmentation (its ``contrast``: t1, dixon, ct, fat, t2fs).
     forest : ForestParams
         The forest of shortest paths and the thickness it gives.
+    place : PlaceParams
+        Where the reference lies on a partial scan, from the scan's content.
     register : RegisterParams
         The reference skin's registration onto the subject's.
     fatmap : FatmapParams
@@ -45,6 +48,7 @@ class PipelineParams:
 
     segment: SegmentParams = field(default_factory=SegmentParams)
     forest: ForestParams = field(default_factory=ForestParams)
+    place: PlaceParams = field(default_factory=PlaceParams)
     register: RegisterParams = field(default_factory=RegisterParams)
     fatmap: FatmapParams = field(default_factory=FatmapParams)
     transfer: TransferParams = field(default_factory=TransferParams)

@@ -5,9 +5,10 @@ the scan is decided.
 
 1. segmentation (:mod:`.segment`) -> the forest of shortest paths and the thickness under every
    skin voxel (:mod:`.thickness`) -> its summary by body region;
-2. with a reference: the subject's skin surface -> the reference skin registered onto it
-   (:mod:`.register`) -> the thickness baked into the reference's (u,v) texture
-   (:mod:`.fatmap`);
+2. with a reference: the subject's skin surface -> for a scan of part of the body, the
+   reference placed on it from the scan's content (:mod:`.placement`) -> the reference skin
+   registered onto it from there (:mod:`.register`) -> the thickness baked into the
+   reference's (u,v) texture (:mod:`.fatmap`);
 3. when a transfer is asked for: erosion, harmonic fields, bone fits, warp (:mod:`.transfer`),
    and the transferred structures voxelised on the scan's grid.
 
@@ -35,12 +36,14 @@ from .fatmap import FatMap, bake_fatmap
 from .io import total_memory_bytes
 from .mesh_ops import mask_surface, skin_surface
 from .params import PipelineParams
+from .placement import place_reference
 from .reference import get_reference
 from .register import CONTROL_SPACING_MM, correspondence, register_skin
 from .result import FatEditResult, PipelineResult, SkinVoxels
 from .segment import segment
 from .surface import Surface
 from .thickness import thickness_forest, thickness_summary
+from .tissue_classes import INNER_BODY
 from .transfer import GRID_MM, anatomy_labels, transfer_checks
 from .transfer import transfer as transfer_anatomy
 from .volume import Volume
@@ -133,7 +136,9 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
         Every stage's parameters; fields left ``None`` are decided from the scan
         (:func:`resolve_params`), and the result records them decided.
     contrast : str, optional
-        Shorthand for ``params.segment.contrast`` (t1, dixon, ct, fat).
+        Shorthand for ``params.segment.contrast`` (auto, t1, dixon, ct, fat, t2fs); ``auto``
+        (the default) recognises it from the image, and a contrast given that the image
+        contradicts is noted in ``diagnostics["notes"]``.
     fatmap : FatMap, optional
         The target's fat map on ``reference`` (a skin mesh target's; for a scan, used instead
         of the one measured).
@@ -176,7 +181,11 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
         scan = target if isinstance(target, Volume) else target["fat"]
         check_fatmap_memory(scan.shape, source)
         resolved = resolve_params(params, spacing=scan.spacing)
+        resolved, told = _contrast(target, resolved)
         parts, diagnostics = _fatmap(target, resolved, reference, fatmap, timings)
+        diagnostics["contrast"] = told
+        if told.get("note"):
+            diagnostics.setdefault("notes", []).insert(0, told["note"])
         skin = parts.get("subject_skin")
     if reference is None:
         return PipelineResult(resolved, params, scan=scan, timings=timings, **parts)
@@ -206,6 +215,27 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
                           timings=timings, scan=scan, **parts)
 
 
+def _contrast(image, params: PipelineParams) -> tuple[PipelineParams, dict]:
+    """The segmentation's contrast decided (``auto``: recognised from the image), and what
+    the image says of it: a note when an explicit contrast is not what the image looks like
+    (a CT read as MRI, a fat-suppressed image read as T1)."""
+    from .segment import recognise_contrast
+
+    given = params.segment.contrast
+    seen, evidence = recognise_contrast(image)
+    told = {"used": seen if given == "auto" else given, "recognised": seen,
+            "evidence": evidence, "given": given}
+    if given == "auto":
+        params = dataclasses.replace(params, segment=dataclasses.replace(params.segment,
+                                                                         contrast=seen))
+    elif given != seen and not (given == "fat" and seen == "t1") and \
+            "reason" not in evidence:
+        told["note"] = (f"--contrast {given} was given, but the image looks like {seen} "
+                        f"({', '.join(f'{k} {v}' for k, v in evidence.items())}); the fat "
+                        f"map may be wrong (leave --contrast out to have it recognised)")
+    return params, told
+
+
 def _fatmap(image, params: PipelineParams, reference: ReferenceAnatomy | None,
             given: FatMap | None, timings: dict) -> tuple[dict, dict]:
     """The fat-map stage of a scan: its parts of the result, and diagnostics."""
@@ -223,7 +253,10 @@ def _fatmap(image, params: PipelineParams, reference: ReferenceAnatomy | None,
     if reference is None:
         return parts, {}
     skin = mask_surface(labels.data > 0, labels.affine)
-    registration = register_skin(reference, skin, params.register)
+    placement = _placement(image, labels, skin, reference, params)
+    t_place = time.perf_counter()
+    registration = register_skin(reference, skin, params.register,
+                                 initial=None if placement is None else placement.transform)
     t3 = time.perf_counter()
     corr = correspondence(registration, forest.skin_points_ras())
     if given is None:
@@ -233,10 +266,40 @@ def _fatmap(image, params: PipelineParams, reference: ReferenceAnatomy | None,
                             provenance={"atlas": atlas, "reference": reference.name,
                                         "reference_provenance": dict(reference.provenance)})
     t4 = time.perf_counter()
-    timings.update(register_s=round(t3 - t2, 3), bake_s=round(t4 - t3, 3))
-    parts.update(subject_skin=skin, registration=registration, fatmap=given,
-                 skin_voxels=dataclasses.replace(voxels, uv=corr.uv))
-    return parts, {"fatmap": given.stats()}
+    timings.update(place_s=round(t_place - t2, 3), register_s=round(t3 - t_place, 3),
+                   bake_s=round(t4 - t3, 3))
+    parts.update(subject_skin=skin, placement=placement, registration=registration,
+                 fatmap=given, skin_voxels=dataclasses.replace(voxels, uv=corr.uv))
+    diagnostics = {"fatmap": given.stats()}
+    if placement is not None:
+        diagnostics["placement"] = placement.to_dict()
+        if placement.ambiguous:
+            diagnostics.setdefault("notes", []).append(
+                f"the placement along the body is ambiguous (confidence "
+                f"{placement.confidence:.2f}: {placement.height_mm:.0f} mm, runner-up "
+                f"{placement.runner_up_height_mm:.0f} mm of the reference's height); check "
+                f"placement.png, or give register: init: landmarks")
+    return parts, diagnostics
+
+
+def _placement(image, labels, skin: Surface, reference: ReferenceAnatomy,
+               params: PipelineParams):
+    """The reference placed from the scan's content (:func:`.placement.place_reference`)
+    when ``place.method`` is ``image``, or ``auto`` with ``register.init: auto`` and a scan
+    whose body covers less than ``place.partial`` of the reference's height; else None."""
+    place = params.place
+    if place.method == "skin" or (place.method == "auto" and params.register.init != "auto"):
+        return None
+    if place.method == "auto":
+        height = np.ptp(reference.skin.points_ras_mm[:, 2])
+        if np.ptp(skin.points_ras_mm[:, 2]) >= place.partial * height:
+            return None
+    contrast = params.segment.contrast
+    scan = image
+    if isinstance(image, Mapping):          # Dixon: the fat image
+        scan, contrast = image["fat"], "fat"
+    return place_reference(reference, scan, contrast, body=labels.data > 0,
+                           inner=labels.data == INNER_BODY, params=place)
 
 
 def fat_edit(target: PipelineResult | Surface, params: EditorParams, *,

@@ -92,7 +92,7 @@ def reference_classes(reference: ReferenceAnatomy, affine: NDArray, shape, *,
     mm, ``shape``).
 
     Inside the skin: the structures (bones last: they win where meshes overlap), ``skin`` the
-    outer ``skin_mm``, ``fat`` between the skin and the skin eroded by ``fatmap`` (its
+    outer ``skin_mm`` (at least the outermost voxels), ``fat`` between the skin and the skin eroded by ``fatmap`` (its
     thickness at the closest skin point's (u,v)) or, without one, the space no structure
     fills within ``fat_mm`` of the skin; ``lung`` where the reference has lungs or, when it has
     none (BodyParts3D), the space no structure fills inside the rib cage above the diaphragm;
@@ -134,7 +134,8 @@ def reference_classes(reference: ReferenceAnatomy, affine: NDArray, shape, *,
         out[fat & ~(filled & (out == CLASS_ID["bone"]))] = CLASS_ID["fat"]
     else:
         out[body & ~filled & (depth <= fat_mm)] = CLASS_ID["fat"]
-    out[body & (depth <= skin_mm)] = CLASS_ID["skin"]
+    # the skin: its outer skin_mm, at least the outermost voxels (a coarse grid's)
+    out[body & (depth <= max(skin_mm, float(spacing.min())))] = CLASS_ID["skin"]
     return out
 
 
@@ -268,6 +269,8 @@ class Placement:
     candidates : (N, 3) array
         Coarse heights, best scale's score at each, and that scale: for a figure.
     seconds : float
+    reference : ReferenceAnatomy
+        The reference placed (in memory only, for the figure).
     """
 
     transform: NDArray[np.float64]
@@ -280,6 +283,7 @@ class Placement:
     contrast: str
     candidates: NDArray[np.float64] = field(repr=False, default_factory=lambda: np.zeros((0, 3)))
     seconds: float = 0.0
+    reference: ReferenceAnatomy | None = field(repr=False, default=None, compare=False)
 
     def to_dict(self) -> dict:
         return {"transform": np.asarray(self.transform).tolist(), "height_mm": self.height_mm,
@@ -497,7 +501,7 @@ def place_reference(reference: ReferenceAnatomy, scan: Volume, contrast: str, *,
                                   np.asarray(params.scales)[np.argmax(table, 1)]])
     return Placement(best[1], float(best[2]), float(best[0]), float(coarse_h[runner_i]),
                      float(per_h[runner_i]), conf, bool(conf < params.ambiguous), contrast,
-                     candidates, time.perf_counter() - t0)
+                     candidates, time.perf_counter() - t0, reference)
 
 
 def _refine(score, h0, s0, step):

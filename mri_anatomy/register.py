@@ -38,6 +38,8 @@ __all__ = ["Correspondence", "RegisterParams", "SkinDeformation", "SkinRegistrat
            "correspondence", "initial_alignment", "register_skin"]
 
 INIT_METHODS = ("auto", "moments", "search", "identity", "transform", "landmarks")
+#: the initial method recorded when :func:`register_skin` is given a placement's transform
+IMAGE_INIT = "image"
 
 
 @dataclass(frozen=True)
@@ -491,8 +493,8 @@ class SkinRegistration:
                 f"reference, {d['seconds']:.1f} s)")
 
 
-def register_skin(reference, subject: Surface, params: RegisterParams | None = None
-                  ) -> SkinRegistration:
+def register_skin(reference, subject: Surface, params: RegisterParams | None = None, *,
+                  initial: NDArray | None = None) -> SkinRegistration:
     """Deform a reference skin onto a subject's skin.
 
     Parameters
@@ -503,6 +505,10 @@ def register_skin(reference, subject: Surface, params: RegisterParams | None = N
         The subject's skin in RAS mm (e.g. :func:`mri_anatomy.mesh_ops.mask_surface` of a
         segmentation's body); open where a field of view cuts it.
     params : RegisterParams
+    initial : (4, 4) array, optional
+        The initial alignment (reference RAS -> subject RAS), e.g. a placement from the
+        scan's content (:func:`mri_anatomy.placement.place_reference`): used instead of
+        ``params.init`` and recorded as ``image``; the axis is held (``hold_axis``).
     """
     params = params or RegisterParams()
     t0 = time.perf_counter()
@@ -512,7 +518,10 @@ def register_skin(reference, subject: Surface, params: RegisterParams | None = N
     ctrl = _grid_subsample(skin.points_ras_mm, params.controls_mm)
     x0 = skin.points_ras_mm[ctrl]
     n0 = skin.vertex_normals()[ctrl]
-    init, method = initial_alignment(skin, subject, params, superior=superior)
+    if initial is not None:
+        init, method = np.asarray(initial, float), IMAGE_INIT
+    else:
+        init, method = initial_alignment(skin, subject, params, superior=superior)
     # only the reference near the subject takes part (the rest follows its nearest cluster)
     lo, hi = subject.bounds_ras_mm
     margin = 0.5 * max(params.radii_mm) + params.max_distance_mm

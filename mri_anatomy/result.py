@@ -27,6 +27,7 @@ from .volume import LabelVolume, Volume
 
 if TYPE_CHECKING:  # the stages' own objects, carried along, never read by io
     from .fat_editor import EditorParams, FatWeights
+    from .placement import Placement
     from .register import SkinRegistration
     from .thickness import ThicknessForest
     from .transfer import TransferResult
@@ -105,10 +106,11 @@ class PipelineResult:
         Seconds per stage.
     scan : Volume or None
         The image the fat map was measured on (in memory only: not written, not read back).
-    forest, registration, transfer
+    forest, placement, registration, transfer
         The stages' own results (:class:`~.thickness.ThicknessForest`,
-        :class:`~.register.SkinRegistration`, :class:`~.transfer.TransferResult`); ``None``
-        when read from a folder.
+        :class:`~.placement.Placement`, :class:`~.register.SkinRegistration`,
+        :class:`~.transfer.TransferResult`); ``None`` when read from a folder (the
+        placement's figures are in ``diagnostics["placement"]``).
     folder : Path or None
         The folder it was read from.
     provenance : dict
@@ -133,6 +135,7 @@ class PipelineResult:
     timings: Mapping = field(default_factory=dict)
     scan: Volume | None = None
     forest: ThicknessForest | None = None
+    placement: Placement | None = None
     registration: SkinRegistration | None = None
     transfer: TransferResult | None = None
     folder: Path | None = None

@@ -36,9 +36,9 @@ from .thickness import reachable_fat
 from .tissue_classes import INNER_BODY, MUSCLE, SKIN, SUBCUTANEOUS_FAT, TISSUE_LABELS
 from .volume import LabelVolume, Volume
 
-__all__ = ["SegmentParams", "body_mask", "segment", "skin_shell"]
+__all__ = ["SegmentParams", "body_mask", "recognise_contrast", "segment", "skin_shell"]
 
-CONTRASTS = ("t1", "dixon", "ct", "fat", "t2fs")
+CONTRASTS = ("auto", "t1", "dixon", "ct", "fat", "t2fs")
 
 
 @dataclass(frozen=True)
@@ -47,8 +47,9 @@ class SegmentParams:
 
     Parameters
     ----------
-    contrast : {"t1", "dixon", "ct", "fat", "t2fs"}
-        ``fat`` is a fat-only image (a Dixon fat image on its own, a fat-selective sequence):
+    contrast : {"auto", "t1", "dixon", "ct", "fat", "t2fs"}
+        ``auto``: recognised from the image (:func:`recognise_contrast`; ``dixon`` for a fat
+        and water pair). ``fat`` is a fat-only image (a Dixon fat image on its own, a fat-selective sequence):
         muscle and skin read almost as dark as air there, so the skin is the dark tissue
         between the body's edge and the fat, up to ``dermis_mm`` deep. ``t2fs`` is a
         fat-suppressed T2 (T2-SPIR, STIR): fat reads dark, darker than muscle, and the skin
@@ -76,7 +77,7 @@ class SegmentParams:
         CT thresholds (Hounsfield units).
     """
 
-    contrast: str = "t1"
+    contrast: str = "auto"
     bias_correction: bool = True
     skin_mm: float = 2.0
     min_part_ml: float = 15.0
@@ -631,6 +632,41 @@ def _segment_ct(ct: Volume, params: SegmentParams) -> np.ndarray:
     return _assemble(body, skin, fat, soft, ct.affine, params)
 
 
+def recognise_contrast(image: Volume | Mapping[str, Volume]) -> tuple[str, dict]:
+    """The contrast of a scan, from the image: ``dixon`` for a fat and water pair; ``ct``
+    when a share of it reads below -500 (air in Hounsfield units: MR magnitudes are not
+    negative); else MRI, ``t1`` when the layer under the skin (3-12 mm deep: subcutaneous
+    fat) ranks in the upper half of the body's intensities, ``t2fs`` (fat-suppressed) when in
+    the lower half. Returns the contrast and the evidence (for the record)."""
+    if isinstance(image, Mapping):
+        return "dixon", {"images": sorted(image)}
+    data = np.asarray(image.data, np.float32)
+    if data.ndim > 3:
+        data = data[..., 0]
+    step = tuple(max(1, n // 96) for n in data.shape)
+    sub = data[tuple(slice(None, None, s) for s in step)]
+    finite = sub[np.isfinite(sub)]
+    p1, p99 = (float(v) for v in np.percentile(finite, [1, 99])) if finite.size else (0, 0)
+    air = float(np.mean(finite < -500.0)) if finite.size else 0.0
+    if air > 0.01 and p1 < -500.0:
+        return "ct", {"share_below_-500": round(air, 3), "p1": p1, "p99": p99}
+    from skimage.filters import threshold_otsu
+
+    logs = np.log1p(np.maximum(np.nan_to_num(sub), 0))
+    t_body = float(np.expm1(threshold_otsu(logs))) if np.ptp(logs) > 0 else 0.0
+    body = ndimage.binary_fill_holes(ndimage.binary_opening(sub > t_body, iterations=1))
+    spacing = np.asarray(image.spacing, float) * np.asarray(step)
+    depth = ndimage.distance_transform_edt(np.pad(body, 1), sampling=spacing)[1:-1, 1:-1, 1:-1]
+    shell = body & (depth >= 3.0) & (depth <= 12.0)
+    tissue = np.sort(sub[body & (depth > 3.0)])
+    if shell.sum() < 50 or tissue.size < 200:
+        return "t1", {"reason": "too little body to tell; T1 assumed"}
+    # where the layer under the skin ranks among the body's intensities: fat is the
+    # brightest tissue of a T1, the darkest of a fat-suppressed image
+    rank = float(np.searchsorted(tissue, np.median(sub[shell])) / tissue.size)
+    return ("t1" if rank >= 0.5 else "t2fs"), {"under_skin_rank": round(rank, 3)}
+
+
 def segment(image: Volume | Mapping[str, Volume], *,
             params: SegmentParams = SegmentParams()) -> LabelVolume:
     """Tissue labels (background, skin, subcutaneous fat, inner body, muscle) of a scan.
@@ -646,6 +682,10 @@ def segment(image: Volume | Mapping[str, Volume], *,
     LabelVolume
         On the image's grid, ids and names of :data:`TISSUE_LABELS`.
     """
+    if params.contrast == "auto":
+        from dataclasses import replace
+
+        params = replace(params, contrast=recognise_contrast(image)[0])
     if params.contrast == "dixon":
         if not isinstance(image, Mapping) or not {"fat", "water"} <= set(image):
             raise ValueError("Dixon segmentation needs a mapping with 'fat' and 'water' images")

@@ -41,7 +41,9 @@ def figure_png(fig, *, dpi: int = 90) -> bytes:
 
 def result_figures(result: PipelineResult, *, title: str | None = None) -> dict[str, bytes]:
     """The pictures of a result: ``fatmap_slices.png`` (the scan with its fat coloured by
-    thickness), ``fatmap.png`` (the (u,v) map) and ``transfer_slices.png`` (the transferred
+    thickness), ``fatmap.png`` (the (u,v) map), ``placement.png`` (the placed reference's
+    classes on the scan, the reference drawn in its contrast, the score along the height)
+    and ``transfer_slices.png`` (the transferred
     structures, the registered and the eroded skin on the scan), those the result has;
     ``title`` names the subject (a file, a subject id)."""
     out = {}
@@ -54,6 +56,13 @@ def result_figures(result: PipelineResult, *, title: str | None = None) -> dict[
         out["fatmap.png"] = figure_png(plot_fatmap(
             result.fatmap, title=f"fat thickness{of} on {result.reference}'s (u,v) (dimmed: "
                                  f"filled in, not measured)"), dpi=100)
+    if scan is not None and result.placement is not None and \
+            result.placement.reference is not None:
+        from .placement import plot_placement
+
+        out["placement.png"] = figure_png(plot_placement(
+            scan, result.placement.reference, result.placement,
+            title=f"placement of {result.reference}{' on ' + title if title else ''}"), dpi=70)
     if scan is not None and result.anatomy is not None:
         out["transfer_slices.png"] = figure_png(plot_transfer(
             scan, result.anatomy.structures, registered_skin=result.registered_skin,

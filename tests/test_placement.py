@@ -1,0 +1,176 @@
+"""Placement of the reference on a partial scan from the scan's content: the reference drawn as
+an image, the contrast recognised, and the height along the body found on phantom bands (of
+bodies unlike the reference's own) and on the real scans of ../shared/data."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import mri_anatomy as ma
+from mri_anatomy.affines import apply_affine
+from mri_anatomy.phantom import PhantomParams, ScanParams, make_subject
+from mri_anatomy.placement import (CLASS_ID, INTENSITY_MODELS, PlaceParams, place_reference,
+                                   reference_classes, render_reference)
+from mri_anatomy.reference import phantom_reference
+from mri_anatomy.segment import SegmentParams, recognise_contrast, segment
+from mri_anatomy.tissue_classes import INNER_BODY
+
+from .conftest import data_path
+
+
+@pytest.fixture(scope="module")
+def reference():
+    return phantom_reference(step_mm=4.0)
+
+
+def test_the_reference_drawn_has_its_classes_and_each_contrasts_intensities(reference):
+    lo, hi = reference.skin.bounds_ras_mm
+    affine = np.diag([6.0, 6.0, 6.0, 1.0])
+    affine[:3, 3] = lo
+    shape = tuple(int(n) for n in np.ceil((hi - lo) / 6.0) + 1)
+    classes = reference_classes(reference, affine, shape)
+    present = set(np.unique(classes))
+    for name in ("air", "skin", "fat", "muscle", "bone", "lung", "liver", "kidney"):
+        assert CLASS_ID[name] in present, name
+    grid = ma.Volume(np.zeros(shape, np.float32), affine)
+    for contrast, fat_brighter_than_muscle in (("t1", True), ("t2fs", False), ("ct", False)):
+        image = render_reference(reference, grid, contrast, classes=classes)
+        model = INTENSITY_MODELS[contrast]
+        fat = np.median(image.data[classes == CLASS_ID["fat"]])
+        muscle = np.median(image.data[classes == CLASS_ID["muscle"]])
+        assert (fat > muscle) == fat_brighter_than_muscle, contrast
+        assert abs(np.median(image.data[classes == CLASS_ID["bone"]]) - model["bone"]) < \
+            0.5 * abs(model["bone"] - model["soft"]) + 1e-6
+
+
+@pytest.mark.parametrize("contrast", ["t1", "t2fs", "ct", "dixon"])
+def test_the_contrast_is_recognised_from_the_image(contrast):
+    subject = make_subject(PhantomParams.preset("gynoid", arms=False),
+                           ScanParams(contrast=contrast, shape=(96, 72, 16), region="abdomen",
+                                      noise=0.02, bias=0.2 if contrast != "ct" else 0.0,
+                                      seed=2))
+    image = subject.images if contrast == "dixon" else subject.image
+    assert recognise_contrast(image)[0] == contrast
+
+
+def _axial_errors(reference, subject, transform):
+    """Along the superior axis: the placed reference structure's centroid minus the subject's
+    own, for the bones and organs the subject's field of view holds whole (mm)."""
+    labels = subject.labels
+    k_axis = int(np.argmax(np.abs(labels.affine[2, :3])))
+    out = {}
+    for i, name in labels.names.items():
+        if i == 0 or name not in {s.name for s in reference.structures}:
+            continue
+        s = reference.structure(name)
+        if s.tissue_class not in ("bone", "organ"):
+            continue
+        ijk = np.argwhere(labels.data == i)
+        if len(ijk) < 30 or ijk[:, k_axis].min() == 0 or \
+                ijk[:, k_axis].max() == labels.shape[k_axis] - 1:
+            continue                    # cut by the field of view: its centroid is not its own
+        true = apply_affine(labels.affine, ijk).mean(0)[2]
+        placed = apply_affine(transform, s.mesh.points_ras_mm).mean(0)[2]
+        out[name] = float(placed - true)
+    return out
+
+
+BANDS = [("android", "abdomen", "t1", 0.0), ("gynoid", "pelvis", "ct", 6.0),
+         ("android", "thorax", "t2fs", -5.0), ("gynoid", "abdomen", "dixon", 0.0)]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("preset, region, contrast, tilt", BANDS)
+def test_a_phantom_band_is_placed_at_its_height(reference, preset, region, contrast, tilt):
+    """Bodies unlike the lean reference (another preset), tilted in the scanner: the placed
+    reference's bones and organs lie within 10 mm of the subject's along the body axis
+    (median), none beyond 25 mm."""
+    body = dataclasses.replace(PhantomParams.preset(preset, arms=False),
+                               rotation_deg=(tilt, 0.0, 0.5 * tilt), shift_mm=(12.0, -8.0, 20.0))
+    subject = make_subject(body, ScanParams(contrast=contrast, shape=(100, 76, 36),
+                                            region=region, noise=0.02,
+                                            bias=0.2 if contrast != "ct" else 0.0, seed=4))
+    image = subject.images if contrast == "dixon" else subject.image
+    labels = segment(image, params=SegmentParams(contrast=contrast))
+    scan = subject.images["fat"] if contrast == "dixon" else subject.image
+    placement = place_reference(reference, scan, contrast, body=labels.data > 0,
+                                inner=labels.data == INNER_BODY)
+    errors = _axial_errors(reference, subject, placement.transform)
+    assert len(errors) >= 3, errors
+    assert abs(np.median(list(errors.values()))) <= 10.0, errors
+    assert max(abs(e) for e in errors.values()) <= 25.0, errors
+
+
+def test_bad_place_parameters_are_refused():
+    with pytest.raises(ValueError, match="method"):
+        PlaceParams(method="landmarks")
+    with pytest.raises(ValueError, match="similarity"):
+        PlaceParams(similarity="mse")
+    with pytest.raises(ValueError, match="scales"):
+        PlaceParams(scales=(1.0, -1.0))
+
+
+# --------------------------------------------------------------------------------------------
+# real scans
+# --------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def bodyparts3d():
+    from pathlib import Path
+
+    data_path("reference", "bodyparts3d")
+    return ma.load_reference(Path(__file__).parents[1] / "sample_configs" /
+                             "reference_bodyparts3d.yaml")
+
+
+def _placed_offsets(reference, scan_path, labels_path, pairs, names=None):
+    scan = ma.load_volume(scan_path)
+    truth = ma.load_labels(labels_path, names=names)
+    contrast = recognise_contrast(scan)[0]
+    seg = segment(scan, params=SegmentParams(contrast=contrast))
+    placement = place_reference(reference, scan, contrast, body=seg.data > 0,
+                                inner=seg.data == INNER_BODY)
+    by_name = {n: i for i, n in truth.names.items()}
+    out = {}
+    for structure, label in pairs.items():
+        ids = [by_name[x] if isinstance(x, str) else x for x in label]
+        mask = np.isin(truth.data, ids)
+        placed = apply_affine(placement.transform,
+                              reference.structure(structure).mesh.points_ras_mm).mean(0)
+        out[structure] = float(placed[2] - apply_affine(truth.affine,
+                                                        np.argwhere(mask)).mean(0)[2])
+    return contrast, placement, out
+
+
+@pytest.mark.slow
+def test_the_ct_torso_is_placed_by_its_vertebrae(bodyparts3d):
+    """The CT torso (lower thorax to pelvis): the lumbar vertebrae and the sacrum of the placed
+    reference within 20 mm of their TotalSegmentator labels along the axis (measured: -18 mm
+    and -7 mm; the skin alone: 40 mm and more)."""
+    import json
+
+    folder = data_path("scans", "ct_torso")
+    names = json.loads(data_path("scans", "totalseg_class_maps.json").read_text())["total"]
+    contrast, placement, offsets = _placed_offsets(
+        bodyparts3d, folder / "ct.nii.gz", folder / "seg_total_fast_multilabel.nii.gz",
+        {"bone_vert_lumbar": [f"vertebrae_L{i}" for i in range(1, 6)],
+         "bone_sacrum": ["sacrum"]}, names={int(i): n for i, n in names.items()})
+    assert contrast == "ct"
+    assert all(abs(v) <= 20.0 for v in offsets.values()), offsets
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["case_01", "case_10", "case_20"])
+def test_a_chaos_mri_is_placed_by_its_organs(bodyparts3d, case):
+    """Fat-suppressed T2 of the upper abdomen (manual labels): recognised as t2fs, and the
+    placed reference's liver and kidneys within 30 mm of the labels' along the axis (the
+    organs' own heights vary by about that between people); the skin alone put them 47-143
+    mm off."""
+    folder = data_path("scans", "mr_abdomen_chaos")
+    contrast, placement, offsets = _placed_offsets(
+        bodyparts3d, folder / f"{case}_t2spir.nii.gz", folder / f"{case}_labels.nii.gz",
+        {"organ_liver": [1], "organ_kidney_R": [2], "organ_kidney_L": [3]})
+    assert contrast == "t2fs"
+    assert abs(np.median(list(offsets.values()))) <= 30.0, offsets
