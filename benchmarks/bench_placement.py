@@ -1,0 +1,161 @@
+"""Placement from the scan's content, against the skin-only search, in one table.
+
+    python benchmarks/bench_placement.py                     # 12 phantom bands + real scans
+    python benchmarks/bench_placement.py --bands 40 --no-real
+
+Phantom bands: random regions (thorax, abdomen, pelvis, thighs), heights 6-30 cm, contrasts
+(t1, dixon, ct, t2fs), presets (android, gynoid, athletic, obese) moved and tilted in the
+scanner, placed on the built-in lean reference; the error along the body axis is the median,
+over the bones and organs the band holds whole, of the placed reference structure's centroid
+minus the subject's own. Real scans: the BodyParts3D reference on the CT torso (lumbar
+vertebrae, sacrum) and the ten CHAOS MRI (liver, kidneys, spleen). Printed per case: the error
+of the image placement and of the skin-only search (``register.init: search``), the
+placement's confidence and seconds; then the share within 10 mm and the median. Asserts
+nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+REGIONS = ("thorax", "abdomen", "pelvis", "thighs")
+CONTRASTS = ("t1", "dixon", "ct", "t2fs")
+
+
+def _axial_error(reference, labels, transform, pairs=None):
+    """Median over structures of (placed - true) centroid along the superior axis (mm)."""
+    from mri_anatomy.affines import apply_affine
+
+    k_axis = int(np.argmax(np.abs(labels.affine[2, :3])))
+    names = {s.name for s in reference.structures}
+    by_name = {n: i for i, n in labels.names.items()}
+    pairs = pairs or {n: [i] for i, n in labels.names.items() if n in names and i}
+    errors = []
+    for name, ids in pairs.items():
+        s = reference.structure(name)
+        if s.tissue_class not in ("bone", "organ"):
+            continue
+        ids = [by_name.get(x, -1) if isinstance(x, str) else x for x in ids]
+        ijk = np.argwhere(np.isin(labels.data, ids))
+        if len(ijk) < 30:
+            continue
+        if pairs is not None and len(ids) == 1 and (
+                ijk[:, k_axis].min() == 0 or ijk[:, k_axis].max() == labels.shape[k_axis] - 1):
+            continue
+        true = apply_affine(labels.affine, ijk).mean(0)[2]
+        errors.append(apply_affine(transform, s.mesh.points_ras_mm).mean(0)[2] - true)
+    return float(np.median(errors)) if errors else float("nan")
+
+
+def _place_both(reference, image, scan, contrast):
+    from mri_anatomy.mesh_ops import mask_surface
+    from mri_anatomy.placement import place_reference
+    from mri_anatomy.register import RegisterParams, initial_alignment
+    from mri_anatomy.segment import SegmentParams, segment
+    from mri_anatomy.tissue_classes import INNER_BODY
+
+    labels = segment(image, params=SegmentParams(contrast=contrast))
+    t0 = time.perf_counter()
+    placement = place_reference(reference, scan, contrast, body=labels.data > 0,
+                                inner=labels.data == INNER_BODY)
+    seconds = time.perf_counter() - t0
+    skin = mask_surface(labels.data > 0, labels.affine)
+    search, _ = initial_alignment(reference.skin, skin, RegisterParams(init="search"),
+                                  superior=np.array([0.0, 0.0, 1.0]))
+    return placement, search, seconds
+
+
+def main(argv=None):
+    import mri_anatomy as ma
+    from mri_anatomy.phantom import PhantomParams, ScanParams, make_subject
+    from mri_anatomy.reference import phantom_reference
+
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--bands", type=int, default=12)
+    parser.add_argument("--no-real", action="store_true")
+    parser.add_argument("--json")
+    args = parser.parse_args(argv)
+    rows = []
+    rng = np.random.default_rng(16)
+    reference = phantom_reference(step_mm=4.0)
+    # bodies unlike the lean reference (the child is outside the scales searched: 0.85-1.16)
+    presets = ("android", "gynoid", "athletic", "obese")
+    for n in range(args.bands):
+        preset = presets[n % len(presets)]
+        region = REGIONS[n % len(REGIONS)]
+        contrast = CONTRASTS[(n // len(REGIONS)) % len(CONTRASTS)]
+        height = float(rng.uniform(60, 300))
+        spacing = (4.0, 4.0, float(rng.choice([4.0, 5.0, 7.0])))
+        body = dataclasses.replace(PhantomParams.preset(preset, arms=False),
+                                   rotation_deg=tuple(rng.uniform(-6, 6, 3)),
+                                   shift_mm=tuple(rng.uniform(-20, 20, 3)))
+        shape = (110, 80, max(8, int(height / spacing[2])))
+        subject = make_subject(body, ScanParams(contrast=contrast, shape=shape,
+                                                spacing_mm=spacing, region=region,
+                                                noise=0.02, bias=0.2 if contrast != "ct"
+                                                else 0.0, seed=n))
+        image = subject.images if contrast == "dixon" else subject.image
+        scan = subject.images["fat"] if contrast == "dixon" else subject.image
+        placement, search, seconds = _place_both(reference, image, scan,
+                                                 "fat" if contrast == "dixon" else contrast)
+        rows.append({"case": f"{preset} {region} {contrast} {height:.0f} mm",
+                     "image_mm": _axial_error(reference, subject.labels, placement.transform),
+                     "skin_mm": _axial_error(reference, subject.labels, search),
+                     "confidence": placement.confidence, "seconds": seconds})
+        print(f"{rows[-1]['case']:40s} image {rows[-1]['image_mm']:7.1f} mm  skin "
+              f"{rows[-1]['skin_mm']:7.1f} mm  confidence {placement.confidence:.2f}  "
+              f"{seconds:.1f} s", flush=True)
+    if not args.no_real:
+        from bench_real import CHAOS_MAP, CT_PAIRS, DATA
+
+        from mri_anatomy.segment import recognise_contrast
+
+        if (DATA / "reference" / "bodyparts3d").exists():
+            bp3d = ma.load_reference(REPO / "sample_configs" / "reference_bodyparts3d.yaml")
+            cases = []
+            ct = DATA / "scans" / "ct_torso"
+            if ct.exists():
+                names = json.loads((DATA / "scans" / "totalseg_class_maps.json").read_text())
+                cases.append(("ct_torso", ct / "ct.nii.gz",
+                              ct / "seg_total_fast_multilabel.nii.gz",
+                              {int(i): v for i, v in names["total"].items()},
+                              {k: CT_PAIRS[k] for k in ("bone_vert_lumbar", "bone_sacrum")}))
+            for scan in sorted((DATA / "scans" / "mr_abdomen_chaos").glob("case_*_t2spir*")):
+                case = scan.name.split("_t2spir")[0]
+                cases.append((case, scan, scan.parent / f"{case}_labels.nii.gz", None,
+                              CHAOS_MAP))
+            for case, scan_path, labels_path, names, pairs in cases:
+                scan = ma.load_volume(scan_path)
+                labels = ma.load_labels(labels_path, names=names)
+                contrast = recognise_contrast(scan)[0]
+                placement, search, seconds = _place_both(bp3d, scan, scan, contrast)
+                rows.append({"case": f"{case} ({contrast})",
+                             "image_mm": _axial_error(bp3d, labels, placement.transform, pairs),
+                             "skin_mm": _axial_error(bp3d, labels, search, pairs),
+                             "confidence": placement.confidence, "seconds": seconds})
+                print(f"{rows[-1]['case']:40s} image {rows[-1]['image_mm']:7.1f} mm  skin "
+                      f"{rows[-1]['skin_mm']:7.1f} mm  confidence {placement.confidence:.2f}"
+                      f"  {seconds:.1f} s", flush=True)
+    for key in ("image_mm", "skin_mm"):
+        e = np.abs([r[key] for r in rows if np.isfinite(r[key])])
+        if e.size:
+            print(f"{key[:-3]:6s}: within 10 mm {np.mean(e <= 10):.0%} of {e.size}, median "
+                  f"{np.median(e):.1f} mm, 95th percentile {np.percentile(e, 95):.1f} mm")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
