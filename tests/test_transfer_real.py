@@ -63,8 +63,13 @@ def scan():
                                             landmarks_subject=marks_tgt)}
 
     def run(init):
+        # the skin-only start (place: skin): what the registration does by itself;
+        # tests/test_placement.py and benchmarks/bench_real.py measure the image placement
+        from mri_anatomy.placement import PlaceParams
+
         result = ma.run(image, reference=ref, contrast="ct",
-                        params=ma.PipelineParams(register=register[init]))
+                        params=ma.PipelineParams(register=register[init],
+                                                 place=PlaceParams(method="skin")))
         return result, result.transfer
 
     return ref, image, truth, run
