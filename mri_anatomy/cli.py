@@ -249,7 +249,9 @@ def _fatmap(args, argv) -> int:
     inputs = _inputs(args.scan, args.water, args.config, args.reference)
     check_folder(args.out, inputs=inputs)
     _, target = _scan(args.scan, args, params)
-    reference = get_reference(args.reference, structures=False) if args.reference else None
+    # the structures place a partial scan by its content (place: method: skin: the skin only)
+    reference = get_reference(args.reference, structures=params.place.method != "skin",
+                              step_mm=4.0) if args.reference else None
     result = run(target, reference=reference, params=params, transfer=False,
                  source=args.scan)
     save_result(result, args.out, figures=result_figures(result, title=str(args.scan)),

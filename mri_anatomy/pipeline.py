@@ -152,7 +152,11 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
     if contrast is not None:
         params = params.updated({"segment": {"contrast": contrast}}, source="contrast")
     if isinstance(reference, (str, os.PathLike)):
-        reference = get_reference(reference, structures=transfer is not False)
+        # a fat map alone needs the skin; placing a partial scan by its content, the structures
+        # too (coarser meshes do for that)
+        reference = get_reference(reference, structures=transfer is not False
+                                  or params.place.method != "skin",
+                                  step_mm=2.0 if transfer is not False else 4.0)
     if reference is None and (transfer or fatmap is not None):
         raise ValueError("a transfer, or a given fat map, needs a reference")
     if transfer is None:
@@ -286,10 +290,13 @@ def _placement(image, labels, skin: Surface, reference: ReferenceAnatomy,
                params: PipelineParams):
     """The reference placed from the scan's content (:func:`.placement.place_reference`)
     when ``place.method`` is ``image``, or ``auto`` with ``register.init: auto`` and a scan
-    whose body covers less than ``place.partial`` of the reference's height; else None."""
+    whose body covers less than ``place.partial`` of the reference's height; else None (and
+    None for a reference without bones or organs: its skin alone tells no height)."""
     place = params.place
     if place.method == "skin" or (place.method == "auto" and params.register.init != "auto"):
         return None
+    if not any(s.tissue_class in ("bone", "organ") for s in reference.structures):
+        return None                 # a skin alone says nothing of the height: the skin search
     if place.method == "auto":
         height = np.ptp(reference.skin.points_ras_mm[:, 2])
         if np.ptp(skin.points_ras_mm[:, 2]) >= place.partial * height:

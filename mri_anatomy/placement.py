@@ -327,10 +327,12 @@ class _Drawing:
             self.cx = (trunk * ii[..., None]).sum((0, 1)) / n
             self.cy = (trunk * jj[..., None]).sum((0, 1)) / n
         # the trunk's depth (anterior-posterior extent): a field of view cuts the sides first
-        ys = np.where(trunk, jj[..., None], np.nan)
-        with np.errstate(invalid="ignore"), __import__("warnings").catch_warnings():
-            __import__("warnings").simplefilter("ignore", RuntimeWarning)
-            self.depth = np.nanmax(ys, (0, 1)) - np.nanmin(ys, (0, 1)) + step
+        rows = trunk.any(0)                      # (y, z): the rows the trunk holds
+        y = lo[1] + step * np.arange(shape[1])
+        has = rows.any(0)
+        first = np.argmax(rows, 0)
+        last = shape[1] - 1 - np.argmax(rows[::-1], 0)
+        self.depth = np.where(has, y[last] - y[first] + step, np.nan)
 
     @classmethod
     def of(cls, reference, step):

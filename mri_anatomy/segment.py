@@ -417,6 +417,11 @@ def _mr_levels(signal: np.ndarray) -> tuple[float, float]:
     from skimage.filters import threshold_otsu
 
     sample = np.maximum(signal[::2, ::2, ::2].ravel(), 0)
+    # voxels the scanner (or a preprocessing) set to 0 are air, but as a spike with empty bins
+    # above it they would make the "valley" right at zero: the histogram is of the rest
+    zero = sample <= 1e-3 * max(float(np.percentile(sample, 99)), 1e-12)
+    if 0.01 < zero.mean() < 0.99:
+        sample = sample[~zero]
     logs = np.log1p(sample)
     hist, edges = np.histogram(logs, bins=160)
     hist = np.pad(ndimage.gaussian_filter1d(hist.astype(float), 2.0, mode="constant"), 1)

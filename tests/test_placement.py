@@ -174,3 +174,33 @@ def test_a_chaos_mri_is_placed_by_its_organs(bodyparts3d, case):
         {"organ_liver": [1], "organ_kidney_R": [2], "organ_kidney_L": [3]})
     assert contrast == "t2fs"
     assert abs(np.median(list(offsets.values()))) <= 30.0, offsets
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("region, shift", [("abdomen", 30.0), ("pelvis", -25.0)])
+def test_the_fat_map_of_a_band_lands_on_the_bands_texels(reference, region, shift):
+    """A band of an android body moved 30 mm up (or 25 mm down) in the scanner: the texels
+    its fat map measures are the reference skin's (u,v) over the band's true heights (within
+    two texels of 128), and they cover that region. Measured: 99.6 % and 98.9 % inside, all
+    covered; the skin-only search (register: init: search) gave 84 % and 85 %."""
+    from scipy import ndimage
+
+    body = dataclasses.replace(PhantomParams.preset("android"), shift_mm=(10.0, -5.0, shift))
+    subject = make_subject(body, ScanParams(contrast="t1", shape=(110, 80, 30), region=region,
+                                            seed=1))
+    params = ma.PipelineParams().updated({"fatmap": {"texture_size": 128}})
+    result = ma.run(subject.image, reference=reference, params=params, transfer=False)
+    assert result.registration.init_method == "image"
+    z = subject.image.voxel_centers_ras()[..., 2]
+    lo, hi = z.min() - shift, z.max() - shift       # the band in the body's (the reference's) frame
+    points = reference.skin.points_ras_mm
+    uv = np.asarray(reference.skin.point_data["uv"], float)
+    n = 128
+    true = np.zeros((n, n), bool)
+    ij = np.clip((uv[(points[:, 2] >= lo + 5) & (points[:, 2] <= hi - 5)] * n).astype(int),
+                 0, n - 1)
+    true[ij[:, 1], ij[:, 0]] = True
+    measured = result.fatmap.measured
+    inside = (measured & ndimage.binary_dilation(true, iterations=2)).sum() / measured.sum()
+    covered = (true & ndimage.binary_dilation(measured, iterations=2)).sum() / true.sum()
+    assert inside >= 0.95 and covered >= 0.95, (inside, covered)
