@@ -2,6 +2,7 @@
 
     python benchmarks/bench_placement.py                     # 12 phantom bands + real scans
     python benchmarks/bench_placement.py --bands 40 --no-real
+    python benchmarks/bench_placement.py --bands 0 --no-real --speed   # the 256x256x200 timing
 
 Phantom bands: random regions (thorax, abdomen, pelvis, thighs), heights 6-30 cm, contrasts
 (t1, dixon, ct, t2fs), presets (android, gynoid, athletic, obese) moved and tilted in the
@@ -57,6 +58,47 @@ def _axial_error(reference, labels, transform, pairs=None):
     return float(np.median(errors)) if errors else float("nan")
 
 
+def _row(case, reference, labels, placement, search, seconds, pairs=None) -> dict:
+    """One case's figures, printed as they come."""
+    row = {"case": case,
+           "image_mm": _axial_error(reference, labels, placement.transform, pairs),
+           "skin_mm": _axial_error(reference, labels, search, pairs),
+           "confidence": placement.confidence, "seconds": seconds}
+    print(f"{case:40s} image {row['image_mm']:7.1f} mm  skin {row['skin_mm']:7.1f} mm  "
+          f"confidence {row['confidence']:.2f}  {seconds:.1f} s", flush=True)
+    return row
+
+
+def _speed():
+    """Placement on a 256x256x200 T1 scan (the drawing of the reference made beforehand),
+    against the skin-only search on the same scan."""
+    from mri_anatomy.mesh_ops import mask_surface
+    from mri_anatomy.phantom import PhantomParams, ScanParams, make_subject
+    from mri_anatomy.placement import _Drawing, place_reference
+    from mri_anatomy.reference import phantom_reference
+    from mri_anatomy.register import RegisterParams, initial_alignment
+    from mri_anatomy.segment import SegmentParams, segment
+    from mri_anatomy.tissue_classes import INNER_BODY
+
+    reference = phantom_reference(step_mm=4.0)
+    subject = make_subject(PhantomParams.preset("android"),
+                           ScanParams(contrast="t1", shape=(256, 256, 200), region="trunk"))
+    labels = segment(subject.image, params=SegmentParams(contrast="t1"))
+    t0 = time.perf_counter()
+    _Drawing.of(reference, 5.0)
+    drawing = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    place_reference(reference, subject.image, "t1", body=labels.data > 0,
+                    inner=labels.data == INNER_BODY)
+    image = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    initial_alignment(reference.skin, mask_surface(labels.data > 0, labels.affine),
+                      RegisterParams(init="search"), superior=np.array([0.0, 0.0, 1.0]))
+    skin = time.perf_counter() - t0
+    print(f"256x256x200: placement {image:.1f} s (drawing the reference once {drawing:.1f} s); "
+          f"skin-only search {skin:.1f} s; ratio {image / max(skin, 1e-9):.2f}")
+
+
 def _place_both(reference, image, scan, contrast):
     from mri_anatomy.mesh_ops import mask_surface
     from mri_anatomy.placement import place_reference
@@ -84,8 +126,12 @@ def main(argv=None):
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--bands", type=int, default=12)
     parser.add_argument("--no-real", action="store_true")
+    parser.add_argument("--speed", action="store_true",
+                        help="also time the placement on a 256x256x200 scan")
     parser.add_argument("--json")
     args = parser.parse_args(argv)
+    if args.speed:
+        _speed()
     rows = []
     rng = np.random.default_rng(16)
     reference = phantom_reference(step_mm=4.0)
@@ -109,13 +155,8 @@ def main(argv=None):
         scan = subject.images["fat"] if contrast == "dixon" else subject.image
         placement, search, seconds = _place_both(reference, image, scan,
                                                  "fat" if contrast == "dixon" else contrast)
-        rows.append({"case": f"{preset} {region} {contrast} {height:.0f} mm",
-                     "image_mm": _axial_error(reference, subject.labels, placement.transform),
-                     "skin_mm": _axial_error(reference, subject.labels, search),
-                     "confidence": placement.confidence, "seconds": seconds})
-        print(f"{rows[-1]['case']:40s} image {rows[-1]['image_mm']:7.1f} mm  skin "
-              f"{rows[-1]['skin_mm']:7.1f} mm  confidence {placement.confidence:.2f}  "
-              f"{seconds:.1f} s", flush=True)
+        rows.append(_row(f"{preset} {region} {contrast} {height:.0f} mm", reference,
+                         subject.labels, placement, search, seconds))
     if not args.no_real:
         from bench_real import CHAOS_MAP, CT_PAIRS, DATA
 
@@ -140,13 +181,8 @@ def main(argv=None):
                 labels = ma.load_labels(labels_path, names=names)
                 contrast = recognise_contrast(scan)[0]
                 placement, search, seconds = _place_both(bp3d, scan, scan, contrast)
-                rows.append({"case": f"{case} ({contrast})",
-                             "image_mm": _axial_error(bp3d, labels, placement.transform, pairs),
-                             "skin_mm": _axial_error(bp3d, labels, search, pairs),
-                             "confidence": placement.confidence, "seconds": seconds})
-                print(f"{rows[-1]['case']:40s} image {rows[-1]['image_mm']:7.1f} mm  skin "
-                      f"{rows[-1]['skin_mm']:7.1f} mm  confidence {placement.confidence:.2f}"
-                      f"  {seconds:.1f} s", flush=True)
+                rows.append(_row(f"{case} ({contrast})", bp3d, labels, placement, search,
+                                 seconds, pairs))
     for key in ("image_mm", "skin_mm"):
         e = np.abs([r[key] for r in rows if np.isfinite(r[key])])
         if e.size:

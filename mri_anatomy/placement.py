@@ -222,8 +222,10 @@ class PlaceParams:
     ambiguous : float
         A confidence below this is said to be ambiguous.
     partial : float
+        ``auto`` places from the image a scan whose body spans less than this share of the
+        reference's height.
     samples : int
-        Scan voxels scored per candidate.
+        Scan voxels scored per candidate (a fixed random subset of the inner body).
     """
 
     method: str = "auto"
@@ -425,7 +427,6 @@ def place_reference(reference: ReferenceAnatomy, scan: Volume, contrast: str, *,
     ijk = np.column_stack([g.ravel() for g in np.meshgrid(
         *[np.arange(n)[s] for n, s in zip(data.shape, sl)], indexing="ij")])
     values = smooth[sl].ravel()
-    inbody = body[sl].ravel()
     pts = apply_affine(scan.affine, ijk)
     # the samples: the inner body (the outline of a band is nearly a tube anywhere, and the
     # subcutaneous fat and the superficial muscles are much the same at every height)
@@ -434,12 +435,12 @@ def place_reference(reference: ReferenceAnatomy, scan: Volume, contrast: str, *,
     rng = np.random.default_rng(0)
     if len(keep) > params.samples:
         keep = np.sort(rng.choice(keep, params.samples, replace=False))
-    pts, values, inbody = pts[keep], values[keep], inbody[keep]
-    # intensities in 24 bins of equal counts (over the body), air its own bin
-    edges = np.quantile(values[inbody], np.linspace(0, 1, 24)[1:-1]) if inbody.any() else \
-        np.quantile(values, np.linspace(0, 1, 24)[1:-1])
-    a_bins = np.where(inbody, 1 + np.searchsorted(edges, values), 0)
-    na, nb = 24 + 1, len(CLASSES)
+    if not len(keep):
+        raise ValueError("no body to place the reference on (the body mask is empty)")
+    pts, values = pts[keep], values[keep]
+    # the intensities in 24 bins of equal counts (ranks: no intensity model assumed)
+    na, nb = 24, len(CLASSES)
+    a_bins = np.searchsorted(np.quantile(values, np.linspace(0, 1, na + 1)[1:-1]), values)
 
     # the subject's band: its centre and extent along the superior axis, its outline per height
     allb = apply_affine(scan.affine, np.argwhere(body[sl]) * stride + stride // 2)
