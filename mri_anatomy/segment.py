@@ -406,7 +406,7 @@ def _linear_upsample(values: np.ndarray, axis: int, n: int, factor: int) -> np.n
     return out
 
 
-def _mr_levels(signal: np.ndarray) -> tuple[float, float]:
+def _mr_levels(signal: np.ndarray, *, ignore_zeros: bool = False) -> tuple[float, float]:
     """Body threshold and air level of a magnitude MR image.
 
     On a log-intensity histogram, air (noise, or zeros where the scanner masks it) is the
@@ -417,11 +417,14 @@ def _mr_levels(signal: np.ndarray) -> tuple[float, float]:
     from skimage.filters import threshold_otsu
 
     sample = np.maximum(signal[::2, ::2, ::2].ravel(), 0)
-    # voxels the scanner (or a preprocessing) set to 0 are air, but as a spike with empty bins
-    # above it they would make the "valley" right at zero: the histogram is of the rest
-    zero = sample <= 1e-3 * max(float(np.percentile(sample, 99)), 1e-12)
-    if 0.01 < zero.mean() < 0.99:
-        sample = sample[~zero]
+    if ignore_zeros:
+        # voxels set to 0 (by the scanner or a preprocessing) are air, but as a spike with
+        # empty bins above it they make the "valley" right at zero, under the noise, where a
+        # fat-suppressed image's fat reads: the histogram is of the rest (not for T1 or fat
+        # images, whose darkest tissue, muscle, may read at the noise: there the gap is right)
+        zero = sample <= 1e-3 * max(float(np.percentile(sample, 99)), 1e-12)
+        if 0.01 < zero.mean() < 0.99:
+            sample = sample[~zero]
     logs = np.log1p(sample)
     hist, edges = np.histogram(logs, bins=160)
     hist = np.pad(ndimage.gaussian_filter1d(hist.astype(float), 2.0, mode="constant"), 1)
@@ -485,7 +488,7 @@ def _within_depth(mask: np.ndarray, spacing, limit_mm: float, axis: int) -> np.n
 # --------------------------------------------------------------------------------------------
 def _mr_body(signal: np.ndarray, raw: np.ndarray, affine, params):
     """The body, and the frame of tissue cut off at the image border (see _fill_holes)."""
-    t_body, t_air = _mr_levels(signal)
+    t_body, t_air = _mr_levels(signal, ignore_zeros=params.contrast == "t2fs")
     frame = signal > t_air  # the image border where tissue, not air, is cut off
     body = body_mask(signal > t_body, affine, opening_mm=params.opening_mm,
                      min_part_ml=params.min_part_ml, frame=frame)
