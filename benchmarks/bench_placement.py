@@ -7,12 +7,14 @@
 Phantom bands: random regions (thorax, abdomen, pelvis, thighs), heights 6-30 cm, contrasts
 (t1, dixon, ct, t2fs), presets (android, gynoid, athletic, obese) moved and tilted in the
 scanner, placed on the built-in lean reference; the error along the body axis is the median,
-over the bones and organs the band holds whole, of the placed reference structure's centroid
-minus the subject's own. Real scans: the BodyParts3D reference on the CT torso (lumbar
-vertebrae, sacrum) and the ten CHAOS MRI (liver, kidneys, spleen). Printed per case: the error
-of the image placement and of the skin-only search (``register.init: search``), the
-placement's confidence and seconds; then the share within 10 mm and the median. Asserts
-nothing.
+over the landmarks the band holds (vertebral centres, joints; the nearest above and below it
+when it holds none, as a thigh band), of the placed reference's landmark minus the subject's.
+Real scans: the BodyParts3D reference on the CT torso (lumbar vertebrae, sacrum) and the ten
+CHAOS MRI (liver, kidneys, spleen); the median over those structures of the placed reference
+structure's centroid minus the label's. Printed per case: the error of the image placement
+(refined by the affine image registration), of its search alone (before the refinement) and
+of the skin-only search (``register.init: search``), the placement's confidence and seconds;
+then the share within 10 mm and the median. Asserts nothing.
 """
 
 from __future__ import annotations
@@ -58,14 +60,39 @@ def _axial_error(reference, labels, transform, pairs=None):
     return float(np.median(errors)) if errors else float("nan")
 
 
-def _row(case, reference, labels, placement, search, seconds, pairs=None) -> dict:
-    """One case's figures, printed as they come."""
+def _landmark_error(marks_ref, marks, band, transform):
+    """Median over the subject's landmarks (vertebral centres, joints) inside the band
+    ``(z_lo, z_hi)`` (or, when it holds none, the nearest above and below it) of the placed
+    reference's landmark minus the subject's along the superior axis (mm)."""
+    from mri_anatomy.affines import apply_affine
+
+    names = [n for n in marks if n in marks_ref and n != "sagittal"]
+    z = np.array([marks[n][2] for n in names])
+    inside = (z >= band[0]) & (z <= band[1])
+    if not inside.any():
+        above, below = z > band[1], z < band[0]
+        inside = np.zeros(len(z), bool)
+        for side in (above, below):
+            if side.any():
+                inside[np.flatnonzero(side)[np.argmin(np.abs(z[side] - np.mean(band)))]] = True
+    placed = apply_affine(transform, np.array([marks_ref[n] for n in names])[inside])[:, 2]
+    return float(np.median(placed - z[inside]))
+
+
+def _row(case, reference, labels, placement, search, seconds, pairs=None, error=None) -> dict:
+    """One case's figures, printed as they come. ``error(transform)``: the axial error (else
+    the structures' centroids in ``labels``)."""
+    error = error or (lambda t: _axial_error(reference, labels, t, pairs))
     row = {"case": case,
-           "image_mm": _axial_error(reference, labels, placement.transform, pairs),
-           "skin_mm": _axial_error(reference, labels, search, pairs),
-           "confidence": placement.confidence, "seconds": seconds}
-    print(f"{case:40s} image {row['image_mm']:7.1f} mm  skin {row['skin_mm']:7.1f} mm  "
-          f"confidence {row['confidence']:.2f}  {seconds:.1f} s", flush=True)
+           "image_mm": error(placement.transform),
+           "search_mm": error(placement.search_transform),
+           "skin_mm": error(search),
+           "refined": placement.refined, "confidence": placement.confidence,
+           "seconds": seconds}
+    print(f"{case:36s} image {row['image_mm']:7.1f} mm (search {row['search_mm']:7.1f}, "
+          f"{'refined' if row['refined'] == 'affine' else 'not refined'})  skin "
+          f"{row['skin_mm']:7.1f} mm  confidence {row['confidence']:.2f}  {seconds:.1f} s",
+          flush=True)
     return row
 
 
@@ -119,7 +146,7 @@ def _place_both(reference, image, scan, contrast):
 
 def main(argv=None):
     import mri_anatomy as ma
-    from mri_anatomy.phantom import PhantomParams, ScanParams, make_subject
+    from mri_anatomy.phantom import PhantomBody, PhantomParams, ScanParams, make_subject
     from mri_anatomy.reference import phantom_reference
 
     parser = argparse.ArgumentParser(description=__doc__,
@@ -135,10 +162,11 @@ def main(argv=None):
     rows = []
     rng = np.random.default_rng(16)
     reference = phantom_reference(step_mm=4.0)
+    ref_marks = PhantomBody(PhantomParams()).landmarks()
     # bodies unlike the lean reference (the child is outside the scales searched: 0.85-1.16)
     presets = ("android", "gynoid", "athletic", "obese")
     for n in range(args.bands):
-        preset = presets[n % len(presets)]
+        preset = presets[(n + n // len(REGIONS)) % len(presets)]   # every region, every body
         region = REGIONS[n % len(REGIONS)]
         contrast = CONTRASTS[(n // len(REGIONS)) % len(CONTRASTS)]
         height = float(rng.uniform(60, 300))
@@ -155,8 +183,12 @@ def main(argv=None):
         scan = subject.images["fat"] if contrast == "dixon" else subject.image
         placement, search, seconds = _place_both(reference, image, scan,
                                                  "fat" if contrast == "dixon" else contrast)
+        z = subject.labels.ijk_to_ras(np.argwhere(subject.labels.data > 0))[:, 2]
+        z = (float(z.min()), float(z.max()))
+        marks = subject.body.landmarks()
         rows.append(_row(f"{preset} {region} {contrast} {height:.0f} mm", reference,
-                         subject.labels, placement, search, seconds))
+                         subject.labels, placement, search, seconds,
+                         error=lambda t: _landmark_error(ref_marks, marks, z, t)))
     if not args.no_real:
         from bench_real import CHAOS_MAP, CT_PAIRS, DATA
 
@@ -183,7 +215,7 @@ def main(argv=None):
                 placement, search, seconds = _place_both(bp3d, scan, scan, contrast)
                 rows.append(_row(f"{case} ({contrast})", bp3d, labels, placement, search,
                                  seconds, pairs))
-    for key in ("image_mm", "skin_mm"):
+    for key in ("image_mm", "search_mm", "skin_mm"):
         e = np.abs([r[key] for r in rows if np.isfinite(r[key])])
         if e.size:
             print(f"{key[:-3]:6s}: within 10 mm {np.mean(e <= 10):.0%} of {e.size}, median "

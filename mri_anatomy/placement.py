@@ -92,11 +92,11 @@ def reference_classes(reference: ReferenceAnatomy, affine: NDArray, shape, *,
     mm, ``shape``).
 
     Inside the skin: the structures (bones last: they win where meshes overlap), ``skin`` the
-    outer ``skin_mm`` (at least the outermost voxels), ``fat`` between the skin and the skin eroded by ``fatmap`` (its
-    thickness at the closest skin point's (u,v)) or, without one, the space no structure
-    fills within ``fat_mm`` of the skin; ``lung`` where the reference has lungs or, when it has
-    none (BodyParts3D), the space no structure fills inside the rib cage above the diaphragm;
-    ``soft`` the rest.
+    outer ``skin_mm`` (at least the outermost voxels), ``fat`` between the skin and the skin
+    eroded by ``fatmap`` (its thickness at the closest skin point's (u,v)) or, without one,
+    the space no structure fills within ``fat_mm`` of the skin; ``lung`` where the reference
+    has lungs or, when it has none (BodyParts3D), the space no structure fills inside the rib
+    cage above the diaphragm; ``soft`` the rest.
     """
     from .mesh_ops import voxelize
 
@@ -226,6 +226,17 @@ class PlaceParams:
         reference's height.
     samples : int
         Scan voxels scored per candidate (a fixed random subset of the inner body).
+    refine : {"auto", "affine", "none"}
+        ``affine``: the best placement refined by an affine image registration of the
+        reference drawn in the scan's contrast (:func:`render_reference`'s intensity model)
+        onto the scan, by Mattes mutual information over the scan's body (SimpleITK); kept
+        only when it moves the band less than ``refine_limit_mm`` and scales it by less than
+        25 %. ``none``: the search's similarity. ``auto``: ``affine`` for CT, whose
+        intensities (HU) the model knows, ``none`` for MR. Measured through the whole chain
+        (``benchmarks/bench_real.py``): on the CT torso the mean Dice rose from 0.39 to 0.42;
+        on the ten CHAOS scans it fell (case_10 0.52 to 0.30; 4 better, 5 worse).
+    refine_limit_mm : float
+        The most the refinement may move the band's centre.
     """
 
     method: str = "auto"
@@ -237,14 +248,18 @@ class PlaceParams:
     ambiguous: float = 0.25
     partial: float = 0.85
     samples: int = 30_000
+    refine: str = "auto"
+    refine_limit_mm: float = 60.0
 
     def __post_init__(self):
         if self.method not in ("auto", "image", "skin"):
             raise ValueError(f"method must be auto, image or skin, got {self.method!r}")
+        if self.refine not in ("auto", "affine", "none"):
+            raise ValueError(f"refine must be auto, affine or none, got {self.refine!r}")
         if self.similarity not in ("nmi", "correlation_ratio"):
             raise ValueError(f"similarity must be nmi or correlation_ratio, got "
                              f"{self.similarity!r}")
-        for name in ("step_mm", "height_step_mm", "samples"):
+        for name in ("step_mm", "height_step_mm", "samples", "refine_limit_mm"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
         if not self.scales or any(not s > 0 for s in self.scales):
@@ -270,6 +285,11 @@ class Placement:
     ambiguous : bool
     candidates : (N, 3) array
         Coarse heights, best scale's score at each, and that scale: for a figure.
+    refined : str
+        ``affine`` when the image registration refined the search's placement, else
+        ``none`` (not asked for), or why it was not kept.
+    search_transform : (4, 4) array
+        The search's similarity (before the refinement).
     seconds : float
     reference : ReferenceAnatomy
         The reference placed (in memory only, for the figure).
@@ -284,6 +304,8 @@ class Placement:
     ambiguous: bool
     contrast: str
     candidates: NDArray[np.float64] = field(repr=False, default_factory=lambda: np.zeros((0, 3)))
+    refined: str = "none"
+    search_transform: NDArray[np.float64] | None = field(repr=False, default=None)
     seconds: float = 0.0
     reference: ReferenceAnatomy | None = field(repr=False, default=None, compare=False)
 
@@ -292,6 +314,9 @@ class Placement:
                 "score": self.score, "runner_up_height_mm": self.runner_up_height_mm,
                 "runner_up_score": self.runner_up_score, "confidence": self.confidence,
                 "ambiguous": self.ambiguous, "contrast": self.contrast,
+                "refined": self.refined,
+                "search_transform": None if self.search_transform is None else
+                np.asarray(self.search_transform).tolist(),
                 "seconds": round(self.seconds, 3)}
 
 
@@ -315,13 +340,15 @@ class _Drawing:
         # the body's in-plane centre and extent per height
         ii, jj = np.meshgrid(lo[0] + step * np.arange(shape[0]),
                              lo[1] + step * np.arange(shape[1]), indexing="ij")
-        # the trunk (or a leg) alone: the largest piece of each cross-section, not the arms
+        # the trunk (or both legs) alone, not the arms: the pieces of each cross-section at
+        # least 0.4 of the largest (a thigh is as large as the other, an arm or a hand a
+        # sixth of the trunk or less)
         trunk = np.zeros_like(body)
         for z in np.flatnonzero(body.any((0, 1))):
             pieces, count = ndimage.label(body[..., z])
             if count > 1:
                 sizes = np.bincount(pieces.ravel())[1:]
-                trunk[..., z] = pieces == 1 + int(np.argmax(sizes))
+                trunk[..., z] = np.isin(pieces, 1 + np.flatnonzero(sizes >= 0.4 * sizes.max()))
             else:
                 trunk[..., z] = body[..., z]
         n = trunk.sum((0, 1)).astype(float)
@@ -335,6 +362,17 @@ class _Drawing:
         first = np.argmax(rows, 0)
         last = shape[1] - 1 - np.argmax(rows[::-1], 0)
         self.depth = np.where(has, y[last] - y[first] + step, np.nan)
+
+    def rendered(self, contrast: str):
+        """The drawing in ``contrast`` (its intensity model), as a SimpleITK image."""
+        cache = self.__dict__.setdefault("_rendered", {})
+        if contrast not in cache:
+            from .itk import volume_to_sitk
+
+            lut = np.array([INTENSITY_MODELS[contrast][c] for c in CLASSES], np.float32)
+            image = Volume(ndimage.gaussian_filter(lut[self.classes], 1.0), self.affine)
+            cache[contrast] = volume_to_sitk(image, "the reference's drawing")
+        return cache[contrast]
 
     @classmethod
     def of(cls, reference, step):
@@ -502,9 +540,69 @@ def place_reference(reference: ReferenceAnatomy, scan: Volume, contrast: str, *,
         float("inf")
     candidates = np.column_stack([coarse_h, per_h,
                                   np.asarray(params.scales)[np.argmax(table, 1)]])
-    return Placement(best[1], float(best[2]), float(best[0]), float(coarse_h[runner_i]),
+    transform, refined = best[1], "none"
+    if params.refine == "affine" or (params.refine == "auto" and contrast == "ct"):
+        transform, refined = _refine_affine(drawing, scan, data, body, best[1], contrast,
+                                            params.refine_limit_mm)
+    return Placement(transform, float(best[2]), float(best[0]), float(coarse_h[runner_i]),
                      float(per_h[runner_i]), conf, bool(conf < params.ambiguous), contrast,
-                     candidates, time.perf_counter() - t0, reference)
+                     candidates, refined, best[1], time.perf_counter() - t0, reference)
+
+
+def _refine_affine(drawing: _Drawing, scan: Volume, data: NDArray, body: NDArray[np.bool_],
+                   m: NDArray, contrast: str, limit_mm: float) -> tuple[NDArray, str]:
+    """The placement ``m`` refined by an affine registration (Mattes mutual information,
+    SimpleITK) of the reference drawn in ``contrast`` onto the scan over its body; ``m`` kept
+    (with the reason) when the contrast has no intensity model or the result moves the band's
+    centre more than ``limit_mm`` or scales it by more than 25 %."""
+    if contrast not in INTENSITY_MODELS:
+        return m, f"none (no intensity model for {contrast!r})"
+    from .affines import LPS_TO_RAS
+    from .itk import sitk_module, volume_to_sitk
+
+    sitk = sitk_module()
+    fixed = volume_to_sitk(Volume(data, scan.affine), "the scan")
+    mask = volume_to_sitk(Volume(body.astype(np.uint8), scan.affine), "the scan's body")
+    centre = apply_affine(scan.affine, np.argwhere(body).mean(0)[None])[0]
+    # ITK's transform maps the fixed image's points (the scan, LPS) to the moving one's
+    flip = LPS_TO_RAS
+    t = flip @ np.linalg.inv(m) @ flip
+    c = flip[:3, :3] @ centre
+    tx = sitk.AffineTransform(3)
+    tx.SetCenter(c.tolist())
+    tx.SetMatrix(t[:3, :3].ravel().tolist())
+    tx.SetTranslation((t[:3, 3] + t[:3, :3] @ c - c).tolist())
+    reg = sitk.ImageRegistrationMethod()
+    reg.SetMetricAsMattesMutualInformation(32)
+    reg.SetMetricSamplingStrategy(reg.RANDOM)
+    reg.SetMetricSamplingPercentage(0.1, seed=1)
+    reg.SetMetricFixedMask(mask)
+    reg.SetInterpolator(sitk.sitkLinear)
+    reg.SetOptimizerAsRegularStepGradientDescent(learningRate=4.0, minStep=0.05,
+                                                 numberOfIterations=100,
+                                                 relaxationFactor=0.6,
+                                                 gradientMagnitudeTolerance=1e-6)
+    reg.SetOptimizerScalesFromPhysicalShift()
+    reg.SetShrinkFactorsPerLevel([4, 2])
+    reg.SetSmoothingSigmasPerLevel([2, 1])
+    reg.SmoothingSigmasAreSpecifiedInPhysicalUnitsOff()
+    reg.SetInitialTransform(tx, inPlace=True)
+    try:
+        reg.Execute(sitk.Cast(fixed, sitk.sitkFloat32), drawing.rendered(contrast))
+    except RuntimeError as err:                 # e.g. too few samples inside the mask
+        return m, f"none (the registration failed: {str(err).strip().splitlines()[-1]})"
+    a = np.asarray(tx.GetMatrix(), float).reshape(3, 3)
+    cc = np.asarray(tx.GetCenter(), float)
+    t = np.eye(4)
+    t[:3, :3] = a
+    t[:3, 3] = np.asarray(tx.GetTranslation(), float) + cc - a @ cc
+    refined = np.linalg.inv(flip @ t @ flip)
+    # where the band's centre moves in the scan (the reference point at it, before and after)
+    moved = np.linalg.norm(apply_affine(refined @ np.linalg.inv(m), centre[None])[0] - centre)
+    ratio = np.abs(np.linalg.det(refined[:3, :3]) / np.linalg.det(m[:3, :3])) ** (1 / 3)
+    if not np.all(np.isfinite(refined)) or moved > limit_mm or not 0.8 < ratio < 1.25:
+        return m, f"none (the registration moved the band {moved:.0f} mm, scaled it {ratio:.2f})"
+    return refined, "affine"
 
 
 def _refine(score, h0, s0, step):

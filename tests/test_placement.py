@@ -104,6 +104,38 @@ def test_a_phantom_band_is_placed_at_its_height(reference, preset, region, contr
     assert max(abs(e) for e in errors.values()) <= 25.0, errors
 
 
+@pytest.mark.slow
+def test_the_affine_refinement_is_recorded_and_refused_beyond_its_limit(reference):
+    """``refine: auto`` leaves an MR placement to the search; asked for, the search's
+    similarity and the refined affine are both kept; a refinement that moves
+    the band more than ``refine_limit_mm`` is refused, saying by how much; a contrast with no
+    intensity model is placed by the search alone, saying why."""
+    subject = make_subject(dataclasses.replace(PhantomParams.preset("gynoid", arms=False),
+                                               shift_mm=(10.0, -6.0, 15.0)),
+                           ScanParams(contrast="t1", shape=(100, 76, 36), region="abdomen",
+                                      noise=0.02, seed=5))
+    labels = segment(subject.image, params=SegmentParams(contrast="t1"))
+    kw = dict(body=labels.data > 0, inner=labels.data == INNER_BODY)
+    assert place_reference(reference, subject.image, "t1", **kw).refined == "none"   # auto
+    placed = place_reference(reference, subject.image, "t1", **kw,
+                             params=PlaceParams(refine="affine"))
+    assert placed.refined == "affine"
+    assert not np.allclose(placed.transform, placed.search_transform)
+    record = placed.to_dict()
+    assert record["refined"] == "affine" and len(record["search_transform"]) == 4
+    # the refinement's own error along the axis is no worse than 10 mm
+    errors = _axial_errors(reference, subject, placed.transform)
+    assert abs(np.median(list(errors.values()))) <= 10.0, errors
+    held = place_reference(reference, subject.image, "t1", **kw,
+                           params=PlaceParams(refine="affine", refine_limit_mm=1e-3))
+    assert held.refined.startswith("none (the registration moved the band")
+    np.testing.assert_allclose(held.transform, held.search_transform)
+    np.testing.assert_allclose(held.transform, placed.search_transform)
+    unknown = place_reference(reference, subject.image, "pd", **kw,
+                              params=PlaceParams(refine="affine"))
+    assert unknown.refined == "none (no intensity model for 'pd')"
+
+
 def test_bad_place_parameters_are_refused():
     with pytest.raises(ValueError, match="method"):
         PlaceParams(method="landmarks")
@@ -111,6 +143,10 @@ def test_bad_place_parameters_are_refused():
         PlaceParams(similarity="mse")
     with pytest.raises(ValueError, match="scales"):
         PlaceParams(scales=(1.0, -1.0))
+    with pytest.raises(ValueError, match="refine"):
+        PlaceParams(refine="bspline")
+    with pytest.raises(ValueError, match="refine_limit_mm"):
+        PlaceParams(refine_limit_mm=0.0)
 
 
 # --------------------------------------------------------------------------------------------
