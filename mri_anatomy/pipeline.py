@@ -220,7 +220,8 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
 
 
 def _contrast(image, params: PipelineParams) -> tuple[PipelineParams, dict]:
-    """The segmentation's contrast decided (``auto``: recognised from the image), and what
+    """The segmentation's contrast decided (``auto``: recognised from the image; with it the
+    deepest subcutaneous fat, when left ``None``), and what
     the image says of it: a note when an explicit contrast is not what the image looks like
     (a CT read as MRI, a fat-suppressed image read as T1)."""
     from .segment import recognise_contrast
@@ -237,6 +238,9 @@ def _contrast(image, params: PipelineParams) -> tuple[PipelineParams, dict]:
         told["note"] = (f"--contrast {given} was given, but the image looks like {seen} "
                         f"({', '.join(f'{k} {v}' for k, v in evidence.items())}); the fat "
                         f"map may be wrong (leave --contrast out to have it recognised)")
+    if params.segment.max_fat_depth_mm is None:         # the contrast's own, recorded
+        params = dataclasses.replace(params, segment=dataclasses.replace(
+            params.segment, max_fat_depth_mm=params.segment.fat_depth_mm))
     return params, told
 
 

@@ -40,6 +40,10 @@ __all__ = ["SegmentParams", "body_mask", "recognise_contrast", "segment", "skin_
 
 CONTRASTS = ("auto", "t1", "dixon", "ct", "fat", "t2fs")
 
+#: the deepest subcutaneous fat per contrast (mm from the skin, along paths through fat), where
+#: ``SegmentParams.max_fat_depth_mm`` is left None
+MAX_FAT_DEPTH_MM = {"default": 90.0, "t2fs": 30.0}
+
 
 @dataclass(frozen=True)
 class SegmentParams:
@@ -62,8 +66,13 @@ class SegmentParams:
         Body parts (connected components) smaller than this are noise and are dropped.
     opening_mm : float
         Radius of the opening that cuts thin bridges to non-body objects (a table).
-    max_fat_depth_mm : float
+    max_fat_depth_mm : float or None
         Subcutaneous fat is no farther than this from the skin (along paths through fat).
+        ``None``: :data:`MAX_FAT_DEPTH_MM` for the contrast (:attr:`fat_depth_mm`): 90 mm,
+        30 mm for ``t2fs``, where muscle reads nearly as dark as fat and the fat runs on
+        into the paraspinal muscles and the diaphragm. Measured on the ten CHAOS T2-SPIR scans
+        (``benchmarks/bench_real.py``): the four organs' mean Dice 0.328 with 90 mm, 0.36
+        with 30 mm (a subject with more than 30 mm of fat is read as 30 mm).
     muscle_depth_mm : float
         Muscle is soft tissue within this distance of the subcutaneous fat or skin.
     wall_gap_mm : float
@@ -82,7 +91,7 @@ class SegmentParams:
     skin_mm: float = 2.0
     min_part_ml: float = 15.0
     opening_mm: float = 3.0
-    max_fat_depth_mm: float = 90.0
+    max_fat_depth_mm: float | None = None
     muscle_depth_mm: float = 30.0
     wall_gap_mm: float = 20.0
     dermis_mm: float = 10.0
@@ -98,6 +107,8 @@ class SegmentParams:
             raise ValueError(f"contrast must be one of {CONTRASTS}, got {self.contrast!r}")
         for name in ("skin_mm", "max_fat_depth_mm", "muscle_depth_mm", "dermis_mm"):
             value = getattr(self, name)
+            if value is None and name == "max_fat_depth_mm":
+                continue
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be positive, got {value!r}")
         for name in ("min_part_ml", "opening_mm", "wall_gap_mm"):
@@ -112,6 +123,13 @@ class SegmentParams:
             if not lo < hi:
                 raise ValueError(f"{name} must be (low, high) with low < high")
             object.__setattr__(self, name, (lo, hi))
+
+    @property
+    def fat_depth_mm(self) -> float:
+        """``max_fat_depth_mm``, or the contrast's default when it is ``None``."""
+        if self.max_fat_depth_mm is not None:
+            return float(self.max_fat_depth_mm)
+        return MAX_FAT_DEPTH_MM.get(self.contrast, MAX_FAT_DEPTH_MM["default"])
 
 
 # --------------------------------------------------------------------------------------------
@@ -458,7 +476,7 @@ def _assemble(body, skin, fat, soft, affine, params) -> np.ndarray:
     # let the closing bridge the subcutaneous fat itself
     under_skin = ndimage.binary_dilation(skin, iterations=2) & ~skin
     cavity = _cavity(soft & body & ~skin & ~under_skin & ~fat, affine, params.wall_gap_mm / 2)
-    subq = _subcutaneous(skin, fat & ~skin & ~cavity, affine, params.max_fat_depth_mm)
+    subq = _subcutaneous(skin, fat & ~skin & ~cavity, affine, params.fat_depth_mm)
     labels = np.zeros(body.shape, np.uint8)
     labels[body] = INNER_BODY
     labels[subq] = SUBCUTANEOUS_FAT
@@ -594,7 +612,7 @@ def _segment_t2fs(vol: Volume, params: SegmentParams) -> np.ndarray:
         # the tissue the subcutaneous fat borders (2-3 voxels past it) may be brighter than
         # muscle (fascia, organs): the threshold is halfway to what is really there
         subq = reachable_fat(skin, body & ~skin & (signal < t_fat) & (signal > floor),
-                             vol.affine, max_depth_mm=params.max_fat_depth_mm)
+                             vol.affine, max_depth_mm=params.fat_depth_mm)
         near = ndimage.binary_dilation(subq | skin, iterations=3) & \
             ~ndimage.binary_dilation(subq | skin, iterations=1) & body
         if near.sum() > 100:
