@@ -162,3 +162,24 @@ def test_arms_resting_on_the_trunk_are_body_with_skin_where_air_touches():
     skin = labels.data == 1
     near_true_skin = ndimage.binary_dilation(truth == 1, iterations=2)
     assert (skin & ~near_true_skin).sum() <= 0.06 * skin.sum()
+
+
+def test_the_deepest_fat_is_the_contrasts_own_unless_given():
+    """Fat-suppressed T2 reads muscle nearly as dark as fat: its subcutaneous fat stops 30 mm
+    from the skin (an obese belly's deeper fat is cut), every other contrast's at 90 mm, and
+    a depth given is the depth used."""
+    assert SegmentParams(contrast="t2fs").fat_depth_mm == 30.0
+    assert SegmentParams(contrast="t1").fat_depth_mm == 90.0
+    assert SegmentParams(contrast="t2fs", max_fat_depth_mm=60.0).fat_depth_mm == 60.0
+    with pytest.raises(ValueError, match="max_fat_depth_mm"):
+        SegmentParams(max_fat_depth_mm=0.0)
+    subject = make_subject(PhantomParams.preset("obese", arms=False),
+                           ScanParams(contrast="t2fs", shape=(100, 80, 24),
+                                      spacing_mm=(4.0, 4.0, 4.0), region="abdomen", seed=2))
+    deep = float(subject.thickness.data.max())
+    assert deep > 40.0, deep                           # the phantom's belly is deeper than 30
+    cut = thickness_forest(segment(subject.image, params=SegmentParams(contrast="t2fs")))
+    kept = thickness_forest(segment(subject.image, params=SegmentParams(
+        contrast="t2fs", max_fat_depth_mm=90.0)))
+    assert cut.thickness_mm.max() <= 30.0 + 2 * 4.0, cut.thickness_mm.max()
+    assert kept.thickness_mm.max() >= deep - 2 * 4.0, (kept.thickness_mm.max(), deep)
