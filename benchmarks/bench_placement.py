@@ -97,8 +97,9 @@ def _row(case, reference, labels, placement, search, seconds, pairs=None, error=
 
 
 def _speed():
-    """Placement on a 256x256x200 T1 scan (the drawing of the reference made beforehand),
-    against the skin-only search on the same scan."""
+    """Placement on a 256x256x200 scan, T1 (the search alone) and CT (the search and the
+    affine refinement), the drawing of the reference made beforehand, against the skin-only
+    search on the same scan."""
     from mri_anatomy.mesh_ops import mask_surface
     from mri_anatomy.phantom import PhantomParams, ScanParams, make_subject
     from mri_anatomy.placement import _Drawing, place_reference
@@ -108,22 +109,25 @@ def _speed():
     from mri_anatomy.tissue_classes import INNER_BODY
 
     reference = phantom_reference(step_mm=4.0)
-    subject = make_subject(PhantomParams.preset("android"),
-                           ScanParams(contrast="t1", shape=(256, 256, 200), region="trunk"))
-    labels = segment(subject.image, params=SegmentParams(contrast="t1"))
     t0 = time.perf_counter()
     _Drawing.of(reference, 5.0)
     drawing = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    place_reference(reference, subject.image, "t1", body=labels.data > 0,
-                    inner=labels.data == INNER_BODY)
-    image = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    initial_alignment(reference.skin, mask_surface(labels.data > 0, labels.affine),
-                      RegisterParams(init="search"), superior=np.array([0.0, 0.0, 1.0]))
-    skin = time.perf_counter() - t0
-    print(f"256x256x200: placement {image:.1f} s (drawing the reference once {drawing:.1f} s); "
-          f"skin-only search {skin:.1f} s; ratio {image / max(skin, 1e-9):.2f}")
+    for contrast in ("t1", "ct"):
+        subject = make_subject(PhantomParams.preset("android"),
+                               ScanParams(contrast=contrast, shape=(256, 256, 200),
+                                          region="trunk"))
+        labels = segment(subject.image, params=SegmentParams(contrast=contrast))
+        t0 = time.perf_counter()
+        placed = place_reference(reference, subject.image, contrast, body=labels.data > 0,
+                                 inner=labels.data == INNER_BODY)
+        image = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        initial_alignment(reference.skin, mask_surface(labels.data > 0, labels.affine),
+                          RegisterParams(init="search"), superior=np.array([0.0, 0.0, 1.0]))
+        skin = time.perf_counter() - t0
+        print(f"256x256x200 {contrast}: placement {image:.1f} s (refined: {placed.refined}; "
+              f"drawing the reference once {drawing:.1f} s); skin-only search {skin:.1f} s; "
+              f"ratio {image / max(skin, 1e-9):.2f}", flush=True)
 
 
 def _place_both(reference, image, scan, contrast):
