@@ -334,6 +334,7 @@ class _Drawing:
         self.inverse = np.linalg.inv(self.affine)
         self.classes = reference_classes(reference, self.affine, shape)
         self.shape = shape
+        self._rendered: dict = {}              # contrast -> the drawing as a SimpleITK image
         body = self.classes > 0
         k = np.arange(shape[2])
         self.heights = lo[2] + step * k
@@ -365,7 +366,7 @@ class _Drawing:
 
     def rendered(self, contrast: str):
         """The drawing in ``contrast`` (its intensity model), as a SimpleITK image."""
-        cache = self.__dict__.setdefault("_rendered", {})
+        cache = self._rendered
         if contrast not in cache:
             from .itk import volume_to_sitk
 
