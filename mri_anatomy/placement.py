@@ -564,7 +564,7 @@ def _refine_affine(drawing: _Drawing, scan: Volume, data: NDArray, body: NDArray
     sitk = sitk_module()
     fixed = volume_to_sitk(Volume(data, scan.affine), "the scan")
     mask = volume_to_sitk(Volume(body.astype(np.uint8), scan.affine), "the scan's body")
-    centre = apply_affine(scan.affine, np.argwhere(body).mean(0)[None])[0]
+    centre = apply_affine(scan.affine, np.array([ndimage.center_of_mass(body)]))[0]
     # ITK's transform maps the fixed image's points (the scan, LPS) to the moving one's
     flip = LPS_TO_RAS
     t = flip @ np.linalg.inv(m) @ flip
