@@ -1,8 +1,9 @@
 """Every parameter of a run: one frozen dataclass per stage, gathered in :class:`PipelineParams`.
 
 The sections of a config file are its fields (``segment:``, ``forest:``, ``place:``,
-``register:``, ``fatmap:``, ``transfer:``); every command that runs the chain (``fatmap``, ``transfer``,
-``batch``) reads the same sections with the same strict loader (:mod:`mri_anatomy.config`).
+``register:``, ``fatmap:``, ``transfer:``, ``refine:``); every command that runs the chain
+(``fatmap``, ``transfer``, ``batch``) reads the same sections with the same strict loader
+(:mod:`mri_anatomy.config`).
 A field left ``None`` is decided from the scan by :func:`mri_anatomy.pipeline.resolve_params`
 (the interpolation grid, the registration's control spacing, the transfer's skin thickness,
 how far a skin voxel looks for a tree); every output records the resolved parameters as
@@ -18,6 +19,7 @@ from dataclasses import dataclass, field
 from .config import from_mapping, load_params, to_plain
 from .fatmap import FatmapParams
 from .placement import PlaceParams
+from .refine import RefineParams
 from .register import RegisterParams
 from .segment import SegmentParams
 from .thickness import ForestParams
@@ -44,6 +46,8 @@ class PipelineParams:
         The bake of the thickness into the reference's (u,v) texture.
     transfer : TransferParams
         Erosion, harmonic fields, bone fits.
+    refine : RefineParams
+        The transferred anatomy refined by the scan's image (off by default).
     """
 
     segment: SegmentParams = field(default_factory=SegmentParams)
@@ -52,6 +56,7 @@ class PipelineParams:
     register: RegisterParams = field(default_factory=RegisterParams)
     fatmap: FatmapParams = field(default_factory=FatmapParams)
     transfer: TransferParams = field(default_factory=TransferParams)
+    refine: RefineParams = field(default_factory=RefineParams)
 
     @classmethod
     def from_file(cls, path: str | os.PathLike) -> "PipelineParams":

@@ -38,6 +38,7 @@ from .mesh_ops import mask_surface, skin_surface
 from .params import PipelineParams
 from .placement import place_reference
 from .reference import get_reference
+from .refine import refine_anatomy
 from .register import CONTROL_SPACING_MM, correspondence, register_skin
 from .result import FatEditResult, PipelineResult, SkinVoxels
 from .segment import segment
@@ -213,7 +214,17 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
                                                          scan.shape[:3])
         diagnostics["transfer"] = transfer_checks(reference, moved, body=labels)
         timings["labels_s"] = round(time.perf_counter() - t0, 3)
-        parts.update(anatomy=moved.anatomy, eroded_skin=moved.eroded_skin,
+        anatomy = moved.anatomy
+        if scan is not None and labels is not None and resolved.refine.method != "none":
+            anatomy, refinement = refine_anatomy(anatomy, scan, labels.data > 0,
+                                                 resolved.segment.contrast, resolved.refine)
+            diagnostics["refinement"] = refinement.to_dict()
+            timings["refine_s"] = round(refinement.seconds, 3)
+            parts["refinement"] = refinement
+            if refinement.applied:
+                parts["transferred_labels"] = anatomy_labels(anatomy.structures, scan.affine,
+                                                             scan.shape[:3])
+        parts.update(anatomy=anatomy, eroded_skin=moved.eroded_skin,
                      bone_affines=moved.bone_affines, transfer=moved)
     return PipelineResult(resolved, params, reference=reference.name, diagnostics=diagnostics,
                           timings=timings, scan=scan, **parts)

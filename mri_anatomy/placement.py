@@ -86,29 +86,41 @@ def structure_class(structure) -> str:
 # the reference as an image
 # =============================================================================================
 def reference_classes(reference: ReferenceAnatomy, affine: NDArray, shape, *,
-                      fatmap=None, skin_mm: float = 2.0, fat_mm: float = 25.0
-                      ) -> NDArray[np.uint8]:
+                      fatmap=None, skin_mm: float = 2.0, fat_mm: float = 25.0,
+                      body: NDArray[np.bool_] | None = None) -> NDArray[np.uint8]:
     """The reference's tissue classes (:data:`CLASSES`) on a grid (``affine``: voxel -> RAS
     mm, ``shape``).
 
-    Inside the skin: the structures (bones last: they win where meshes overlap), ``skin`` the
-    outer ``skin_mm`` (at least the outermost voxels), ``fat`` between the skin and the skin
-    eroded by ``fatmap`` (its thickness at the closest skin point's (u,v)) or, without one,
-    the space no structure fills within ``fat_mm`` of the skin; ``lung`` where the reference
-    has lungs or, when it has none (BodyParts3D), the space no structure fills inside the rib
-    cage above the diaphragm; ``soft`` the rest.
+    Inside the skin (or ``body``, a mask on the grid, when given): the structures (bones
+    last: they win where meshes overlap), ``skin`` the outer ``skin_mm`` (at least the
+    outermost voxels), ``fat`` between the skin and the skin eroded by ``fatmap`` (its
+    thickness at the closest skin point's (u,v)) or, without one, the space no structure
+    fills within ``fat_mm`` of the skin; ``lung`` where the reference has lungs or, when it
+    has none (BodyParts3D), the space no structure fills inside the rib cage above the
+    diaphragm; ``soft`` the rest.
     """
     from .mesh_ops import voxelize
 
     affine = np.asarray(affine, float)
     shape = tuple(int(n) for n in shape[:3])
     spacing = np.linalg.norm(affine[:3, :3], axis=0)
-    body = voxelize(reference.skin, affine, shape, centres=True)
+    if body is None:
+        body = voxelize(reference.skin, affine, shape, centres=True)
+    else:
+        body = np.asarray(body, bool)
+        if body.shape != shape:
+            raise ValueError(f"the body mask {body.shape} is not on the grid {shape}")
     out = np.zeros(shape, np.uint8)
     out[body] = CLASS_ID["soft"]
     filled = np.zeros(shape, bool)
     masks = {}
+    corners = apply_affine(affine, np.array(np.meshgrid(*[(0, n - 1) for n in shape],
+                                                       indexing="ij")).reshape(3, -1).T)
+    box = corners.min(0) - spacing.max(), corners.max(0) + spacing.max()
     for s in sorted(reference.structures, key=lambda s: s.tissue_class == "bone"):
+        lo, hi = s.mesh.bounds_ras_mm
+        if np.any(lo > box[1]) or np.any(hi < box[0]):     # off the grid
+            continue
         inside = voxelize(s.mesh, affine, shape, centres=True) & body
         if not inside.any():
             continue

@@ -28,6 +28,7 @@ from .volume import LabelVolume, Volume
 if TYPE_CHECKING:  # the stages' own objects, carried along, never read by io
     from .fat_editor import EditorParams, FatWeights
     from .placement import Placement
+    from .refine import Refinement
     from .register import SkinRegistration
     from .thickness import ThicknessForest
     from .transfer import TransferResult
@@ -106,11 +107,12 @@ class PipelineResult:
         Seconds per stage.
     scan : Volume or None
         The image the fat map was measured on (in memory only: not written, not read back).
-    forest, placement, registration, transfer
+    forest, placement, registration, transfer, refinement
         The stages' own results (:class:`~.thickness.ThicknessForest`,
         :class:`~.placement.Placement`, :class:`~.register.SkinRegistration`,
-        :class:`~.transfer.TransferResult`); ``None`` when read from a folder (the
-        placement's figures are in ``diagnostics["placement"]``).
+        :class:`~.transfer.TransferResult`, :class:`~.refine.Refinement`); ``None`` when
+        read from a folder (the placement's and the refinement's figures are in
+        ``diagnostics``).
     folder : Path or None
         The folder it was read from.
     provenance : dict
@@ -138,6 +140,7 @@ class PipelineResult:
     placement: Placement | None = None
     registration: SkinRegistration | None = None
     transfer: TransferResult | None = None
+    refinement: Refinement | None = None
     folder: Path | None = None
     provenance: Mapping = field(default_factory=dict)
 

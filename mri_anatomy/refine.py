@@ -1,0 +1,372 @@
+"""Image-driven refinement of a transferred anatomy: what the transfer put where the skin, the
+fat and the bones told it, moved by what the scan shows inside the body.
+
+Two methods (:class:`RefineParams`):
+
+``organs``
+    Each organ of the transferred anatomy that the scan covers (at least 200 voxels inside its
+    body) is translated by its own registration: its mask (blurred over 0.7 voxel) onto the
+    scan, by Mattes mutual information within ``margin_mm`` of it (SimpleITK, both images
+    cropped around it). A translation longer than ``max_shift_mm`` is refused and the organ
+    stays. The organs move rigidly; the bones, muscles and skin stay the transfer's.
+``bspline``
+    The transferred anatomy drawn as an image on the scan's grid (:func:`~.placement.
+    reference_classes` inside the scan's own body), each tissue class at the scan's own median
+    intensity where the drawing puts it (``intensities="scan"``) or at the contrast's nominal
+    one (``"model"``), registered onto the scan by a smooth B-spline deformation (control
+    points ``mesh_mm`` apart, Mattes mutual information inside the body); every structure's
+    vertices follow it, so the transfer's field followed by this one is the final map. Its
+    Jacobian determinant over the body is reported, and a deformation whose minimum falls below
+    ``min_jacobian`` is refused. Beyond the scan's grid the displacement fades to zero over
+    ``mesh_mm``, so structures outside the field of view are not torn at its edge.
+
+Measured on the transferred anatomies of ``benchmarks/bench_real.py`` (BodyParts3D reference,
+default options otherwise; mean Dice of the structures scored):
+
+==================  ========  ======================================  =====================
+                    transfer  ``organs``                              ``bspline``
+==================  ========  ======================================  =====================
+CHAOS, ten scans    0.362     0.389 (8 of 10 better or equal; the     0.382 (6 of 10
+                              kidneys and the liver mostly closer,    better)
+                              the spleen pulled off in 3)
+CT torso, 21        0.415     0.417 (liver, left kidney closer,       0.373
+                              the stomach pulled off)
+==================  ========  ======================================  =====================
+
+hence ``method="auto"``: ``organs`` for fat-suppressed T2 (:data:`AUTO`), ``none`` for the
+contrasts where it did not measure better or was not measured on real scans.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+
+from .anatomy import ReferenceAnatomy, Structure
+from .volume import Volume
+
+__all__ = ["AUTO", "RefineParams", "Refinement", "refine_anatomy"]
+
+#: ``method: auto`` per contrast: where a refinement measured better through the whole chain
+AUTO = {"t2fs": "organs"}
+
+
+@dataclass(frozen=True)
+class RefineParams:
+    """Parameters of :func:`refine_anatomy` (the ``refine`` section of a config).
+
+    Parameters
+    ----------
+    method : {"auto", "none", "organs", "bspline"}
+        ``organs``: each organ translated onto the scan by its own registration;
+        ``bspline``: the whole anatomy deformed by one B-spline registration; ``none``: the
+        transfer's anatomy as it is; ``auto``: per contrast, as measured (:data:`AUTO`).
+    margin_mm : float
+        ``organs``: how far around the organ its registration looks.
+    max_shift_mm : float
+        ``organs``: a longer translation is refused.
+    mesh_mm : float
+        ``bspline``: spacing of the control points (measured on the CHAOS scans: 100 mm gave
+        0.33 on six scans where 150 mm gave 0.36; finer meshes fold).
+    iterations : int
+        Gradient descent iterations per resolution level (two levels: a quarter and half the
+        scan's resolution).
+    max_step_mm : float
+        The most a control point moves in one iteration.
+    samples : float
+        Share of the body's voxels the metric samples (at random, fixed seed).
+    intensities : {"scan", "model"}
+        Each class drawn at the scan's median intensity where the drawing puts it, or at the
+        contrast's nominal one (measured on six CHAOS scans: 0.36 and 0.33).
+    min_jacobian : float
+        A deformation whose Jacobian determinant falls below this anywhere in the body is
+        refused.
+    """
+
+    method: str = "auto"
+    margin_mm: float = 15.0
+    max_shift_mm: float = 30.0
+    mesh_mm: float = 150.0
+    iterations: int = 40
+    max_step_mm: float = 2.0
+    samples: float = 0.2
+    intensities: str = "scan"
+    min_jacobian: float = 0.2
+
+    def __post_init__(self):
+        if self.method not in ("auto", "none", "organs", "bspline"):
+            raise ValueError(f"method must be auto, none, organs or bspline, got "
+                             f"{self.method!r}")
+        if self.intensities not in ("scan", "model"):
+            raise ValueError(f"intensities must be scan or model, got {self.intensities!r}")
+        for name in ("mesh_mm", "iterations", "max_step_mm", "margin_mm", "max_shift_mm"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
+        if not 0 < self.samples <= 1:
+            raise ValueError(f"samples must be a share in (0, 1], got {self.samples!r}")
+        if not 0 < self.min_jacobian < 1:
+            raise ValueError(f"min_jacobian must be in (0, 1), got {self.min_jacobian!r}")
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """What :func:`refine_anatomy` did.
+
+    Attributes
+    ----------
+    applied : bool
+        Whether the anatomy was moved.
+    reason : str
+        ``"applied"``, or why not.
+    displacement : Volume or None
+        The refinement's displacement (RAS mm, shape (I, J, K, 3)) on the scan's grid: a point
+        ``p`` of the transferred anatomy goes to ``p + d(p)``.
+    jacobian_min, jacobian_max : float
+        Of the deformation over the scan's body.
+    metric_before, metric_after : float
+        Mattes mutual information (ITK's sign: lower is better) before and after.
+    intensities : dict
+        The intensity each drawn class was given.
+    seconds : float
+    """
+
+    applied: bool
+    reason: str
+    displacement: Volume | None = field(default=None, repr=False)
+    jacobian_min: float = float("nan")
+    jacobian_max: float = float("nan")
+    metric_before: float = float("nan")
+    metric_after: float = float("nan")
+    intensities: dict = field(default_factory=dict)
+    seconds: float = 0.0
+    fade_mm: float = 150.0
+    translations: dict = field(default_factory=dict)
+
+    def at(self, points_ras_mm) -> NDArray[np.float64]:
+        """The displacement at points (N, 3): trilinear inside the scan's grid, the nearest
+        edge value faded to zero over ``fade_mm`` beyond it."""
+        pts = np.asarray(points_ras_mm, float).reshape(-1, 3)
+        if self.displacement is None or not self.applied:
+            return np.zeros_like(pts)
+        d = self.displacement
+        ijk = (pts - d.affine[:3, 3]) @ np.linalg.inv(d.affine[:3, :3]).T
+        data = np.asarray(d.data, float)
+        out = np.stack([ndimage.map_coordinates(data[..., c], ijk.T, order=1, mode="nearest")
+                        for c in range(3)], axis=1)
+        n = np.asarray(d.shape[:3]) - 1
+        beyond = (np.clip(ijk, 0, n) - ijk) * np.asarray(d.spacing)[:3]
+        fade = np.clip(1.0 - np.linalg.norm(beyond, axis=1) / self.fade_mm, 0.0, 1.0)
+        return out * (fade * fade * (3 - 2 * fade))[:, None]     # smooth step to zero
+
+    def warp(self, points_ras_mm) -> NDArray[np.float64]:
+        """Points of the transferred anatomy moved by the refinement."""
+        pts = np.asarray(points_ras_mm, float).reshape(-1, 3)
+        return pts + self.at(pts)
+
+    def to_dict(self) -> dict:
+        return {"applied": self.applied, "reason": self.reason,
+                "jacobian_min": self.jacobian_min, "jacobian_max": self.jacobian_max,
+                "metric_before": self.metric_before, "metric_after": self.metric_after,
+                "intensities": {k: float(v) for k, v in self.intensities.items()},
+                "translations_mm": {k: (np.round(v, 2).tolist() if v is not None else None)
+                                    for k, v in self.translations.items()},
+                "seconds": round(self.seconds, 3)}
+
+
+def refine_anatomy(anatomy: ReferenceAnatomy, scan: Volume, body: NDArray[np.bool_],
+                   contrast: str, params: RefineParams | None = None
+                   ) -> tuple[ReferenceAnatomy, Refinement]:
+    """``anatomy`` (transferred into ``scan``) refined by a B-spline registration of its
+    drawing onto the scan inside ``body`` (a mask on the scan's grid).
+
+    Returns the anatomy (the same object when nothing was applied) and the record.
+    """
+    from .itk import sitk_module, volume_to_sitk
+    from .placement import CLASSES, reference_classes
+
+    params = params or RefineParams()
+    t0 = time.perf_counter()
+    method = params.method
+    if method == "auto":
+        method = AUTO.get(contrast, "none")
+    if method == "none":
+        return anatomy, Refinement(False, "none (not asked for)" if params.method == "none"
+                                   else f"none (auto: not measured better for {contrast})")
+    body = np.asarray(body, bool)
+    data = np.asarray(scan.data, np.float32)
+    if data.ndim > 3:
+        data = data[..., 0]
+    if body.shape != data.shape or body.sum() < 1000:
+        return anatomy, Refinement(False, "none (the scan's body is too small to register on)",
+                                   seconds=time.perf_counter() - t0)
+    if method == "organs":
+        return _refine_organs(anatomy, scan, body, data, params, t0)
+    classes = reference_classes(anatomy, scan.affine, data.shape, body=body)
+    lut = _intensities(classes, data, contrast, params.intensities)
+    drawn = ndimage.gaussian_filter(lut[classes], 0.7)
+    sitk = sitk_module()
+    fixed = sitk.Cast(volume_to_sitk(Volume(drawn, scan.affine), "the anatomy's drawing"),
+                      sitk.sitkFloat32)
+    moving = sitk.Cast(volume_to_sitk(Volume(data, scan.affine), "the scan"), sitk.sitkFloat32)
+    inner = ndimage.binary_erosion(body, iterations=1)
+    mask = volume_to_sitk(Volume(inner.astype(np.uint8), scan.affine), "the scan's body")
+    extent = np.asarray(fixed.GetSize()) * np.asarray(fixed.GetSpacing())
+    mesh = [max(1, int(round(e / params.mesh_mm))) for e in extent]
+    tx = sitk.BSplineTransformInitializer(fixed, mesh, 3)
+    reg = sitk.ImageRegistrationMethod()
+    reg.SetMetricAsMattesMutualInformation(32)
+    reg.SetMetricSamplingStrategy(reg.RANDOM)
+    reg.SetMetricSamplingPercentage(params.samples, seed=1)
+    reg.SetMetricFixedMask(mask)
+    reg.SetInterpolator(sitk.sitkLinear)
+    reg.SetOptimizerAsGradientDescent(learningRate=1.0, numberOfIterations=params.iterations,
+                                      estimateLearningRate=reg.EachIteration,
+                                      maximumStepSizeInPhysicalUnits=params.max_step_mm)
+    reg.SetOptimizerScalesFromPhysicalShift()
+    reg.SetShrinkFactorsPerLevel([4, 2])
+    reg.SetSmoothingSigmasPerLevel([2, 1])
+    reg.SetInitialTransform(tx, inPlace=True)
+    names = dict(zip(CLASSES, lut.tolist()))
+    try:
+        before = reg.MetricEvaluate(fixed, moving)
+        reg.Execute(fixed, moving)
+    except RuntimeError as err:                 # e.g. too few samples inside the mask
+        return anatomy, Refinement(False, f"none (the registration failed: "
+                                          f"{str(err).strip().splitlines()[-1]})",
+                                   intensities=names, seconds=time.perf_counter() - t0)
+    after = reg.GetMetricValue()
+    field_img = sitk.TransformToDisplacementField(
+        tx, sitk.sitkVectorFloat64, fixed.GetSize(), fixed.GetOrigin(), fixed.GetSpacing(),
+        fixed.GetDirection())
+    jac = np.transpose(sitk.GetArrayFromImage(
+        sitk.DisplacementFieldJacobianDeterminant(field_img)), (2, 1, 0))[body]
+    # ITK's vectors are LPS on an array (k, j, i, 3): to RAS on (i, j, k, 3)
+    disp = np.transpose(sitk.GetArrayFromImage(field_img), (2, 1, 0, 3)) * np.array(
+        [-1.0, -1.0, 1.0])
+    displacement = Volume(disp.astype(np.float32), scan.affine)
+    jmin, jmax = float(jac.min()), float(jac.max())
+    common = dict(displacement=displacement, jacobian_min=jmin, jacobian_max=jmax,
+                  metric_before=float(before), metric_after=float(after), intensities=names,
+                  fade_mm=params.mesh_mm)
+    if not np.isfinite(disp).all() or jmin < params.min_jacobian:
+        return anatomy, Refinement(False, f"none (the deformation's Jacobian falls to "
+                                          f"{jmin:.2f} in the body, below {params.min_jacobian})",
+                                   seconds=time.perf_counter() - t0, **common)
+    record = Refinement(True, "applied", seconds=0.0, **common)
+    moved = tuple(Structure(s.name, s.tissue_class, s.mesh.with_points(
+        record.warp(s.mesh.points_ras_mm)), side=s.side, mirror=s.mirror, axial=s.axial,
+        label=s.label) for s in anatomy.structures)
+    surfaces = {k: v.with_points(record.warp(v.points_ras_mm))
+                for k, v in anatomy.surfaces.items()}
+    refined = _rebuilt(anatomy, moved, surfaces, "bspline")
+    return refined, Refinement(True, "applied", seconds=time.perf_counter() - t0, **common)
+
+
+def _intensities(classes: NDArray, data: NDArray, contrast: str, how: str) -> NDArray:
+    """The intensity of each class: the scan's median where the drawing puts it (classes
+    with fewer than 50 voxels, or every class with ``how="model"``, from the contrast's
+    nominal intensities, mapped onto the scan's range by a line fitted to the classes
+    measured)."""
+    from .placement import CLASSES, INTENSITY_MODELS
+
+    model = np.array([INTENSITY_MODELS.get(contrast, INTENSITY_MODELS["t1"])[c]
+                      for c in CLASSES], np.float32)
+    counts = np.bincount(classes.ravel(), minlength=len(CLASSES))
+    measured = np.full(len(CLASSES), np.nan, np.float32)
+    inside = classes > 0
+    order = np.argsort(classes[inside], kind="stable")
+    values = data[inside][order]
+    starts = np.concatenate([[0], np.cumsum(counts[1:])])
+    for c in range(1, len(CLASSES)):
+        if counts[c] >= 50:
+            measured[c] = np.median(values[starts[c - 1]:starts[c]])
+    ok = np.isfinite(measured)
+    if ok.sum() >= 2 and np.ptp(model[ok]) > 0:
+        a, b = np.polyfit(model[ok], measured[ok], 1)
+    else:
+        a, b = 1.0, 0.0
+    mapped = (a * model + b).astype(np.float32)
+    mapped[0] = float(np.percentile(data[~inside], 50)) if (~inside).any() else mapped[0]
+    return mapped if how == "model" else np.where(ok, measured, mapped).astype(np.float32)
+
+
+def _refine_organs(anatomy, scan, body, data, params, t0):
+    """Each organ translated by its own registration (Mattes MI, both images cropped around
+    it) of its mask onto the scan within ``margin_mm`` of it; a translation longer than
+    ``max_shift_mm`` is refused."""
+    from .itk import sitk_module, volume_to_sitk
+    from .mesh_ops import voxelize
+
+    sitk = sitk_module()
+    spacing = np.asarray(scan.spacing, float)[:3]
+    moves, out = {}, []
+    for s in anatomy.structures:
+        if s.tissue_class != "organ":
+            out.append(s)
+            continue
+        own = voxelize(s.mesh, scan.affine, body.shape, centres=True) & body
+        if own.sum() < 200:
+            out.append(s)
+            continue
+        near = (ndimage.distance_transform_edt(~own, sampling=spacing) <= params.margin_mm) \
+            & body
+        idx = np.argwhere(near)
+        pad = np.ceil(params.max_shift_mm / spacing).astype(int) + 2
+        box = [tuple(slice(max(a - p, 0), b + 1 + p) for a, b, p in
+                     zip(idx.min(0), idx.max(0), q)) for q in (np.zeros(3, int), pad)]
+
+        def image(values, sl, what):
+            shift = np.eye(4)
+            shift[:3, 3] = [b.start for b in sl]
+            return sitk.Cast(volume_to_sitk(Volume(np.ascontiguousarray(values[sl]),
+                                                   scan.affine @ shift), what),
+                             sitk.sitkFloat32 if values.dtype != bool else sitk.sitkUInt8)
+
+        fixed = image(ndimage.gaussian_filter(own.astype(np.float32), 0.7), box[0],
+                      "the organ")
+        moving = image(data, box[1], "the scan around the organ")
+        mask = image(near, box[0], "the organ's region")
+        tx = sitk.TranslationTransform(3)
+        reg = sitk.ImageRegistrationMethod()
+        reg.SetMetricAsMattesMutualInformation(32)
+        reg.SetMetricFixedMask(mask)
+        reg.SetMetricSamplingStrategy(reg.RANDOM)
+        reg.SetMetricSamplingPercentage(min(1.0, 20_000 / max(int(near.sum()), 1)), seed=1)
+        reg.SetInterpolator(sitk.sitkLinear)
+        reg.SetOptimizerAsRegularStepGradientDescent(2.0, 0.05, 100)
+        reg.SetShrinkFactorsPerLevel([2, 1])
+        reg.SetSmoothingSigmasPerLevel([1, 0])
+        reg.SetInitialTransform(tx, inPlace=True)
+        try:
+            reg.Execute(fixed, moving)
+        except RuntimeError:
+            moves[s.name] = None
+            out.append(s)
+            continue
+        t = np.asarray(tx.GetOffset(), float) * np.array([-1.0, -1.0, 1.0])   # LPS -> RAS
+        if not np.isfinite(t).all() or np.linalg.norm(t) > params.max_shift_mm:
+            moves[s.name] = None
+            out.append(s)
+            continue
+        moves[s.name] = t
+        out.append(Structure(s.name, s.tissue_class, s.mesh.with_points(
+            s.mesh.points_ras_mm + t), side=s.side, mirror=s.mirror, axial=s.axial,
+            label=s.label))
+    applied = any(v is not None for v in moves.values())
+    refined = _rebuilt(anatomy, tuple(out), dict(anatomy.surfaces), "organs") if applied \
+        else anatomy
+    return refined, Refinement(applied, "applied" if applied else "none (no organ moved)",
+                               translations=moves,
+                               seconds=time.perf_counter() - t0)
+
+
+def _rebuilt(anatomy: ReferenceAnatomy, structures, surfaces, how: str) -> ReferenceAnatomy:
+    """``anatomy`` with its structures and surfaces replaced, the refinement recorded."""
+    return ReferenceAnatomy(anatomy.name, anatomy.skin, tuple(structures),
+                            anatomy.sagittal_plane, surfaces=surfaces,
+                            provenance={**anatomy.provenance, "refined": how},
+                            licence=anatomy.licence)

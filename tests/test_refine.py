@@ -1,0 +1,109 @@
+"""The image-driven refinement of a transferred anatomy (mri_anatomy.refine), on a phantom whose
+anatomy is known: organs put off their place by a known shift are pulled back towards it by
+the scan, the deformation stays invertible, and what cannot be trusted is refused."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mri_anatomy.phantom import PhantomParams, ScanParams, make_subject
+from mri_anatomy.reference import phantom_reference
+from mri_anatomy.refine import RefineParams, refine_anatomy
+
+ORGANS = ["liver", "spleen", "kidney_left", "kidney_right"]
+SHIFT = np.array([9.0, -6.0, 0.0])
+
+
+@pytest.fixture(scope="module")
+def case():
+    """The lean phantom's abdomen (T1, 4 mm) and its own organs, all moved by ``SHIFT``."""
+    subject = make_subject(PhantomParams(arms=False),
+                           ScanParams(contrast="t1", shape=(100, 76, 40),
+                                      spacing_mm=(4.0, 4.0, 5.0), region="abdomen", seed=3))
+    truth = phantom_reference(structures=ORGANS, step_mm=4.0)
+    structures = tuple(type(s)(s.name, s.tissue_class, s.mesh.with_points(
+        s.mesh.points_ras_mm + SHIFT), side=s.side, mirror=s.mirror, axial=s.axial,
+        label=s.label) for s in truth.structures)
+    moved = type(truth)(truth.name, truth.skin, structures, truth.sagittal_plane)
+    return subject, truth, moved
+
+
+def _centroid_errors(anatomy, truth):
+    """Each organ's centroid (mean vertex) minus its true one (mm)."""
+    return {s.name: s.mesh.points_ras_mm.mean(0) - truth.structure(s.name).mesh.points_ras_mm
+            .mean(0) for s in anatomy.structures}
+
+
+def test_shifted_organs_are_pulled_back_by_the_scan(case):
+    """Measured: the liver's and the kidneys' in-plane errors 10.8 mm -> 0.8-2.1 mm; the
+    spleen's grew (10.5 mm: it slid along the stomach, as on three of the CHAOS scans)."""
+    subject, truth, moved = case
+    refined, record = refine_anatomy(moved, subject.image, subject.labels.data > 0, "t1",
+                                     RefineParams(method="organs"))
+    assert record.applied and record.reason == "applied"
+    before = _centroid_errors(moved, truth)
+    after = _centroid_errors(refined, truth)
+    for name in ("liver", "kidney_left", "kidney_right"):
+        # the in-plane error (the shift's plane) at least halved
+        assert np.linalg.norm(after[name][:2]) < 0.5 * np.linalg.norm(before[name][:2]), \
+            (name, before[name], after[name])
+        assert np.allclose(record.translations[name],
+                           refined.structure(name).mesh.points_ras_mm.mean(0)
+                           - moved.structure(name).mesh.points_ras_mm.mean(0))
+    assert refined.provenance["refined"] == "organs"
+    assert set(record.to_dict()["translations_mm"]) == set(ORGANS)
+    # the skin and the sagittal plane are the transfer's
+    assert refined.skin is moved.skin
+
+
+def test_the_bspline_deformation_is_invertible_and_improves_its_metric(case):
+    subject, truth, moved = case
+    refined, record = refine_anatomy(moved, subject.image, subject.labels.data > 0, "t1",
+                                     RefineParams(method="bspline", iterations=15))
+    assert record.applied and record.reason == "applied"
+    assert 0.2 < record.jacobian_min <= 1.0 <= record.jacobian_max < 3.0
+    assert record.metric_after < record.metric_before        # ITK's MI: lower is better
+    assert refined.provenance["refined"] == "bspline"
+    assert set(record.to_dict()["intensities"]) >= {"liver", "kidney", "fat"}
+    liver = refined.structure("liver").mesh.points_ras_mm
+    assert np.allclose(liver, record.warp(moved.structure("liver").mesh.points_ras_mm))
+
+
+def test_the_displacement_fades_to_zero_beyond_the_scan(case):
+    subject, truth, moved = case
+    _, record = refine_anatomy(moved, subject.image, subject.labels.data > 0, "t1",
+                               RefineParams(method="bspline", iterations=5))
+    corner = subject.image.ijk_to_ras(np.zeros(3))
+    top = subject.image.ijk_to_ras(np.asarray(subject.image.shape) - 1)
+    centre = 0.5 * (corner + top)
+    far = centre + np.array([0.0, 0.0, 1.0]) * (0.5 * abs(top[2] - corner[2]) + 400.0)
+    edge = centre + np.array([0.0, 0.0, 1.0]) * 0.5 * abs(top[2] - corner[2])
+    assert np.allclose(record.at(far[None]), 0.0)
+    # continuous across the grid's edge
+    inside, outside = record.at(np.stack([edge - [0, 0, 1.0], edge + [0, 0, 1.0]]))
+    assert np.linalg.norm(inside - outside) < 0.5
+
+
+def test_nothing_is_moved_unless_asked_or_when_the_deformation_is_not_trusted(case):
+    subject, _, moved = case
+    for method in ("none", "auto"):          # auto: not measured better on T1
+        same, record = refine_anatomy(moved, subject.image, subject.labels.data > 0, "t1",
+                                      RefineParams(method=method))
+        assert same is moved and not record.applied and record.reason.startswith("none")
+    same, record = refine_anatomy(moved, subject.image, subject.labels.data > 0, "t1",
+                                  RefineParams(method="organs", max_shift_mm=1.0))
+    assert same is moved and not record.applied
+    assert all(t is None for t in record.translations.values())
+    same, record = refine_anatomy(moved, subject.image, subject.labels.data > 0, "t1",
+                                  RefineParams(method="bspline", iterations=5,
+                                               min_jacobian=0.9999))
+    assert same is moved and not record.applied
+    assert "Jacobian" in record.reason and record.jacobian_min < 0.9999
+
+
+@pytest.mark.parametrize("bad", [dict(method="demons"), dict(mesh_mm=0), dict(samples=1.5),
+                                 dict(intensities="guess"), dict(min_jacobian=1.0)])
+def test_bad_parameters_are_refused(bad):
+    with pytest.raises(ValueError):
+        RefineParams(**bad)
