@@ -320,8 +320,25 @@ def _transfer(args, argv) -> int:
                 inputs=inputs, command=["mri-anatomy", *argv])
     fold = result.diagnostics["transfer"]["foldovers"]
     print(f"{result.transfer}; {fold['nonpositive_voxels']} voxels with Jacobian <= 0")
+    _say_refinement(result.diagnostics.get("refinement"))
     print(f"wrote {args.out}")
     return 0
+
+
+def _say_refinement(record) -> None:
+    """One line on the image-driven refinement, when it was tried."""
+    if not record:
+        return
+    if not record["applied"]:
+        print(f"refinement: {record['reason']}")
+        return
+    moved = {k: v for k, v in record.get("translations_mm", {}).items() if v is not None}
+    if moved:
+        print("refinement: " + ", ".join(f"{k} moved {sum(x * x for x in v) ** 0.5:.1f} mm"
+                                         for k, v in moved.items()))
+    else:
+        print(f"refinement: B-spline, Jacobian {record['jacobian_min']:.2f}-"
+              f"{record['jacobian_max']:.2f}")
 
 
 def _phantom(args, argv) -> int:

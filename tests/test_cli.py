@@ -236,15 +236,19 @@ def test_transfer_command_on_a_scan_then_on_its_skin_mesh(tmp_path, capsys):
     subject, scan = _ct_scan(tmp_path, "gynoid", 40)
     config = tmp_path / "c.yaml"
     config.write_text("register:\n  init: identity\nfatmap:\n  texture_size: 128\n"
-                      "transfer:\n  grid_mm: 5.0\n")
+                      "transfer:\n  grid_mm: 5.0\nrefine:\n  method: organs\n")
     out = tmp_path / "tr"
     assert main(["transfer", str(scan), "--reference", str(ref_dir), "--contrast", "ct",
                  "--config", str(config), "--out", str(out)]) == 0
-    assert "voxels with Jacobian <= 0" in capsys.readouterr().out
+    said = capsys.readouterr().out
+    assert "voxels with Jacobian <= 0" in said and "refinement: kidney_" in said
     record = json.loads((out / "result.json").read_text())
     assert record["kind"] == "transfer" and sorted(record["structures"]) == sorted(names)
     assert record["diagnostics"]["transfer"]["foldovers"]["nonpositive_voxels"] == 0
     assert {"vertebrae_L3", "vertebrae_L4"} <= set(record["bone_affines"])
+    refinement = record["diagnostics"]["refinement"]        # the organs, refined by the scan
+    assert refinement["applied"], refinement
+    assert set(refinement["translations_mm"]) == {"kidney_left", "kidney_right"}
     labels = load_labels(out / "transferred_labels.nii.gz")
     np.testing.assert_allclose(labels.affine, subject.image.affine, atol=1e-5)
     assert set(labels.names.values()) == {"background", *names}
@@ -259,6 +263,7 @@ def test_transfer_command_on_a_scan_then_on_its_skin_mesh(tmp_path, capsys):
                  "--out", str(out2)]) == 0
     record2 = json.loads((out2 / "result.json").read_text())
     assert sorted(record2["structures"]) == sorted(names) and not (out2 / "transferred_labels.nii.gz").exists()
+    assert "refinement" not in record2["diagnostics"]         # a skin mesh has no image
     # a mesh target without a fat map is refused, naming the file
     capsys.readouterr()
     assert main(["transfer", str(out / "subject_skin.vtp"), "--reference", str(ref_dir),
