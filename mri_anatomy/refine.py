@@ -7,8 +7,10 @@ Two methods (:class:`RefineParams`):
     Each organ of the transferred anatomy that the scan covers (at least 200 voxels inside its
     body) is translated by its own registration: its mask (blurred over 0.7 voxel) onto the
     scan, by Mattes mutual information within ``margin_mm`` of it (SimpleITK, both images
-    cropped around it). A translation longer than ``max_shift_mm`` is refused and the organ
-    stays. The organs move rigidly; the bones, muscles and skin stay the transfer's.
+    cropped around it). A translation longer than ``max_shift_mm``, or one that moves the organ
+    into the others (``max_overlap`` more of its voxels inside them than before), is refused
+    and the organ stays. The organs move rigidly; the bones, muscles and skin stay the
+    transfer's.
 ``bspline``
     The transferred anatomy drawn as an image on the scan's grid (:func:`~.placement.
     reference_classes` inside the scan's own body), each tissue class at the scan's own median
@@ -23,15 +25,15 @@ Two methods (:class:`RefineParams`):
 Measured on the transferred anatomies of ``benchmarks/bench_real.py`` (BodyParts3D reference,
 default options otherwise; mean Dice of the structures scored):
 
-==================  ========  ======================================  =====================
-                    transfer  ``organs``                              ``bspline``
-==================  ========  ======================================  =====================
-CHAOS, ten scans    0.362     0.389 (8 of 10 better or equal; the     0.382 (6 of 10
-                              kidneys and the liver mostly closer,    better)
-                              the spleen pulled off in 3)
-CT torso, 21        0.415     0.417 (liver, left kidney closer,       0.373
-                              the stomach pulled off)
-==================  ========  ======================================  =====================
+==================  ========  =========================================  ===============
+                    transfer  ``organs``                                 ``bspline``
+==================  ========  =========================================  ===============
+CHAOS, ten scans    0.362     0.398 (10 of 10 better or equal; without   0.382 (6 of 10
+                              the overlap check 0.389, the spleen        better)
+                              pulled off in 3 of them)
+CT torso, 21        0.415     0.417 (liver, left kidney closer, the      0.373
+                              stomach pulled off)
+==================  ========  =========================================  ===============
 
 hence ``method="auto"``: ``organs`` for fat-suppressed T2 (:data:`AUTO`), ``none`` for the
 contrasts where it did not measure better or was not measured on real scans.
@@ -69,6 +71,9 @@ class RefineParams:
         ``organs``: how far around the organ its registration looks.
     max_shift_mm : float
         ``organs``: a longer translation is refused.
+    max_overlap : float
+        ``organs``: a translation that puts this much more of the organ's voxels inside the
+        other organs (where they were) is refused.
     mesh_mm : float
         ``bspline``: spacing of the control points (measured on the CHAOS scans: 100 mm gave
         0.33 on six scans where 150 mm gave 0.36; finer meshes fold).
@@ -90,6 +95,7 @@ class RefineParams:
     method: str = "auto"
     margin_mm: float = 15.0
     max_shift_mm: float = 30.0
+    max_overlap: float = 0.1
     mesh_mm: float = 150.0
     iterations: int = 40
     max_step_mm: float = 2.0
@@ -108,6 +114,8 @@ class RefineParams:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
         if not 0 < self.samples <= 1:
             raise ValueError(f"samples must be a share in (0, 1], got {self.samples!r}")
+        if not 0 <= self.max_overlap <= 1:
+            raise ValueError(f"max_overlap must be a share in [0, 1], got {self.max_overlap!r}")
         if not 0 < self.min_jacobian < 1:
             raise ValueError(f"min_jacobian must be in (0, 1), got {self.min_jacobian!r}")
 
@@ -145,6 +153,7 @@ class Refinement:
     seconds: float = 0.0
     fade_mm: float = 150.0
     translations: dict = field(default_factory=dict)
+    refused: dict = field(default_factory=dict)
 
     def at(self, points_ras_mm) -> NDArray[np.float64]:
         """The displacement at points (N, 3): trilinear inside the scan's grid, the nearest
@@ -174,6 +183,7 @@ class Refinement:
                 "intensities": {k: float(v) for k, v in self.intensities.items()},
                 "translations_mm": {k: (np.round(v, 2).tolist() if v is not None else None)
                                     for k, v in self.translations.items()},
+                "refused": dict(self.refused),
                 "seconds": round(self.seconds, 3)}
 
 
@@ -296,72 +306,84 @@ def _intensities(classes: NDArray, data: NDArray, contrast: str, how: str) -> ND
 
 def _refine_organs(anatomy, scan, body, data, params, t0):
     """Each organ translated by its own registration (Mattes MI, both images cropped around
-    it) of its mask onto the scan within ``margin_mm`` of it; a translation longer than
-    ``max_shift_mm`` is refused."""
+    it) of its mask onto the scan within ``margin_mm`` of it. A translation is refused when
+    it is longer than ``max_shift_mm``, or when it moves the organ into the others (as they
+    were): the share of its voxels inside another organ grows by more than ``max_overlap``."""
     from .itk import sitk_module, volume_to_sitk
     from .mesh_ops import voxelize
 
     sitk = sitk_module()
     spacing = np.asarray(scan.spacing, float)[:3]
-    moves, out = {}, []
-    for s in anatomy.structures:
-        if s.tissue_class != "organ":
-            out.append(s)
-            continue
-        own = voxelize(s.mesh, scan.affine, body.shape, centres=True) & body
+    organs = {s.name: voxelize(s.mesh, scan.affine, body.shape, centres=True) & body
+              for s in anatomy.structures if s.tissue_class == "organ"}
+    taken = np.zeros(body.shape, np.int16)              # how many organs hold each voxel
+    for own in organs.values():
+        taken += own
+    to_ijk = np.linalg.inv(np.asarray(scan.affine, float)[:3, :3])
+    moves, why = {}, {}
+    for name, own in organs.items():
         if own.sum() < 200:
-            out.append(s)
             continue
-        near = (ndimage.distance_transform_edt(~own, sampling=spacing) <= params.margin_mm) \
-            & body
-        idx = np.argwhere(near)
-        pad = np.ceil(params.max_shift_mm / spacing).astype(int) + 2
-        box = [tuple(slice(max(a - p, 0), b + 1 + p) for a, b, p in
-                     zip(idx.min(0), idx.max(0), q)) for q in (np.zeros(3, int), pad)]
-
-        def image(values, sl, what):
-            shift = np.eye(4)
-            shift[:3, 3] = [b.start for b in sl]
-            return sitk.Cast(volume_to_sitk(Volume(np.ascontiguousarray(values[sl]),
-                                                   scan.affine @ shift), what),
-                             sitk.sitkFloat32 if values.dtype != bool else sitk.sitkUInt8)
-
-        fixed = image(ndimage.gaussian_filter(own.astype(np.float32), 0.7), box[0],
-                      "the organ")
-        moving = image(data, box[1], "the scan around the organ")
-        mask = image(near, box[0], "the organ's region")
-        tx = sitk.TranslationTransform(3)
-        reg = sitk.ImageRegistrationMethod()
-        reg.SetMetricAsMattesMutualInformation(32)
-        reg.SetMetricFixedMask(mask)
-        reg.SetMetricSamplingStrategy(reg.RANDOM)
-        reg.SetMetricSamplingPercentage(min(1.0, 20_000 / max(int(near.sum()), 1)), seed=1)
-        reg.SetInterpolator(sitk.sitkLinear)
-        reg.SetOptimizerAsRegularStepGradientDescent(2.0, 0.05, 100)
-        reg.SetShrinkFactorsPerLevel([2, 1])
-        reg.SetSmoothingSigmasPerLevel([1, 0])
-        reg.SetInitialTransform(tx, inPlace=True)
-        try:
-            reg.Execute(fixed, moving)
-        except RuntimeError:
-            moves[s.name] = None
-            out.append(s)
+        t = _organ_translation(sitk, volume_to_sitk, own, body, data, scan, spacing, params)
+        if t is None or not np.isfinite(t).all() or np.linalg.norm(t) > params.max_shift_mm:
+            moves[name], why[name] = None, "refused (too far, or the registration failed)"
             continue
-        t = np.asarray(tx.GetOffset(), float) * np.array([-1.0, -1.0, 1.0])   # LPS -> RAS
-        if not np.isfinite(t).all() or np.linalg.norm(t) > params.max_shift_mm:
-            moves[s.name] = None
-            out.append(s)
+        # the share of the organ inside the others, before and after the move
+        others = (taken - own) > 0
+        moved = ndimage.shift(own.astype(np.float32), to_ijk @ t, order=0) > 0.5
+        before = float((own & others).sum()) / own.sum()
+        after = float((moved & others).sum()) / max(int(moved.sum()), 1)
+        if after > before + params.max_overlap:
+            moves[name] = None
+            why[name] = f"refused (into another organ: {before:.0%} -> {after:.0%})"
             continue
-        moves[s.name] = t
-        out.append(Structure(s.name, s.tissue_class, s.mesh.with_points(
-            s.mesh.points_ras_mm + t), side=s.side, mirror=s.mirror, axial=s.axial,
-            label=s.label))
+        moves[name] = t
+    out = tuple(Structure(s.name, s.tissue_class, s.mesh.with_points(
+        s.mesh.points_ras_mm + moves[s.name]), side=s.side, mirror=s.mirror, axial=s.axial,
+        label=s.label) if moves.get(s.name) is not None else s for s in anatomy.structures)
     applied = any(v is not None for v in moves.values())
-    refined = _rebuilt(anatomy, tuple(out), dict(anatomy.surfaces), "organs") if applied \
+    refined = _rebuilt(anatomy, out, dict(anatomy.surfaces), "organs") if applied \
         else anatomy
     return refined, Refinement(applied, "applied" if applied else "none (no organ moved)",
-                               translations=moves,
+                               translations=moves, refused=why,
                                seconds=time.perf_counter() - t0)
+
+
+def _organ_translation(sitk, volume_to_sitk, own, body, data, scan, spacing, params):
+    """The translation (RAS mm) that registers the organ's mask ``own`` onto the scan within
+    ``margin_mm`` of it (Mattes MI), or ``None`` when the registration fails."""
+    near = (ndimage.distance_transform_edt(~own, sampling=spacing) <= params.margin_mm) & body
+    idx = np.argwhere(near)
+    pad = np.ceil(params.max_shift_mm / spacing).astype(int) + 2
+    box = [tuple(slice(max(a - p, 0), b + 1 + p) for a, b, p in
+                 zip(idx.min(0), idx.max(0), q)) for q in (np.zeros(3, int), pad)]
+
+    def image(values, sl, what):
+        shift = np.eye(4)
+        shift[:3, 3] = [b.start for b in sl]
+        return sitk.Cast(volume_to_sitk(Volume(np.ascontiguousarray(values[sl]),
+                                               scan.affine @ shift), what),
+                         sitk.sitkFloat32 if values.dtype != bool else sitk.sitkUInt8)
+
+    fixed = image(ndimage.gaussian_filter(own.astype(np.float32), 0.7), box[0], "the organ")
+    moving = image(data, box[1], "the scan around the organ")
+    mask = image(near, box[0], "the organ's region")
+    tx = sitk.TranslationTransform(3)
+    reg = sitk.ImageRegistrationMethod()
+    reg.SetMetricAsMattesMutualInformation(32)
+    reg.SetMetricFixedMask(mask)
+    reg.SetMetricSamplingStrategy(reg.RANDOM)
+    reg.SetMetricSamplingPercentage(min(1.0, 20_000 / max(int(near.sum()), 1)), seed=1)
+    reg.SetInterpolator(sitk.sitkLinear)
+    reg.SetOptimizerAsRegularStepGradientDescent(2.0, 0.05, 100)
+    reg.SetShrinkFactorsPerLevel([2, 1])
+    reg.SetSmoothingSigmasPerLevel([1, 0])
+    reg.SetInitialTransform(tx, inPlace=True)
+    try:
+        reg.Execute(fixed, moving)
+    except RuntimeError:
+        return None
+    return np.asarray(tx.GetOffset(), float) * np.array([-1.0, -1.0, 1.0])   # LPS -> RAS
 
 
 def _rebuilt(anatomy: ReferenceAnatomy, structures, surfaces, how: str) -> ReferenceAnatomy:

@@ -36,8 +36,9 @@ def _centroid_errors(anatomy, truth):
 
 
 def test_shifted_organs_are_pulled_back_by_the_scan(case):
-    """Measured: the liver's and the kidneys' in-plane errors 10.8 mm -> 0.8-2.1 mm; the
-    spleen's grew (10.5 mm: it slid along the stomach, as on three of the CHAOS scans)."""
+    """Measured: the liver's and the kidneys' in-plane errors 10.8 mm -> 0.8-2.1 mm (the
+    spleen's is not asserted: it slid along the stomach, as it did on three of the CHAOS
+    scans before the overlap check refused such moves)."""
     subject, truth, moved = case
     refined, record = refine_anatomy(moved, subject.image, subject.labels.data > 0, "t1",
                                      RefineParams(method="organs"))
@@ -95,6 +96,7 @@ def test_nothing_is_moved_unless_asked_or_when_the_deformation_is_not_trusted(ca
                                   RefineParams(method="organs", max_shift_mm=1.0))
     assert same is moved and not record.applied
     assert all(t is None for t in record.translations.values())
+    assert set(record.refused) == set(ORGANS) and "too far" in record.refused["liver"]
     same, record = refine_anatomy(moved, subject.image, subject.labels.data > 0, "t1",
                                   RefineParams(method="bspline", iterations=5,
                                                min_jacobian=0.9999))
