@@ -324,12 +324,21 @@ def _refine_organs(anatomy, scan, body, data, params, t0):
     for name, own in organs.items():
         if own.sum() < 200:
             continue
-        t = _organ_translation(sitk, volume_to_sitk, own, body, data, scan, spacing, params)
+        # all of it on a box around the organ, as far as it may look and move
+        idx = np.argwhere(own)
+        pad = np.ceil((params.margin_mm + params.max_shift_mm) / spacing).astype(int) + 2
+        box = tuple(slice(max(a - p, 0), b + 1 + p) for a, b, p in
+                    zip(idx.min(0), idx.max(0), pad))
+        corner = np.eye(4)
+        corner[:3, 3] = [b.start for b in box]
+        own = own[box]
+        t = _organ_translation(sitk, volume_to_sitk, own, body[box], data[box],
+                               np.asarray(scan.affine, float) @ corner, spacing, params)
         if t is None or not np.isfinite(t).all() or np.linalg.norm(t) > params.max_shift_mm:
             moves[name], why[name] = None, "refused (too far, or the registration failed)"
             continue
         # the share of the organ inside the others, before and after the move
-        others = (taken - own) > 0
+        others = (taken[box] - own) > 0
         moved = ndimage.shift(own.astype(np.float32), to_ijk @ t, order=0) > 0.5
         before = float((own & others).sum()) / own.sum()
         after = float((moved & others).sum()) / max(int(moved.sum()), 1)
@@ -349,9 +358,10 @@ def _refine_organs(anatomy, scan, body, data, params, t0):
                                seconds=time.perf_counter() - t0)
 
 
-def _organ_translation(sitk, volume_to_sitk, own, body, data, scan, spacing, params):
-    """The translation (RAS mm) that registers the organ's mask ``own`` onto the scan within
-    ``margin_mm`` of it (Mattes MI), or ``None`` when the registration fails."""
+def _organ_translation(sitk, volume_to_sitk, own, body, data, affine, spacing, params):
+    """The translation (RAS mm) that registers the organ's mask ``own`` onto the scan
+    (``data``, ``own`` and ``body`` on one grid, ``affine``) within ``margin_mm`` of it
+    (Mattes MI), or ``None`` when the registration fails."""
     near = (ndimage.distance_transform_edt(~own, sampling=spacing) <= params.margin_mm) & body
     idx = np.argwhere(near)
     pad = np.ceil(params.max_shift_mm / spacing).astype(int) + 2
@@ -362,7 +372,7 @@ def _organ_translation(sitk, volume_to_sitk, own, body, data, scan, spacing, par
         shift = np.eye(4)
         shift[:3, 3] = [b.start for b in sl]
         return sitk.Cast(volume_to_sitk(Volume(np.ascontiguousarray(values[sl]),
-                                               scan.affine @ shift), what),
+                                               affine @ shift), what),
                          sitk.sitkFloat32 if values.dtype != bool else sitk.sitkUInt8)
 
     fixed = image(ndimage.gaussian_filter(own.astype(np.float32), 0.7), box[0], "the organ")
