@@ -207,13 +207,7 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
         moved = transfer_anatomy(reference, registration, parts["fatmap"], resolved.transfer,
                                  forest=parts.get("forest"))
         timings.update({k: round(v, 3) for k, v in moved.timings.items()})
-        t0 = time.perf_counter()
         labels = parts.get("tissue_labels")
-        if scan is not None:
-            parts["transferred_labels"] = anatomy_labels(moved.anatomy.structures, scan.affine,
-                                                         scan.shape[:3])
-        diagnostics["transfer"] = transfer_checks(reference, moved, body=labels)
-        timings["labels_s"] = round(time.perf_counter() - t0, 3)
         anatomy = moved.anatomy
         if scan is not None and labels is not None and resolved.refine.method != "none":
             anatomy, refinement = refine_anatomy(anatomy, scan, labels.data > 0,
@@ -221,9 +215,12 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
             diagnostics["refinement"] = refinement.to_dict()
             timings["refine_s"] = round(refinement.seconds, 3)
             parts["refinement"] = refinement
-            if refinement.applied:
-                parts["transferred_labels"] = anatomy_labels(anatomy.structures, scan.affine,
-                                                             scan.shape[:3])
+        t0 = time.perf_counter()
+        if scan is not None:
+            parts["transferred_labels"] = anatomy_labels(anatomy.structures, scan.affine,
+                                                         scan.shape[:3])
+        diagnostics["transfer"] = transfer_checks(reference, moved, body=labels)
+        timings["labels_s"] = round(time.perf_counter() - t0, 3)
         parts.update(anatomy=anatomy, eroded_skin=moved.eroded_skin,
                      bone_affines=moved.bone_affines, transfer=moved)
     return PipelineResult(resolved, params, reference=reference.name, diagnostics=diagnostics,
