@@ -42,7 +42,7 @@ contrasts where it did not measure better or was not measured on real scans.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -273,7 +273,7 @@ def refine_anatomy(anatomy: ReferenceAnatomy, scan: Volume, body: NDArray[np.boo
     surfaces = {k: v.with_points(record.warp(v.points_ras_mm))
                 for k, v in anatomy.surfaces.items()}
     refined = _rebuilt(anatomy, moved, surfaces, "bspline")
-    return refined, Refinement(True, "applied", seconds=time.perf_counter() - t0, **common)
+    return refined, replace(record, seconds=time.perf_counter() - t0)
 
 
 def _intensities(classes: NDArray, data: NDArray, contrast: str, how: str) -> NDArray:
