@@ -42,6 +42,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from . import __version__
+from .constraints import constraint_targets
 from .errors import InputError, MissingInputError
 from .io import (
     check_folder,
@@ -91,16 +92,23 @@ class BatchParams:
     name_map : str or None
         With ``transfer``: a name map (``mri-anatomy validate --map``) to compare the transfer
         with each subject's labels, for the subjects that have them.
+    constraints_map : str or None
+        With ``transfer``: a name map of the structures to hold to each subject's own labels
+        (the manifest's ``constraints`` column; :mod:`.constraints`), for the subjects that
+        have them.
     """
 
     pipeline: PipelineParams = field(default_factory=PipelineParams)
     transfer: bool = False
     reference: str = "phantom"
     name_map: str | None = None
+    constraints_map: str | None = None
 
     def __post_init__(self):
         if self.name_map is not None and not self.transfer:
             raise ValueError("name_map (validation against labels) needs transfer")
+        if self.constraints_map is not None and not self.transfer:
+            raise ValueError("constraints_map (structures held to labels) needs transfer")
 
 
 @dataclass(frozen=True)
@@ -112,6 +120,7 @@ class BatchSubject:
     contrast: str = "t1"
     session: str | None = None
     labels: str | None = None
+    constraints: str | None = None
 
     @property
     def folder(self) -> str:
@@ -125,8 +134,9 @@ class BatchSubject:
 def read_cohort(path: str | os.PathLike) -> list[BatchSubject]:
     """Subjects of a BIDS dataset folder (``sub-*/[ses-*/]anat/*_T1w.nii[.gz]`` and
     ``*_CT.nii[.gz]``) or a CSV manifest with columns ``subject``, ``scan`` and optionally
-    ``contrast`` (auto, t1, t2fs, ct, fat; default t1), ``session`` and ``labels`` (paths relative to the
-    manifest's folder)."""
+    ``contrast`` (auto, t1, t2fs, ct, fat; default t1), ``session``, ``labels`` (to validate
+    against) and ``constraints`` (the label map of the structures to hold; paths relative to
+    the manifest's folder)."""
     path = Path(path)
     if not path.exists():
         raise MissingInputError(path)
@@ -138,7 +148,8 @@ def read_cohort(path: str | os.PathLike) -> list[BatchSubject]:
         raise InputError(path, f"not a readable CSV manifest: {err}") from err
     if not rows or not {"subject", "scan"} <= set(rows[0]):
         raise InputError(path, "a manifest needs a header with the columns 'subject' and "
-                               "'scan' (and optionally 'contrast', 'session', 'labels')")
+                               "'scan' (and optionally 'contrast', 'session', 'labels', "
+                               "'constraints')")
     out, seen = [], set()
     for n, row in enumerate(rows, start=2):
         sid = (row.get("subject") or "").strip().removeprefix("sub-")
@@ -157,8 +168,10 @@ def read_cohort(path: str | os.PathLike) -> list[BatchSubject]:
         if not scan:
             raise InputError(path, f"line {n}: no scan path")
         labels = (row.get("labels") or "").strip() or None
+        held = (row.get("constraints") or "").strip() or None
         out.append(BatchSubject(sid, str((path.parent / scan).resolve()), contrast, session,
-                                str((path.parent / labels).resolve()) if labels else None))
+                                str((path.parent / labels).resolve()) if labels else None,
+                                str((path.parent / held).resolve()) if held else None))
     return out
 
 
@@ -185,9 +198,11 @@ def _subject_params(subject: BatchSubject, params: BatchParams) -> PipelineParam
                                    source=subject.scan)
 
 
-def _result_done(folder: Path, sha256: str, requested: PipelineParams, transfer: bool) -> bool:
+def _result_done(folder: Path, sha256: str, requested: PipelineParams, transfer: bool,
+                 held: list[str] = ()) -> bool:
     """Whether ``folder`` holds this subject's result: made from this scan (checksum), asked
-    for with these parameters, a transfer when one is asked for."""
+    for with these parameters, a transfer when one is asked for, held to the constraint
+    files of checksums ``held``."""
     if not is_result_folder(folder):
         return False
     try:
@@ -196,7 +211,8 @@ def _result_done(folder: Path, sha256: str, requested: PipelineParams, transfer:
         return False
     inputs = done.provenance.get("inputs") or [{}]
     return inputs[0].get("sha256") == sha256 and done.requested == requested and \
-        (done.kind == "transfer") == transfer
+        (done.kind == "transfer") == transfer and \
+        [i.get("sha256") for i in inputs[1:]] == list(held)
 
 
 def _report_done(folder: Path, sha256s: list[str]) -> bool:
@@ -225,7 +241,9 @@ def run_subject(subject: BatchSubject, out_root: str, params: BatchParams, *,
         row["sha256"] = checksum(subject.scan)
         validate = params.name_map is not None and subject.labels is not None
         sums = [checksum(subject.labels), checksum(params.name_map)] if validate else []
-        done = not force and _result_done(folder, row["sha256"], requested, params.transfer) \
+        held = [checksum(p) for p in _constraint_files(subject, params)]
+        done = not force and \
+            _result_done(folder, row["sha256"], requested, params.transfer, held) \
             and (not validate or _report_done(report, sums))
         if not done:
             _one_subject(subject, folder, report, requested, params, validate=validate)
@@ -252,9 +270,17 @@ def _reference(spec: str):
     return _REFERENCES[spec]
 
 
+def _constraint_files(subject: BatchSubject, batch: BatchParams) -> list[str]:
+    """The subject's constraint label map and the batch's map of them, when both apply."""
+    if batch.constraints_map is None or subject.constraints is None:
+        return []
+    return [subject.constraints, batch.constraints_map]
+
+
 def _one_subject(subject: BatchSubject, folder: Path, report: Path, params: PipelineParams,
                  batch: BatchParams, *, validate: bool) -> None:
-    check_folder(folder, inputs=[subject.scan, subject.labels])
+    held_files = _constraint_files(subject, batch)
+    check_folder(folder, inputs=[subject.scan, subject.labels, *held_files])
     image = load_volume(subject.scan)
     check_fatmap_memory(image.shape, subject.scan)
     labels = load_labels(subject.labels) if subject.labels else None
@@ -262,10 +288,16 @@ def _one_subject(subject: BatchSubject, folder: Path, report: Path, params: Pipe
         check_overlap(labels, image, subject.labels, subject.scan)
     command = ["mri-anatomy", "batch"]
     reference = _reference(batch.reference) if batch.transfer else None
+    constraints = None
+    if held_files:
+        held = load_labels(subject.constraints)
+        check_overlap(held, image, subject.constraints, subject.scan)
+        constraints = constraint_targets(held, batch.constraints_map, reference,
+                                         params=params.constrain, source=subject.constraints)
     result = run(image, reference=reference, params=params, transfer=batch.transfer,
-                 source=subject.scan)
+                 constraints=constraints, source=subject.scan)
     save_result(result, folder, figures=result_figures(result, title=f"sub-{subject.subject}"),
-                inputs=[subject.scan], command=command)
+                inputs=[subject.scan, *held_files], command=command)
     if validate:
         comparison = compare(result, labels, load_name_map(batch.name_map, labels))
         save_report(comparison, report, figures=comparison_figures(

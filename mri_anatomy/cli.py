@@ -15,6 +15,7 @@ import yaml
 
 from . import __version__
 from .batch import BatchParams, run_batch
+from .constraints import constraint_targets
 from .demo import DemoParams, run_demo
 from .errors import InputError
 from .fat_editor import load_editor_params
@@ -79,6 +80,13 @@ def _chain_options(p, *, contrasts):
     p.add_argument("--init", choices=["auto", "moments", "search", "identity"],
                    help="initial alignment of the reference skin (default auto; landmarks or "
                         "a transform go in --config's register: section)")
+
+
+def _found_option(p):
+    p.add_argument("--found", choices=["auto", "none", "bone"],
+                   help="constraints the scan gives by itself: 'bone' holds every bone to a "
+                        "CT's own bone; 'none' switches them off; 'auto' (default): where "
+                        "measured better (CT: bone)")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -151,6 +159,14 @@ def _parser() -> argparse.ArgumentParser:
     _chain_options(tr, contrasts=["auto", "t1", "dixon", "ct", "fat", "t2fs"])
     tr.add_argument("--mesh-step", type=float, default=2.0,
                     help="grid step (mm) of the built-in reference's structure meshes")
+    tr.add_argument("--constraints", metavar="LABELS",
+                    help="the subject's own labels for some structures (a label map on any "
+                         "grid over the scan): each structure --constraints-map names is "
+                         "fitted onto its label and held by the transfer")
+    tr.add_argument("--constraints-map", metavar="MAP",
+                    help="with --constraints: structure -> label ids or names, as for "
+                         "validate --map (sample_configs/constraints_map_*.yaml)")
+    _found_option(tr)
 
     va = sub.add_parser("validate", help="compare a transfer's structures with a reference "
                                          "segmentation: report.html, metrics CSV and JSON")
@@ -179,7 +195,7 @@ def _parser() -> argparse.ArgumentParser:
     ba = sub.add_parser("batch", help="fat maps of a cohort (BIDS dataset or CSV manifest) on "
                                       "dask.distributed, in a BIDS-derivatives layout")
     ba.add_argument("input", help="a BIDS dataset folder or a CSV manifest (subject, scan, "
-                                  "optional contrast, session, labels)")
+                                  "optional contrast, session, labels, constraints)")
     ba.add_argument("--out", required=True, help="derivatives folder")
     ba.add_argument("--scheduler", help="address of a running dask scheduler (default: a "
                                         "local cluster)")
@@ -197,6 +213,10 @@ def _parser() -> argparse.ArgumentParser:
     ba.add_argument("--map", dest="name_map",
                     help="with --transfer: a name map (as for validate) to compare each "
                          "transfer with the subject's labels (the manifest's labels column)")
+    _found_option(ba)
+    ba.add_argument("--constraints-map", metavar="MAP",
+                    help="with --transfer: structures to hold to each subject's own labels "
+                         "(the manifest's constraints column), as for transfer")
     ba.add_argument("--force", action="store_true", help="redo subjects already complete")
     return parser
 
@@ -214,7 +234,8 @@ def _params(args) -> PipelineParams:
                                 ("segment", "bias_correction",
                                  getattr(args, "bias_correction", None)),
                                 ("register", "init", getattr(args, "init", None)),
-                                ("fatmap", "texture_size", getattr(args, "texture_size", None))):
+                                ("fatmap", "texture_size", getattr(args, "texture_size", None)),
+                                ("constrain", "found", getattr(args, "found", None))):
         if value is not None:
             changes.setdefault(section, {})[key] = value
     return params.updated(changes, source="the command's options") if changes else params
@@ -287,7 +308,8 @@ def _say_placement(result, source) -> None:
 
 def _transfer(args, argv) -> int:
     params = _params(args)
-    inputs = _inputs(args.target, args.water, args.fatmap, args.config, args.reference)
+    inputs = _inputs(args.target, args.water, args.fatmap, args.config, args.reference,
+                     args.constraints, args.constraints_map)
     check_folder(args.out, inputs=inputs)
     is_mesh = suffix_of(args.target) in SURFACE_SUFFIXES
     # the inputs are read (and refused when bad) before the reference is built
@@ -303,6 +325,7 @@ def _transfer(args, argv) -> int:
     else:
         _, target = _scan(args.target, args, params)
     fatmap = load_fatmap(args.fatmap) if args.fatmap else None
+    constraint_labels = _constraint_labels(args, None if is_mesh else target)
     t0 = time.perf_counter()
     reference = get_reference(args.reference, structures=True, step_mm=args.mesh_step)
     print(f"{reference} in {time.perf_counter() - t0:.1f} s")
@@ -311,8 +334,12 @@ def _transfer(args, argv) -> int:
     if fatmap is not None and fatmap.reference != reference.name:
         raise InputError(args.fatmap, f"was baked on reference {fatmap.reference!r}, not "
                                       f"{reference.name!r}")
+    constraints = None
+    if constraint_labels is not None:
+        constraints = constraint_targets(constraint_labels, args.constraints_map, reference,
+                                         params=params.constrain, source=args.constraints)
     result = run(target, reference=reference, params=params, fatmap=fatmap,
-                 transfer=True, source=args.target)
+                 transfer=True, constraints=constraints, source=args.target)
     for note in result.diagnostics.get("target_repairs", []):
         print(f"{args.target}: {note}", file=sys.stderr)
     _say_placement(result, args.target)
@@ -320,9 +347,40 @@ def _transfer(args, argv) -> int:
                 inputs=inputs, command=["mri-anatomy", *argv])
     fold = result.diagnostics["transfer"]["foldovers"]
     print(f"{result.transfer}; {fold['nonpositive_voxels']} voxels with Jacobian <= 0")
+    _say_constraints(result.diagnostics.get("constraints"))
     _say_refinement(result.diagnostics.get("refinement"))
     print(f"wrote {args.out}")
     return 0
+
+
+def _constraint_labels(args, target):
+    """The label map of ``--constraints``, read and checked against the scan (and its map
+    checked) before any work; None without it."""
+    if bool(args.constraints) != bool(args.constraints_map):
+        raise ValueError("--constraints LABELS and --constraints-map MAP go together")
+    if not args.constraints:
+        return None
+    check_name_map(args.constraints_map)
+    labels = load_labels(args.constraints)
+    if target is not None:
+        scan = target if not isinstance(target, dict) else target["fat"]
+        check_overlap(labels, scan, args.constraints, args.target)
+    return labels
+
+
+def _say_constraints(record) -> None:
+    """One line per constrained structure: its fit and what overlaps it."""
+    if not record:
+        return
+    for name, fit in record["structures"].items():
+        print(f"constraint {name}: fitted to labels {fit['label_ids']} within "
+              f"{fit['residual_mm']:.1f} mm, {100 * fit['coverage']:.0f}% of it in the scan")
+    for name, why in record.get("refused", {}).items():
+        print(f"constraint {name}: {why}")
+    overlap = record.get("overlap", {})
+    if overlap:
+        print(f"constraints: at most {100 * overlap['max_share']:.1f}% of another structure "
+              f"inside a constrained label")
 
 
 def _say_refinement(record) -> None:
@@ -419,10 +477,15 @@ def _batch(args, argv) -> int:
     if args.name_map and not args.transfer:
         raise ValueError("--map compares transfers with labels: it needs --transfer")
     params = _params(args)
-    if args.name_map:  # a bad map is refused now, not once per subject
-        check_name_map(args.name_map)
+    if args.constraints_map and not args.transfer:
+        raise ValueError("--constraints-map holds structures in transfers: it needs --transfer")
+    for given in (args.name_map, args.constraints_map):  # refused now, not once per subject
+        if given:
+            check_name_map(given)
     batch = BatchParams(params, transfer=args.transfer, reference=args.reference,
-                        name_map=str(Path(args.name_map).resolve()) if args.name_map else None)
+                        name_map=str(Path(args.name_map).resolve()) if args.name_map else None,
+                        constraints_map=str(Path(args.constraints_map).resolve())
+                        if args.constraints_map else None)
     rows = run_batch(args.input, args.out, batch, scheduler=args.scheduler,
                      workers=args.workers, force=args.force)
     failed = [r for r in rows if r["status"] == "failed"]

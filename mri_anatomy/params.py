@@ -1,9 +1,9 @@
 """Every parameter of a run: one frozen dataclass per stage, gathered in :class:`PipelineParams`.
 
 The sections of a config file are its fields (``segment:``, ``forest:``, ``place:``,
-``register:``, ``fatmap:``, ``transfer:``, ``refine:``); every command that runs the chain
-(``fatmap``, ``transfer``, ``batch``) reads the same sections with the same strict loader
-(:mod:`mri_anatomy.config`).
+``register:``, ``fatmap:``, ``transfer:``, ``constrain:``, ``refine:``); every command that
+runs the chain (``fatmap``, ``transfer``, ``batch``) reads the same sections with the same
+strict loader (:mod:`mri_anatomy.config`).
 A field left ``None`` is decided from the scan by :func:`mri_anatomy.pipeline.resolve_params`
 (the interpolation grid, the registration's control spacing, the transfer's skin thickness,
 how far a skin voxel looks for a tree); every output records the resolved parameters as
@@ -17,6 +17,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 from .config import from_mapping, load_params, to_plain
+from .constraints import ConstraintParams
 from .fatmap import FatmapParams
 from .placement import PlaceParams
 from .refine import RefineParams
@@ -46,6 +47,8 @@ class PipelineParams:
         The bake of the thickness into the reference's (u,v) texture.
     transfer : TransferParams
         Erosion, harmonic fields, bone fits.
+    constrain : ConstraintParams
+        The fit of constrained structures onto the subject's labels (when labels are given).
     refine : RefineParams
         The transferred anatomy refined by the scan's image (off by default).
     """
@@ -56,6 +59,7 @@ class PipelineParams:
     register: RegisterParams = field(default_factory=RegisterParams)
     fatmap: FatmapParams = field(default_factory=FatmapParams)
     transfer: TransferParams = field(default_factory=TransferParams)
+    constrain: ConstraintParams = field(default_factory=ConstraintParams)
     refine: RefineParams = field(default_factory=RefineParams)
 
     @classmethod

@@ -30,6 +30,7 @@ import numpy as np
 
 from .affines import coarse_step_mm
 from .anatomy import ReferenceAnatomy
+from .constraints import FOUND, constraint_targets, ct_bone_mask
 from .errors import InputError
 from .fat_editor import EditorParams, edit_fat
 from .fatmap import FatMap, bake_fatmap
@@ -121,7 +122,7 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
         reference: ReferenceAnatomy | str | os.PathLike | None = None,
         params: PipelineParams | None = None, contrast: str | None = None,
         fatmap: FatMap | None = None, transfer: bool | None = None,
-        source: str | os.PathLike = "target") -> PipelineResult:
+        constraints=None, source: str | os.PathLike = "target") -> PipelineResult:
     """Fat map, and with a reference the registration, the (u,v) fat map and the transfer.
 
     Parameters
@@ -146,6 +147,11 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
     transfer : bool, optional
         Transfer the reference's structures into the target. Default: when the reference has
         structures (a fat map alone with ``False``).
+    constraints : (labels, name map) or mapping of str to ConstraintTarget, optional
+        The subject's own labels for some structures, held by the transfer
+        (:mod:`.constraints`): a label map (LabelVolume or path) and a name map in the
+        format of ``validate --map`` (mapping or path), or the targets
+        :func:`~.constraints.constraint_targets` made of them.
     source : str or path
         What the target is called in error messages (its file).
     """
@@ -203,15 +209,54 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
     parts["registered_skin"] = registration.deformed
     diagnostics["registration"] = {k: v for k, v in registration.diagnostics.items()
                                    if k != "timings"}
+    if constraints is not None and not transfer:
+        raise ValueError("constraints are held by the transfer: give transfer=True")
     if transfer:
+        targets = _constraints(constraints, reference, scan, resolved, source)
+        found = resolved.constrain.found
+        if found == "auto":
+            found = FOUND.get(resolved.segment.contrast, "none")
+        scan_bone = None
+        if found == "bone" and scan is not None and parts.get("tissue_labels") is not None:
+            data = np.asarray(scan.data)
+            scan_bone = (ct_bone_mask(data[..., 0] if data.ndim > 3 else data,
+                                      parts["tissue_labels"].data > 0,
+                                      hu=resolved.constrain.bone_hu), scan.affine)
         moved = transfer_anatomy(reference, registration, parts["fatmap"], resolved.transfer,
-                                 forest=parts.get("forest"))
+                                 forest=parts.get("forest"), constraints=targets,
+                                 constraint_params=resolved.constrain, scan_bone=scan_bone)
+        placement = parts.get("placement")
+        replaced = None
+        if moved.constraints and placement is not None and resolved.constrain.replace:
+            # the placement along the body corrected by what the constraints say, and the
+            # registration and the transfer made again from there
+            shift = _held_shift(moved, placement)
+            replaced = {"shift_mm": round(shift, 2), "applied": False}
+            if abs(shift) >= resolved.constrain.replace_min_mm:
+                axis = np.asarray(placement.transform, float)[:3, 2]
+                move = np.eye(4)
+                move[:3, 3] = shift * axis / np.linalg.norm(axis)
+                parts.update(_register_and_bake(reference, skin, parts["forest"],
+                                                parts["skin_voxels"], resolved,
+                                                move @ placement.transform, fatmap, timings))
+                registration = parts["registration"]
+                moved = transfer_anatomy(reference, registration, parts["fatmap"],
+                                         resolved.transfer, forest=parts.get("forest"),
+                                         constraints=targets,
+                                         constraint_params=resolved.constrain,
+                                         scan_bone=scan_bone)
+                replaced.update(applied=True, shift_after_mm=round(
+                    _held_shift(moved, placement), 2))
+                diagnostics["registration"] = {
+                    k: v for k, v in registration.diagnostics.items() if k != "timings"}
+                diagnostics["fatmap"] = parts["fatmap"].stats()
         timings.update({k: round(v, 3) for k, v in moved.timings.items()})
         labels = parts.get("tissue_labels")
         anatomy = moved.anatomy
         if scan is not None and labels is not None and resolved.refine.method != "none":
             anatomy, refinement = refine_anatomy(anatomy, scan, labels.data > 0,
-                                                 resolved.segment.contrast, resolved.refine)
+                                                 resolved.segment.contrast, resolved.refine,
+                                                 held=moved.constraints)
             diagnostics["refinement"] = refinement.to_dict()
             timings["refine_s"] = round(refinement.seconds, 3)
             parts["refinement"] = refinement
@@ -220,11 +265,38 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
             parts["transferred_labels"] = anatomy_labels(anatomy.structures, scan.affine,
                                                          scan.shape[:3])
         diagnostics["transfer"] = transfer_checks(reference, moved, body=labels)
+        if "constraints" in diagnostics["transfer"]:
+            diagnostics["constraints"] = diagnostics["transfer"].pop("constraints")
+            if replaced is not None:
+                diagnostics["constraints"]["placement"] = replaced
         timings["labels_s"] = round(time.perf_counter() - t0, 3)
         parts.update(anatomy=anatomy, eroded_skin=moved.eroded_skin,
                      bone_affines=moved.bone_affines, transfer=moved)
     return PipelineResult(resolved, params, reference=reference.name, diagnostics=diagnostics,
                           timings=timings, scan=scan, **parts)
+
+
+def _constraints(constraints, reference: ReferenceAnatomy, scan: Volume | None,
+                 params: PipelineParams, source) -> dict | None:
+    """The constraint targets of :func:`run`'s ``constraints`` (None for none), their labels
+    checked against the scan's field of view."""
+    if constraints is None:
+        return None
+    if isinstance(constraints, Mapping):
+        return dict(constraints) or None
+    labels, name_map = constraints
+    if isinstance(labels, (str, os.PathLike)):
+        from .io import load_labels
+
+        labels_source, labels = labels, load_labels(labels)
+    else:
+        labels_source = "constraint labels"
+    if scan is not None:
+        from .validate import check_overlap
+
+        check_overlap(labels, scan, labels_source, source)
+    return constraint_targets(labels, name_map, reference, params=params.constrain,
+                              source=labels_source)
 
 
 def _contrast(image, params: PipelineParams) -> tuple[PipelineParams, dict]:
@@ -271,22 +343,12 @@ def _fatmap(image, params: PipelineParams, reference: ReferenceAnatomy | None,
     skin = mask_surface(labels.data > 0, labels.affine)
     placement = _placement(image, labels, skin, reference, params)
     t_place = time.perf_counter()
-    registration = register_skin(reference, skin, params.register,
-                                 initial=None if placement is None else placement.transform)
-    t3 = time.perf_counter()
-    corr = correspondence(registration, forest.skin_points_ras())
-    if given is None:
-        atlas = "segment" if "atlas_chart" in reference.skin.point_data else "own"
-        given = bake_fatmap(corr.uv, forest.thickness_mm, size=params.fatmap.texture_size,
-                            min_weight=params.fatmap.min_weight, reference=reference.name,
-                            provenance={"atlas": atlas, "reference": reference.name,
-                                        "reference_provenance": dict(reference.provenance)})
-    t4 = time.perf_counter()
-    timings.update(place_s=round(t_place - t2, 3), register_s=round(t3 - t_place, 3),
-                   bake_s=round(t4 - t3, 3))
-    parts.update(subject_skin=skin, placement=placement, registration=registration,
-                 fatmap=given, skin_voxels=dataclasses.replace(voxels, uv=corr.uv))
-    diagnostics = {"fatmap": given.stats()}
+    timings["place_s"] = round(t_place - t2, 3)
+    parts.update(subject_skin=skin, placement=placement)
+    parts.update(_register_and_bake(reference, skin, forest, voxels, params,
+                                    None if placement is None else placement.transform,
+                                    given, timings))
+    diagnostics = {"fatmap": parts["fatmap"].stats()}
     if placement is not None:
         diagnostics["placement"] = placement.to_dict()
         if placement.ambiguous:
@@ -296,6 +358,43 @@ def _fatmap(image, params: PipelineParams, reference: ReferenceAnatomy | None,
                 f"{placement.runner_up_height_mm:.0f} mm of the reference's height); check "
                 f"placement.png, or give register: init: landmarks")
     return parts, diagnostics
+
+
+def _register_and_bake(reference: ReferenceAnatomy, skin: Surface, forest, voxels: SkinVoxels,
+                       params: PipelineParams, initial, given: FatMap | None,
+                       timings: dict) -> dict:
+    """The reference skin registered onto the subject's from ``initial`` (a placement, or
+    None), and the thickness baked into its (u,v) texture (unless ``given``): the parts of
+    the result they make."""
+    t0 = time.perf_counter()
+    registration = register_skin(reference, skin, params.register, initial=initial)
+    t1 = time.perf_counter()
+    corr = correspondence(registration, forest.skin_points_ras())
+    if given is None:
+        atlas = "segment" if "atlas_chart" in reference.skin.point_data else "own"
+        given = bake_fatmap(corr.uv, forest.thickness_mm, size=params.fatmap.texture_size,
+                            min_weight=params.fatmap.min_weight, reference=reference.name,
+                            provenance={"atlas": atlas, "reference": reference.name,
+                                        "reference_provenance": dict(reference.provenance)})
+    timings.update(register_s=round(timings.get("register_s", 0.0) + t1 - t0, 3),
+                   bake_s=round(timings.get("bake_s", 0.0) + time.perf_counter() - t1, 3))
+    return {"registration": registration, "fatmap": given,
+            "skin_voxels": dataclasses.replace(voxels, uv=corr.uv)}
+
+
+def _held_shift(moved, placement) -> float:
+    """How far (mm) the constrained structures moved along the body from where the transfer
+    alone put them: the mean of their shifts along the placement's superior axis, weighted
+    by their vertices, over those the scan covers at least half of."""
+    axis = np.asarray(placement.transform, float)[:3, 2]
+    axis = axis / np.linalg.norm(axis)
+    shifts, weights = [], []
+    for fit in moved.constraints.values():
+        if fit.shift_mm is None or fit.coverage < 0.5:
+            continue
+        shifts.append(float(np.dot(fit.shift_mm, axis)))
+        weights.append(len(fit.points))
+    return float(np.average(shifts, weights=weights)) if shifts else 0.0
 
 
 def _placement(image, labels, skin: Surface, reference: ReferenceAnatomy,

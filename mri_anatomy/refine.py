@@ -42,6 +42,7 @@ contrasts where it did not measure better or was not measured on real scans.
 from __future__ import annotations
 
 import time
+from collections.abc import Collection
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -188,10 +189,11 @@ class Refinement:
 
 
 def refine_anatomy(anatomy: ReferenceAnatomy, scan: Volume, body: NDArray[np.bool_],
-                   contrast: str, params: RefineParams | None = None
-                   ) -> tuple[ReferenceAnatomy, Refinement]:
-    """``anatomy`` (transferred into ``scan``) refined by a B-spline registration of its
-    drawing onto the scan inside ``body`` (a mask on the scan's grid).
+                   contrast: str, params: RefineParams | None = None, *,
+                   held: Collection[str] = ()) -> tuple[ReferenceAnatomy, Refinement]:
+    """``anatomy`` (transferred into ``scan``) refined by the scan's image inside ``body``
+    (a mask on the scan's grid), by ``params.method``. The structures named in ``held``
+    (constrained to the subject's own labels, :mod:`.constraints`) stay where they are.
 
     Returns the anatomy (the same object when nothing was applied) and the record.
     """
@@ -214,7 +216,7 @@ def refine_anatomy(anatomy: ReferenceAnatomy, scan: Volume, body: NDArray[np.boo
         return anatomy, Refinement(False, "none (the scan's body is too small to register on)",
                                    seconds=time.perf_counter() - t0)
     if method == "organs":
-        return _refine_organs(anatomy, scan, body, data, params, t0)
+        return _refine_organs(anatomy, scan, body, data, params, t0, set(held))
     classes = reference_classes(anatomy, scan.affine, data.shape, body=body)
     lut = _intensities(classes, data, contrast, params.intensities)
     drawn = ndimage.gaussian_filter(lut[classes], 0.7)
@@ -267,9 +269,10 @@ def refine_anatomy(anatomy: ReferenceAnatomy, scan: Volume, body: NDArray[np.boo
                                           f"{jmin:.2f} in the body, below {params.min_jacobian})",
                                    seconds=time.perf_counter() - t0, **common)
     record = Refinement(True, "applied", seconds=0.0, **common)
-    moved = tuple(Structure(s.name, s.tissue_class, s.mesh.with_points(
-        record.warp(s.mesh.points_ras_mm)), side=s.side, mirror=s.mirror, axial=s.axial,
-        label=s.label) for s in anatomy.structures)
+    moved = tuple(s if s.name in held else Structure(
+        s.name, s.tissue_class, s.mesh.with_points(record.warp(s.mesh.points_ras_mm)),
+        side=s.side, mirror=s.mirror, axial=s.axial, label=s.label)
+        for s in anatomy.structures)
     surfaces = {k: v.with_points(record.warp(v.points_ras_mm))
                 for k, v in anatomy.surfaces.items()}
     refined = _rebuilt(anatomy, moved, surfaces, "bspline")
@@ -304,7 +307,7 @@ def _intensities(classes: NDArray, data: NDArray, contrast: str, how: str) -> ND
     return mapped if how == "model" else np.where(ok, measured, mapped).astype(np.float32)
 
 
-def _refine_organs(anatomy, scan, body, data, params, t0):
+def _refine_organs(anatomy, scan, body, data, params, t0, held=frozenset()):
     """Each organ translated by its own registration (Mattes MI, both images cropped around
     it) of its mask onto the scan within ``margin_mm`` of it. A translation is refused when
     it is longer than ``max_shift_mm``, or when it moves the organ into the others (as they
@@ -322,7 +325,7 @@ def _refine_organs(anatomy, scan, body, data, params, t0):
     to_ijk = np.linalg.inv(np.asarray(scan.affine, float)[:3, :3])
     moves, why = {}, {}
     for name, own in organs.items():
-        if own.sum() < 200:
+        if own.sum() < 200 or name in held:
             continue
         # all of it on a box around the organ, as far as it may look and move
         idx = np.argwhere(own)

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,6 +32,16 @@ from numpy.typing import NDArray
 
 from .affines import fit_affine, fit_similarity
 from .anatomy import Plane, ReferenceAnatomy, Structure
+from .constraints import (
+    ConstraintFit,
+    ConstraintParams,
+    ConstraintTarget,
+    bone_targets,
+    displacement_inside,
+    fit_constraint,
+    keep_out,
+    overlap_report,
+)
 from .field import DisplacementField, domain_jacobian
 from .interpolate import HarmonicParams, harmonic_fill
 from .mesh_ops import closest_points, surface_samples, voxelize
@@ -597,11 +608,15 @@ class FinalField:
 
 
 def final_field(reference: ReferenceAnatomy, skin: SkinField, bones: dict[str, BoneFit],
-                params: TransferParams, *, initial: DisplacementField | None = None
-                ) -> FinalField:
-    """Laplace again, fixed on the eroded skin's voxels (``skin``) and on every registered
-    bone's voxels (their transform's displacement); then foldovers repaired
+                params: TransferParams, *, initial: DisplacementField | None = None,
+                held: Mapping[str, ConstraintFit] | None = None) -> FinalField:
+    """Laplace again, fixed on the eroded skin's voxels (``skin``), on every registered
+    bone's voxels (their transform's displacement) and on every constrained structure's
+    voxels (``held``: the displacement of its fitted vertices, carried inside it by
+    :func:`~.constraints.displacement_inside`); then foldovers repaired
     (:func:`_release_folds`)."""
+    from scipy import ndimage
+
     params = params.with_defaults()
     grid, domain = skin.grid, skin.domain
     fixed = skin.fixed.copy()
@@ -611,6 +626,17 @@ def final_field(reference: ReferenceAnatomy, skin: SkinField, bones: dict[str, B
         flat = np.flatnonzero(inside)
         c = grid.centres(flat)
         values.reshape(-1, 3)[flat] = fit.apply(c) - c
+        fixed.ravel()[flat] = True
+    for name, fit in (held or {}).items():
+        # the voxels inside it, less its rim (two held structures side by side, or one
+        # beside the eroded skin, would meet voxel to voxel, each with its own displacement:
+        # a fold), unless that leaves too little of a thin one
+        mesh = reference.structure(name).mesh
+        inside = voxelize(mesh, grid.affine, grid.shape, centres=True)
+        core = ndimage.binary_erosion(inside)
+        flat = np.flatnonzero(core if core.sum() >= 0.3 * inside.sum() else inside)
+        c = grid.centres(flat)
+        values.reshape(-1, 3)[flat] = displacement_inside(mesh, fit.points, c)
         fixed.ravel()[flat] = True
     fixed &= domain
     res = harmonic_fill(values, fixed, domain, (params.grid_mm,) * 3, params=params.harmonic,
@@ -664,12 +690,16 @@ def _release_folds(filled: NDArray, values: NDArray, fixed: NDArray, domain: NDA
 
 
 def warp_anatomy(reference: ReferenceAnatomy, fld: DisplacementField,
-                 bones: dict[str, BoneFit] | None = None) -> tuple[Structure, ...]:
-    """Every structure of the reference moved into the target: bones with registered
-    transforms by them, everything else through the field."""
+                 bones: dict[str, BoneFit] | None = None, *,
+                 held: Mapping[str, ConstraintFit] | None = None) -> tuple[Structure, ...]:
+    """Every structure of the reference moved into the target: constrained ones (``held``)
+    to their fitted vertices, bones with registered transforms by them, everything else
+    through the field."""
     out = []
     for s in reference.structures:
-        if bones and s.name in bones:
+        if held and s.name in held:
+            mesh = s.mesh.with_points(held[s.name].points)
+        elif bones and s.name in bones:
             m = bones[s.name].affine
             pts = s.mesh.points_ras_mm @ m[:3, :3].T + m[:3, 3]
             faces = s.mesh.faces if np.linalg.det(m[:3, :3]) > 0 else s.mesh.faces[:, ::-1]
@@ -712,11 +742,13 @@ class TransferResult:
     final : FinalField
         The final field (eroded skin and registered bones).
     bones : dict of str to BoneFit
-        The registered bones' transforms.
+        The registered bones' transforms (a constrained bone's is among ``constraints``).
     diagnostics : dict
         For people and JSON: the erosion, both solves, the foldovers of both fields.
     timings : dict
         Seconds per step.
+    constraints : dict of str to ConstraintFit
+        The constrained structures' fits onto their labels.
     """
 
     anatomy: ReferenceAnatomy
@@ -727,6 +759,7 @@ class TransferResult:
     bones: dict
     diagnostics: dict
     timings: dict
+    constraints: dict = field(default_factory=dict)
 
     @property
     def field(self) -> DisplacementField:
@@ -746,7 +779,10 @@ class TransferResult:
 
 
 def transfer(reference: ReferenceAnatomy, registration, fatmap, params: TransferParams | None
-             = None, *, forest=None) -> TransferResult:
+             = None, *, forest=None,
+             constraints: Mapping[str, ConstraintTarget] | None = None,
+             constraint_params: ConstraintParams | None = None,
+             scan_bone: tuple[NDArray, NDArray] | None = None) -> TransferResult:
     """Transfer ``reference`` into the target its skin was registered onto.
 
     Parameters
@@ -763,6 +799,17 @@ def transfer(reference: ReferenceAnatomy, registration, fatmap, params: Transfer
         A scan target's forest of shortest paths, which the erosion follows with
         ``params.erosion="forest"`` (:func:`erode_along_forest`); else it follows smoothed
         inward normals (:func:`erode_skin`).
+    constraints : mapping of str to ConstraintTarget, optional
+        Structures the subject's own labels show (:func:`~.constraints.constraint_targets`).
+        Each is fitted onto its label from where the first field (a bone: its affine fit)
+        puts it (:func:`~.constraints.fit_constraint`, with ``constraint_params``) and held
+        as a boundary of the final field; where bones are constrained, the others are fitted
+        to a field that holds those already, so that they follow them.
+    scan_bone : (mask, affine), optional
+        The target scan's own bone (:func:`~.constraints.ct_bone_mask`): every bone that
+        ``constraints`` does not name is held to its part of it, where it has one
+        (:func:`~.constraints.bone_targets`, from where its affine fit, or the first field
+        for a bone the field of view cuts, puts it).
     """
     params = (params or TransferParams()).with_defaults()
     if params.erosion == "forest" and forest is None:
@@ -788,14 +835,63 @@ def transfer(reference: ReferenceAnatomy, registration, fatmap, params: Transfer
     t0 = time.perf_counter()
     bones = fit_bones(reference, first.field, params) if params.register_bones else {}
     t["bones_s"] = time.perf_counter() - t0
+    fits: dict[str, ConstraintFit] = {}
+    refused: dict[str, str] = {}
+    constraints = dict(constraints or {})
+    if scan_bone is not None:
+        t0 = time.perf_counter()
+        # every bone not named by a label: from its affine fit, or where the field puts it
+        # (a bone the field of view cuts has none)
+        starts = {}
+        for bone in reference.of_class("bone"):
+            if bone.name in constraints:
+                continue
+            x = bone.mesh.points_ras_mm
+            starts[bone.name] = bone.mesh.with_points(
+                bones[bone.name].apply(x) if bone.name in bones else first.field.warp(x))
+        found, found_starts = bone_targets(scan_bone[0], scan_bone[1], starts,
+                                           constraint_params, anchors=set(bones))
+        constraints.update(found)
+        t["scan_bone_s"] = time.perf_counter() - t0
+    else:
+        found_starts = {}
+    if constraints:
+        t0 = time.perf_counter()
+        for name, target in constraints.items():
+            mesh = reference.structure(name).mesh
+            own = bones[name].apply(mesh.points_ras_mm) if name in bones \
+                else first.field.warp(mesh.points_ras_mm)
+            start = found_starts.get(name, own)
+            fit = fit_constraint(mesh, start, target, constraint_params)
+            if fit.residual_mm > (constraint_params or ConstraintParams()).max_residual_mm:
+                refused[name] = (f"fit residual {fit.residual_mm:.1f} mm (coverage "
+                                 f"{fit.coverage:.0%}): not held")
+                continue
+            fits[name] = dataclasses.replace(
+                fit, shift_mm=tuple(float(v) for v in fit.points.mean(0) - own.mean(0)))
+        t["constraints_s"] = time.perf_counter() - t0
+        held_bones = {n: f for n, f in fits.items()
+                      if reference.structure(n).tissue_class == "bone"}
+        if params.register_bones and held_bones:
+            # the other bones fitted again, to a field that holds the constrained bones (a
+            # constrained organ moves the organs around it, not the skeleton)
+            t0 = time.perf_counter()
+            held = final_field(reference, first, {}, dataclasses.replace(params, repair_rounds=0),
+                               initial=first.field, held=held_bones)
+            bones = {n: b for n, b in fit_bones(reference, held.field, params).items()
+                     if n not in fits}
+            t["bones_s"] += time.perf_counter() - t0
     t0 = time.perf_counter()
-    if bones:
-        final = final_field(reference, first, bones, params, initial=first.field)
+    if bones or fits:
+        final = final_field(reference, first, bones, params, initial=first.field, held=fits)
     else:
         final = FinalField(first.field, first.report)
     t["final_field_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    structures = warp_anatomy(reference, final.field, bones)
+    structures = warp_anatomy(reference, final.field, bones, held=fits)
+    kept_out = {}
+    if fits and (constraint_params or ConstraintParams()).keep_out:
+        structures, kept_out = keep_out(structures, {n: constraints[n] for n in fits})
     t["warp_s"] = time.perf_counter() - t0
     moved_plane = final.field.warp(np.stack([reference.sagittal_plane.point,
                                              reference.sagittal_plane.point
@@ -808,7 +904,15 @@ def transfer(reference: ReferenceAnatomy, registration, fatmap, params: Transfer
     diagnostics = {"erosion": erosion, "skin_field": first.report, "final_field": final.report,
                    "foldovers": final.field.foldovers(),
                    "foldovers_skin_field": first.field.foldovers()}
-    return TransferResult(anatomy, eroded, erosion, first, final, bones, diagnostics, t)
+    if fits or refused:
+        t0 = time.perf_counter()
+        diagnostics["constraints"] = {
+            "structures": {n: f.to_dict() for n, f in fits.items()}, "refused": refused,
+            "overlap": overlap_report(structures, {n: constraints[n] for n in fits}),
+            "moved_out_vertices": kept_out}
+        t["overlap_s"] = time.perf_counter() - t0
+    return TransferResult(anatomy, eroded, erosion, first, final, bones, diagnostics, t,
+                          constraints=fits)
 
 
 # =============================================================================================

@@ -35,7 +35,7 @@ from .tissue_classes import tissue_class_of
 from .volume import LabelVolume, Volume
 
 __all__ = ["as_meshes", "check_name_map", "check_overlap", "compare", "compare_labels",
-           "load_name_map", "per_slice_metrics"]
+           "labels_and_map", "load_name_map", "per_slice_metrics"]
 
 
 def compare(reconstruction, labels: LabelVolume | str | os.PathLike,
@@ -54,12 +54,7 @@ def compare(reconstruction, labels: LabelVolume | str | os.PathLike,
         is read by :func:`load_name_map`.
     """
     source = name_map if isinstance(name_map, (str, os.PathLike)) else "name map"
-    if isinstance(labels, (str, os.PathLike)):
-        labels = load_labels(labels)
-    if isinstance(name_map, (str, os.PathLike)):
-        name_map = load_name_map(name_map, labels)
-    else:
-        name_map = _resolve_names(name_map, labels, source)
+    labels, name_map = labels_and_map(labels, name_map)
     meshes = as_meshes(reconstruction)
     wanted = [name for name in name_map if name in meshes]
     if not wanted:
@@ -81,6 +76,20 @@ def compare(reconstruction, labels: LabelVolume | str | os.PathLike,
                 for c in ("dice", "assd_mm", "hd95_mm", "centroid_distance_mm")}
     return Comparison(metrics, per_slice, mean, {n: name_map[n] for n in wanted}, labels,
                       {n: meshes[n] for n in wanted}, outside)
+
+
+def labels_and_map(labels: LabelVolume | str | os.PathLike,
+                   name_map: Mapping[str, list] | str | os.PathLike
+                   ) -> tuple[LabelVolume, dict[str, list[int]]]:
+    """A label map (read when a path) and a name map resolved against it: structure -> label
+    ids (names given resolved through the labels' names; a path read by
+    :func:`load_name_map`)."""
+    source = name_map if isinstance(name_map, (str, os.PathLike)) else "name map"
+    if isinstance(labels, (str, os.PathLike)):
+        labels = load_labels(labels)
+    if isinstance(name_map, (str, os.PathLike)):
+        return labels, load_name_map(name_map, labels)
+    return labels, _resolve_names(name_map, labels, source)
 
 
 def as_meshes(reconstruction) -> dict[str, tuple[Surface, str]]:

@@ -124,7 +124,8 @@ def test_real_scans_in_a_manifest(tmp_path):
 def test_batch_transfers_and_validates_against_labels_on_another_grid(tmp_path):
     """--transfer with a manifest's labels: each subject's transfer is compared with labels
     stored on another grid (LPS, twice the slice spacing, cropped) as with the scan's own;
-    labels of another place fail their subject, naming the file."""
+    labels of another place fail their subject, naming the file; a subject with constraint
+    labels holds the structures the constraints map names."""
     import numpy as np
 
     from mri_anatomy.io import load_labels, load_result, save_labels, save_reference
@@ -135,7 +136,7 @@ def test_batch_transfers_and_validates_against_labels_on_another_grid(tmp_path):
     names = ["vertebrae_L3", "vertebrae_L4", "kidney_left", "kidney_right"]
     ref_dir = save_reference(phantom_reference(structures=names, step_mm=3.0),
                              tmp_path / "reference")
-    rows = ["subject,scan,contrast,labels"]
+    rows = ["subject,scan,contrast,labels,constraints"]
     for i, preset in enumerate(("gynoid", "obese", "android"), start=1):
         subject = make_subject(PhantomParams.preset(preset, arms=False),
                                ScanParams(contrast="ct", shape=(110, 80, 40),
@@ -151,7 +152,8 @@ def test_batch_transfers_and_validates_against_labels_on_another_grid(tmp_path):
                                 + np.pad(np.array([[0], [0], [1000.0]]), ((0, 1), (3, 0))),
                                 other.names)
         save_labels(other, tmp_path / f"s{i}_labels.nii.gz")
-        rows.append(f"{i:02d},s{i}.nii.gz,ct,s{i}_labels.nii.gz")
+        rows.append(f"{i:02d},s{i}.nii.gz,ct,s{i}_labels.nii.gz,"
+                    + ("s2_same.nii.gz" if i == 2 else ""))
     manifest = tmp_path / "cohort.csv"
     manifest.write_text("\n".join(rows) + "\n")
     name_map = tmp_path / "map.yaml"
@@ -159,9 +161,12 @@ def test_batch_transfers_and_validates_against_labels_on_another_grid(tmp_path):
     config = tmp_path / "c.yaml"
     config.write_text("register:\n  init: identity\nfatmap:\n  texture_size: 128\n"
                       "transfer:\n  grid_mm: 5.0\n")
+    held_map = tmp_path / "held.yaml"
+    held_map.write_text("structures:\n  vertebrae_L3: [vertebrae_L3]\n")
     out = tmp_path / "derivatives"
     args = ["batch", str(manifest), "--out", str(out), "--workers", "2", "--transfer",
-            "--reference", str(ref_dir), "--map", str(name_map), "--config", str(config)]
+            "--reference", str(ref_dir), "--map", str(name_map), "--config", str(config),
+            "--constraints-map", str(held_map)]
     assert main(args) == 1
     rows = summary(out)
     assert rows["03"]["status"] == "failed" and "s3_labels.nii.gz" in rows["03"]["error"] \
@@ -182,6 +187,15 @@ def test_batch_transfers_and_validates_against_labels_on_another_grid(tmp_path):
         assert load_labels(tmp_path / f"s{int(s)}_labels.nii.gz").shape != (110, 80, 40)
     record = json.loads((out / "sub-01" / "anat" / "result.json").read_text())
     assert record["kind"] == "transfer"
+    # a CT's bones are held to its own bone; sub-02's L3 to its label
+    origins = {f["origin"] for f in record["diagnostics"]["constraints"]["structures"].values()}
+    assert origins == {"scan bone"}
+    held = json.loads((out / "sub-02" / "anat" / "result.json").read_text())
+    fit = held["diagnostics"]["constraints"]["structures"]["vertebrae_L3"]
+    assert fit["residual_mm"] < 2.0 and fit["origin"] == "labels", fit
+    assert "vertebrae_L3" not in held["bone_affines"]
+    assert [Path(i["path"]).name for i in held["provenance"]["inputs"]] == \
+        ["s2.nii.gz", "s2_same.nii.gz", "held.yaml"]
     assert record["provenance"]["parameters"]["transfer"]["grid_mm"] == 5.0  # as configured
     assert (out / "sub-01" / "validation" / "report.html").exists()
     # a rerun skips the two complete subjects (fat map, transfer and validation recorded)
@@ -191,6 +205,8 @@ def test_batch_transfers_and_validates_against_labels_on_another_grid(tmp_path):
     assert rows["01"]["status"] == rows["02"]["status"] == "skipped"
     assert (out / "sub-01" / "anat" / "result.json").stat().st_mtime_ns == stamp
     assert main(["batch", str(manifest), "--out", str(out), "--map", str(name_map)]) == 2
+    assert main(["batch", str(manifest), "--out", str(out), "--constraints-map",
+                 str(held_map)]) == 2
 
 
 def test_a_subject_is_complete_for_the_same_scan_and_the_same_request(tmp_path):

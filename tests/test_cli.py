@@ -237,15 +237,40 @@ def test_transfer_command_on_a_scan_then_on_its_skin_mesh(tmp_path, capsys):
     config = tmp_path / "c.yaml"
     config.write_text("register:\n  init: identity\nfatmap:\n  texture_size: 128\n"
                       "transfer:\n  grid_mm: 5.0\nrefine:\n  method: organs\n")
+    # the subject's own L3 as a constraint: a label map of it and a map naming it
+    from mri_anatomy.io import save_volume
+    from mri_anatomy.mesh_ops import voxelize
+    from mri_anatomy.phantom import structure_mesh
+    from mri_anatomy.volume import LabelVolume
+
+    l3 = voxelize(structure_mesh(subject.body, "vertebrae_L3", step_mm=2.0),
+                  subject.image.affine, subject.image.shape, centres=True)
+    seg = save_volume(LabelVolume(l3.astype(np.int16) * 29, subject.image.affine,
+                                  {29: "vertebrae_L3"}), tmp_path / "seg.nii.gz")
+    seg_map = tmp_path / "held.yaml"
+    seg_map.write_text("structures:\n  vertebrae_L3: [29]\n")
     out = tmp_path / "tr"
+    # a label map without its name map is refused before any work
+    assert main(["transfer", str(scan), "--reference", str(ref_dir), "--constraints", str(seg),
+                 "--out", str(out)]) == 2
+    assert "--constraints-map" in capsys.readouterr().err and not out.exists()
     assert main(["transfer", str(scan), "--reference", str(ref_dir), "--contrast", "ct",
-                 "--config", str(config), "--out", str(out)]) == 0
+                 "--config", str(config), "--constraints", str(seg), "--constraints-map",
+                 str(seg_map), "--out", str(out)]) == 0
     said = capsys.readouterr().out
     assert "voxels with Jacobian <= 0" in said and "refinement: kidney_" in said
+    assert "constraint vertebrae_L3: fitted to labels [29]" in said
     record = json.loads((out / "result.json").read_text())
     assert record["kind"] == "transfer" and sorted(record["structures"]) == sorted(names)
     assert record["diagnostics"]["transfer"]["foldovers"]["nonpositive_voxels"] == 0
-    assert {"vertebrae_L3", "vertebrae_L4"} <= set(record["bone_affines"])
+    # the constrained L3 fitted onto its label instead of an affine; L4, on a CT, onto the
+    # scan's own bone (found: auto)
+    held = record["diagnostics"]["constraints"]["structures"]
+    assert held["vertebrae_L3"]["origin"] == "labels"
+    assert held["vertebrae_L3"]["residual_mm"] < 2.0 and held["vertebrae_L3"]["coverage"] > 0.9
+    assert held["vertebrae_L4"]["origin"] == "scan bone"
+    assert not {"vertebrae_L3", "vertebrae_L4"} & set(record["bone_affines"])
+    assert {str(seg), str(seg_map)} <= {i["path"] for i in record["provenance"]["inputs"]}
     refinement = record["diagnostics"]["refinement"]        # the organs, refined by the scan
     assert refinement["applied"], refinement
     assert set(refinement["translations_mm"]) == {"kidney_left", "kidney_right"}

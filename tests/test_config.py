@@ -101,7 +101,7 @@ def test_the_sample_configs_load_strictly():
             load_phantom_config(path)
         elif name.startswith("fat_editor_"):
             load_editor_params(path)
-        elif name.startswith("validate_map_"):
+        elif name.startswith(("validate_map_", "constraints_map_")):
             check_name_map(path)
         elif name.startswith("reference_"):
             from_mapping(ReferenceConfig, load_config(path)["reference"], source=path,
