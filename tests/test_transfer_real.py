@@ -67,9 +67,14 @@ def scan():
         # tests/test_placement.py and benchmarks/bench_real.py measure the image placement
         from mri_anatomy.placement import PlaceParams
 
+        # and the skin, fat and bone fits alone: the CT's own bone is not held (found:
+        # none); tests/test_constraints_real.py measures that
+        from mri_anatomy.constraints import ConstraintParams
+
         result = ma.run(image, reference=ref, contrast="ct",
                         params=ma.PipelineParams(register=register[init],
-                                                 place=PlaceParams(method="skin")))
+                                                 place=PlaceParams(method="skin"),
+                                                 constrain=ConstraintParams(found="none")))
         return result, result.transfer
 
     return ref, image, truth, run
