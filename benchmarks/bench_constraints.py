@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_real import CHAOS_MAP, CT_PAIRS, DATA, REPO  # noqa: E402
+from bench_real import CHAOS_MAP, CT_PAIRS, DATA, REPO, write_json  # noqa: E402
 
 #: the constraints per scan kind, and the structures scored apart from them
 CT_HELD = ["bone_vert_lumbar", "bone_hip_bone_L", "bone_hip_bone_R"]
@@ -136,9 +136,7 @@ def main(argv=None):
             print(f"CHAOS {mode}: kidneys and spleen mean Dice "
                   f"{np.mean([r[mode]['scored_mean_dice'] for r in chaos]):.3f}, held "
                   f"{np.mean([r[mode]['held_mean_dice'] for r in chaos]):.3f}")
-    if args.json:
-        Path(args.json).write_text(json.dumps(report, indent=2, default=float))
-        print(f"wrote {args.json}")
+    write_json(args.json, report)
     return 0
 
 

@@ -133,10 +133,15 @@ def main(argv=None):
               f"{np.mean([r['mean']['dice'] for r in ran]) if ran else float('nan'):.3f}, "
               f"over all (failed = 0) "
               f"{np.mean([r['mean']['dice'] if 'error' not in r else 0.0 for r in chaos]):.3f}")
-    if args.json:
-        Path(args.json).write_text(json.dumps(report, indent=2, default=float))
-        print(f"wrote {args.json}")
+    write_json(args.json, report)
     return 0
+
+
+def write_json(path, report) -> None:
+    """Every figure of ``report`` into ``path`` (nothing when it is None)."""
+    if path:
+        Path(path).write_text(json.dumps(report, indent=2, default=float))
+        print(f"wrote {path}")
 
 
 if __name__ == "__main__":
