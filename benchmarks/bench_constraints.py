@@ -4,6 +4,7 @@ transfer without them, in the same process.
 
     python benchmarks/bench_constraints.py                      # CT torso and the ten CHAOS scans
     python benchmarks/bench_constraints.py --scans ct_torso --json out.json
+    python benchmarks/bench_constraints.py --speed 256,256,200   # the time they add, a phantom CT
 
 CT torso, three runs: nothing held (``constrain: found: none``); the default, which holds every
 bone to the CT's own bone (``found: auto``); and with the lumbar vertebrae and both hip bones
@@ -13,6 +14,13 @@ constrained structure with its own. CHAOS: the liver as the only constraint; the
 the spleen scored. Printed per scan and per structure: Dice and centroid distance (mm) of each
 run; then each constraint's fit (residual, coverage), the overlap of the other structures with
 the constrained labels, and the seconds. Asserts nothing; ``--json`` writes every figure.
+
+``--speed SHAPE``: what the constraints and the refinement add to a transfer, on a phantom CT
+trunk of that shape (the built-in phantom reference, started from landmarks as
+``bench_pipeline.py`` does): the transfer with nothing held and no refinement, the default
+(the CT's own bone held, the organs refined), and the default with the lumbar vertebrae, the
+hips and the liver held to the phantom's labels too; seconds in all, the stages that differ,
+and each run's added seconds against the first, in the same process.
 """
 
 from __future__ import annotations
@@ -71,7 +79,12 @@ def main(argv=None):
                                                    "reference_bodyparts3d.yaml"))
     parser.add_argument("--config", help="a PipelineParams config for every run")
     parser.add_argument("--json", help="write every figure here")
+    parser.add_argument("--speed", metavar="SHAPE",
+                        help="time the constraints and the refinement on a phantom CT of this "
+                             "shape (e.g. 256,256,200) instead of scoring the real scans")
     args = parser.parse_args(argv)
+    if args.speed:
+        return _speed(tuple(int(v) for v in args.speed.split(",")), args.json)
     scans = _scans(args.scans)
     if not scans:
         print(f"no real scans under {DATA} (see ../shared/data/README.md)")
@@ -137,6 +150,50 @@ def main(argv=None):
                   f"{np.mean([r[mode]['scored_mean_dice'] for r in chaos]):.3f}, held "
                   f"{np.mean([r[mode]['held_mean_dice'] for r in chaos]):.3f}")
     write_json(args.json, report)
+    return 0
+
+
+def _speed(shape, json_path) -> int:
+    """Seconds of a phantom CT's transfer without constraints or refinement, with the
+    default ones, and with labels held too."""
+    from mri_anatomy.params import PipelineParams
+    from mri_anatomy.phantom import PhantomBody, PhantomParams, ScanParams, make_subject
+    from mri_anatomy.pipeline import run
+    from mri_anatomy.reference import phantom_reference
+    from mri_anatomy.register import RegisterParams
+
+    reference = phantom_reference(structures=True, step_mm=3.0)
+    subject = make_subject(PhantomParams.preset("gynoid"),
+                           ScanParams(contrast="ct", shape=shape, region="trunk"))
+    names = ("L1", "L5", "T10", "hip_right", "hip_left")
+    ref_marks, marks = PhantomBody(PhantomParams()).landmarks(), subject.body.landmarks()
+    register = RegisterParams(init="landmarks",
+                              landmarks_reference=tuple(tuple(ref_marks[n]) for n in names),
+                              landmarks_subject=tuple(tuple(marks[n]) for n in names))
+    held = {f"L{i}": [f"vertebrae_L{i}"] for i in range(1, 6)}
+    held.update(hip_left=["hip_left"], hip_right=["hip_right"], liver=["liver"])
+    plain = PipelineParams(register=register).updated(
+        {"constrain": {"found": "none"}, "refine": {"method": "none"}})
+    runs = {"nothing held, no refinement": (plain, None),
+            "default (CT bone, organs refined)": (PipelineParams(register=register), None),
+            "default + vertebrae, hips, liver": (PipelineParams(register=register),
+                                                 (subject.labels, held))}
+    spacing = "x".join(f"{v:.2f}" for v in subject.image.spacing)
+    print(f"phantom CT {'x'.join(map(str, shape))} ({spacing} mm), reference {reference}")
+    report, base = {}, None
+    for label, (params, constraints) in runs.items():
+        t0 = time.perf_counter()
+        result = run(subject.image, reference=reference, contrast="ct", params=params,
+                     constraints=constraints)
+        total = time.perf_counter() - t0
+        base = total if base is None else base
+        stages = {k: result.timings.get(k) for k in ("scan_bone_s", "constraints_s", "bones_s",
+                                                     "final_field_s", "overlap_s", "refine_s")}
+        report[label] = {"seconds": round(total, 1), "added_s": round(total - base, 1),
+                         "stages": stages}
+        print(f"{label:36s} {total:6.1f} s, added {total - base:+6.1f} s; "
+              + ", ".join(f"{k} {v:.1f}" for k, v in stages.items() if v is not None))
+    write_json(json_path, report)
     return 0
 
 

@@ -5,12 +5,15 @@ Two methods (:class:`RefineParams`):
 
 ``organs``
     Each organ of the transferred anatomy that the scan covers (at least 200 voxels inside its
-    body) is translated by its own registration: its mask (blurred over 0.7 voxel) onto the
-    scan, by Mattes mutual information within ``margin_mm`` of it (SimpleITK, both images
-    cropped around it). A translation longer than ``max_shift_mm``, or one that moves the organ
-    into the others (``max_overlap`` more of its voxels inside them than before), is refused
-    and the organ stays. The organs move rigidly; the bones, muscles and skin stay the
-    transfer's.
+    body) is moved by its own registration: its mask (blurred over 0.7 voxel) onto the scan,
+    by Mattes mutual information within ``margin_mm`` of it (SimpleITK, both images cropped
+    around it). The organ is first fitted by a similarity (translation, rotation and one
+    scale, about its centroid); a similarity whose scale leaves ``scale_range``, or that is
+    refused, gives way to a translation alone. A move longer than ``max_shift_mm``, or one
+    that moves the organ into the others (``max_overlap`` more of its voxels inside them than
+    before), is refused and the organ stays. Hollow organs (``hollow``: the stomach, the bowel,
+    the bladder, the oesophagus), whose shape is their content's, are left where the transfer
+    put them. The organs move as solids; the bones, muscles and skin stay the transfer's.
 ``bspline``
     The transferred anatomy drawn as an image on the scan's grid (:func:`~.placement.
     reference_classes` inside the scan's own body), each tissue class at the scan's own median
@@ -25,18 +28,23 @@ Two methods (:class:`RefineParams`):
 Measured on the transferred anatomies of ``benchmarks/bench_real.py`` (BodyParts3D reference,
 default options otherwise; mean Dice of the structures scored):
 
-==================  ========  =========================================  ===============
-                    transfer  ``organs``                                 ``bspline``
-==================  ========  =========================================  ===============
-CHAOS, ten scans    0.362     0.398 (10 of 10 better or equal; without   0.382 (6 of 10
-                              the overlap check 0.389, the spleen        better)
-                              pulled off in 3 of them)
-CT torso, 21        0.415     0.417 (liver, left kidney closer, the      0.373
-                              stomach pulled off)
-==================  ========  =========================================  ===============
+==================  ========  ==========================================  ===============
+                    transfer  ``organs``                                  ``bspline``
+==================  ========  ==========================================  ===============
+CHAOS, ten scans    0.362     0.398 translations only (10 of 10 better    0.382 (6 of 10
+                              or equal; without the overlap check 0.389,  better)
+                              the spleen pulled off in 3 of them);
+                              0.421 with the similarity (scale 0.9-1.1;
+                              0.416 with 0.85-1.15, case_13's liver
+                              grown by 13 %)
+CT torso, 21        0.487     0.492 translations only (the stomach pulled 0.373 (before
+(its own bone held)           off); 0.508 with the similarity and the     the CT's bone)
+                              hollow organs left (liver 0.65 -> 0.73,
+                              kidneys 0.56/0.43 -> 0.66/0.65)
+==================  ========  ==========================================  ===============
 
-hence ``method="auto"``: ``organs`` for fat-suppressed T2 (:data:`AUTO`), ``none`` for the
-contrasts where it did not measure better or was not measured on real scans.
+hence ``method="auto"``: ``organs`` for fat-suppressed T2 and CT (:data:`AUTO`), ``none`` for
+the contrasts where it did not measure better or was not measured on real scans.
 """
 
 from __future__ import annotations
@@ -55,7 +63,11 @@ from .volume import Volume
 __all__ = ["AUTO", "RefineParams", "Refinement", "refine_anatomy"]
 
 #: ``method: auto`` per contrast: where a refinement measured better through the whole chain
-AUTO = {"t2fs": "organs"}
+AUTO = {"t2fs": "organs", "ct": "organs"}
+
+#: organs whose shape is their content's: ``organs`` leaves them where the transfer put them
+HOLLOW = ("organ_stomach", "organ_small_intestine", "organ_large_intestine", "organ_bladder",
+          "organ_esophagus")
 
 
 @dataclass(frozen=True)
@@ -75,6 +87,11 @@ class RefineParams:
     max_overlap : float
         ``organs``: a translation that puts this much more of the organ's voxels inside the
         other organs (where they were) is refused.
+    scale_range : (float, float)
+        ``organs``: the similarity's scale accepted; beyond it the organ is translated only
+        (``(1, 1)``: translations only).
+    hollow : tuple of str
+        ``organs``: organs not registered (their shape is their content's).
     mesh_mm : float
         ``bspline``: spacing of the control points (measured on the CHAOS scans: 100 mm gave
         0.33 on six scans where 150 mm gave 0.36; finer meshes fold).
@@ -97,6 +114,8 @@ class RefineParams:
     margin_mm: float = 15.0
     max_shift_mm: float = 30.0
     max_overlap: float = 0.1
+    scale_range: tuple[float, float] = (0.9, 1.1)
+    hollow: tuple[str, ...] = HOLLOW
     mesh_mm: float = 150.0
     iterations: int = 40
     max_step_mm: float = 2.0
@@ -117,6 +136,12 @@ class RefineParams:
             raise ValueError(f"samples must be a share in (0, 1], got {self.samples!r}")
         if not 0 <= self.max_overlap <= 1:
             raise ValueError(f"max_overlap must be a share in [0, 1], got {self.max_overlap!r}")
+        lo, hi = self.scale_range
+        if not 0 < lo <= 1 <= hi:
+            raise ValueError(f"scale_range must hold 1 between two positive bounds, got "
+                             f"{self.scale_range!r}")
+        object.__setattr__(self, "scale_range", (float(lo), float(hi)))
+        object.__setattr__(self, "hollow", tuple(self.hollow))
         if not 0 < self.min_jacobian < 1:
             raise ValueError(f"min_jacobian must be in (0, 1), got {self.min_jacobian!r}")
 
@@ -140,6 +165,12 @@ class Refinement:
         Mattes mutual information (ITK's sign: lower is better) before and after.
     intensities : dict
         The intensity each drawn class was given.
+    translations, transforms : dict
+        ``organs``: each organ registered -> its centroid's move (mm) and its map (4 x 4,
+        RAS mm; a point ``p`` goes to ``A p``), ``None`` where refused.
+    refused : dict
+        ``organs``: why an organ's fits were refused (an organ that stayed, or one
+        translated after its similarity was refused).
     seconds : float
     """
 
@@ -154,6 +185,7 @@ class Refinement:
     seconds: float = 0.0
     fade_mm: float = 150.0
     translations: dict = field(default_factory=dict)
+    transforms: dict = field(default_factory=dict)
     refused: dict = field(default_factory=dict)
 
     def at(self, points_ras_mm) -> NDArray[np.float64]:
@@ -184,6 +216,9 @@ class Refinement:
                 "intensities": {k: float(v) for k, v in self.intensities.items()},
                 "translations_mm": {k: (np.round(v, 2).tolist() if v is not None else None)
                                     for k, v in self.translations.items()},
+                "scales": {k: (round(float(np.cbrt(abs(np.linalg.det(v[:3, :3])))), 4)
+                               if v is not None else None)
+                           for k, v in self.transforms.items()},
                 "refused": dict(self.refused),
                 "seconds": round(self.seconds, 3)}
 
@@ -308,24 +343,28 @@ def _intensities(classes: NDArray, data: NDArray, contrast: str, how: str) -> ND
 
 
 def _refine_organs(anatomy, scan, body, data, params, t0, held=frozenset()):
-    """Each organ translated by its own registration (Mattes MI, both images cropped around
-    it) of its mask onto the scan within ``margin_mm`` of it. A translation is refused when
-    it is longer than ``max_shift_mm``, or when it moves the organ into the others (as they
-    were): the share of its voxels inside another organ grows by more than ``max_overlap``."""
-    from .itk import sitk_module, volume_to_sitk
+    """Each organ moved by its own registration of its mask onto the scan within
+    ``margin_mm`` of it: a similarity, or a translation where the similarity's scale leaves
+    ``scale_range`` or it is refused. A move is refused when the organ's centroid goes further
+    than ``max_shift_mm``, or when it moves the organ into the others (as they were): the
+    share of its voxels inside another organ grows by more than ``max_overlap``."""
+    from .itk import sitk_module
     from .mesh_ops import voxelize
 
     sitk = sitk_module()
     spacing = np.asarray(scan.spacing, float)[:3]
-    organs = {s.name: voxelize(s.mesh, scan.affine, body.shape, centres=True) & body
+    affine = np.asarray(scan.affine, float)
+    organs = {s.name: voxelize(s.mesh, affine, body.shape, centres=True) & body
               for s in anatomy.structures if s.tissue_class == "organ"}
     taken = np.zeros(body.shape, np.int16)              # how many organs hold each voxel
     for own in organs.values():
         taken += own
-    to_ijk = np.linalg.inv(np.asarray(scan.affine, float)[:3, :3])
+    lo, hi = params.scale_range
+    kinds = ("similarity", "translation") if (lo, hi) != (1.0, 1.0) else ("translation",)
     moves, why = {}, {}
-    for name, own in organs.items():
-        if own.sum() < 200 or name in held:
+    for s in anatomy.structures:
+        own = organs.get(s.name)
+        if own is None or own.sum() < 200 or s.name in held or s.name in params.hollow:
             continue
         # all of it on a box around the organ, as far as it may look and move
         idx = np.argwhere(own)
@@ -334,37 +373,59 @@ def _refine_organs(anatomy, scan, body, data, params, t0, held=frozenset()):
                     zip(idx.min(0), idx.max(0), pad))
         corner = np.eye(4)
         corner[:3, 3] = [b.start for b in box]
-        own = own[box]
-        t = _organ_translation(sitk, volume_to_sitk, own, body[box], data[box],
-                               np.asarray(scan.affine, float) @ corner, spacing, params)
-        if t is None or not np.isfinite(t).all() or np.linalg.norm(t) > params.max_shift_mm:
-            moves[name], why[name] = None, "refused (too far, or the registration failed)"
-            continue
-        # the share of the organ inside the others, before and after the move
-        others = (taken[box] - own) > 0
-        moved = ndimage.shift(own.astype(np.float32), to_ijk @ t, order=0) > 0.5
-        before = float((own & others).sum()) / own.sum()
-        after = float((moved & others).sum()) / max(int(moved.sum()), 1)
-        if after > before + params.max_overlap:
-            moves[name] = None
-            why[name] = f"refused (into another organ: {before:.0%} -> {after:.0%})"
-            continue
-        moves[name] = t
+        own, others = own[box], (taken[box] - own[box]) > 0
+        reasons = []
+        for kind in kinds:
+            move = _organ_transform(sitk, own, body[box], data[box], affine @ corner, spacing,
+                                    params, kind)
+            if move is None or not np.isfinite(move).all():
+                reasons.append(f"{kind}: the registration failed")
+                continue
+            points = s.mesh.points_ras_mm @ move[:3, :3].T + move[:3, 3]
+            shift = np.linalg.norm(points.mean(0) - s.mesh.points_ras_mm.mean(0))
+            scale = float(np.cbrt(abs(np.linalg.det(move[:3, :3]))))
+            if shift > params.max_shift_mm:
+                reasons.append(f"{kind}: too far ({shift:.0f} mm)")
+                continue
+            if not lo - 1e-6 <= scale <= hi + 1e-6:
+                reasons.append(f"{kind}: scale {scale:.2f} outside {lo}-{hi}")
+                continue
+            # the share of the organ inside the others, before and after the move
+            moved = voxelize(s.mesh.with_points(points), affine @ corner, own.shape,
+                             centres=True)
+            before = float((own & others).sum()) / own.sum()
+            after = float((moved & others).sum()) / max(int(moved.sum()), 1)
+            if after > before + params.max_overlap:
+                reasons.append(f"{kind}: into another organ ({before:.0%} -> {after:.0%})")
+                continue
+            moves[s.name] = move
+            break
+        else:
+            moves[s.name] = None
+        if reasons:
+            why[s.name] = "refused (" + "; ".join(reasons) + ")"
     out = tuple(Structure(s.name, s.tissue_class, s.mesh.with_points(
-        s.mesh.points_ras_mm + moves[s.name]), side=s.side, mirror=s.mirror, axial=s.axial,
-        label=s.label) if moves.get(s.name) is not None else s for s in anatomy.structures)
+        s.mesh.points_ras_mm @ moves[s.name][:3, :3].T + moves[s.name][:3, 3]), side=s.side,
+        mirror=s.mirror, axial=s.axial, label=s.label) if moves.get(s.name) is not None else s
+        for s in anatomy.structures)
+    translations = {n: None if m is None else
+                    anatomy.structure(n).mesh.points_ras_mm.mean(0) @ (m[:3, :3] - np.eye(3)).T
+                    + m[:3, 3] for n, m in moves.items()}
     applied = any(v is not None for v in moves.values())
     refined = _rebuilt(anatomy, out, dict(anatomy.surfaces), "organs") if applied \
         else anatomy
     return refined, Refinement(applied, "applied" if applied else "none (no organ moved)",
-                               translations=moves, refused=why,
+                               translations=translations, transforms=moves, refused=why,
                                seconds=time.perf_counter() - t0)
 
 
-def _organ_translation(sitk, volume_to_sitk, own, body, data, affine, spacing, params):
-    """The translation (RAS mm) that registers the organ's mask ``own`` onto the scan
+def _organ_transform(sitk, own, body, data, affine, spacing, params, kind):
+    """The map (4 x 4, RAS mm) that registers the organ's mask ``own`` onto the scan
     (``data``, ``own`` and ``body`` on one grid, ``affine``) within ``margin_mm`` of it
-    (Mattes MI), or ``None`` when the registration fails."""
+    (Mattes MI): a ``"translation"`` or a ``"similarity"`` about the organ's centroid; ``None``
+    when the registration fails."""
+    from .itk import volume_to_sitk
+
     near = (ndimage.distance_transform_edt(~own, sampling=spacing) <= params.margin_mm) & body
     idx = np.argwhere(near)
     pad = np.ceil(params.max_shift_mm / spacing).astype(int) + 2
@@ -381,7 +442,12 @@ def _organ_translation(sitk, volume_to_sitk, own, body, data, affine, spacing, p
     fixed = image(ndimage.gaussian_filter(own.astype(np.float32), 0.7), box[0], "the organ")
     moving = image(data, box[1], "the scan around the organ")
     mask = image(near, box[0], "the organ's region")
-    tx = sitk.TranslationTransform(3)
+    if kind == "translation":
+        tx = sitk.TranslationTransform(3)
+    else:
+        tx = sitk.Similarity3DTransform()
+        centre = affine[:3, :3] @ np.argwhere(own).mean(0) + affine[:3, 3]
+        tx.SetCenter((centre * _LPS).tolist())
     reg = sitk.ImageRegistrationMethod()
     reg.SetMetricAsMattesMutualInformation(32)
     reg.SetMetricFixedMask(mask)
@@ -389,6 +455,8 @@ def _organ_translation(sitk, volume_to_sitk, own, body, data, affine, spacing, p
     reg.SetMetricSamplingPercentage(min(1.0, 20_000 / max(int(near.sum()), 1)), seed=1)
     reg.SetInterpolator(sitk.sitkLinear)
     reg.SetOptimizerAsRegularStepGradientDescent(2.0, 0.05, 100)
+    if kind != "translation":
+        reg.SetOptimizerScalesFromPhysicalShift()
     reg.SetShrinkFactorsPerLevel([2, 1])
     reg.SetSmoothingSigmasPerLevel([1, 0])
     reg.SetInitialTransform(tx, inPlace=True)
@@ -396,7 +464,21 @@ def _organ_translation(sitk, volume_to_sitk, own, body, data, affine, spacing, p
         reg.Execute(fixed, moving)
     except RuntimeError:
         return None
-    return np.asarray(tx.GetOffset(), float) * np.array([-1.0, -1.0, 1.0])   # LPS -> RAS
+    # ITK maps the organ's (fixed) points p to the scan's: M (p - c) + c + t, in LPS
+    if kind == "translation":
+        m, c, t = np.eye(3), np.zeros(3), np.asarray(tx.GetOffset(), float)
+    else:
+        m = np.asarray(tx.GetMatrix(), float).reshape(3, 3)
+        c, t = np.asarray(tx.GetCenter(), float), np.asarray(tx.GetTranslation(), float)
+    lps = np.diag(_LPS)
+    out = np.eye(4)
+    out[:3, :3] = lps @ m @ lps
+    out[:3, 3] = lps @ (c + t - m @ c)
+    return out
+
+
+#: RAS <-> LPS (ITK's physical frame)
+_LPS = np.array([-1.0, -1.0, 1.0])
 
 
 def _rebuilt(anatomy: ReferenceAnatomy, structures, surfaces, how: str) -> ReferenceAnatomy:

@@ -58,6 +58,35 @@ def test_shifted_organs_are_pulled_back_by_the_scan(case):
     assert refined.skin is moved.skin
 
 
+def test_an_organ_too_large_is_scaled_back_and_translations_alone_stay_rigid(case):
+    """The liver moved by ``SHIFT`` and grown by 7 % about its centroid: the similarity
+    shrinks it and its vertices end closer to their true places than a translation alone
+    leaves them; ``scale_range=(1, 1)`` translates only. Measured: scale 0.976 (not 1/1.07 =
+    0.935: on this phantom the metric's optimum is a liver 4-10 % larger than the true one,
+    and a liver shrunk by 7 % is scaled by 1.19, outside the range, and translated only), mean
+    vertex error 4.2 mm against 5.8 mm translated, 11.6 mm before."""
+    subject, truth, _ = case
+    true = truth.structure("liver").mesh.points_ras_mm
+    centre = true.mean(0)
+    grown = (true - centre) * 1.07 + centre + SHIFT
+    liver = truth.structure("liver")
+    moved = type(truth)(truth.name, truth.skin, (type(liver)(
+        liver.name, liver.tissue_class, liver.mesh.with_points(grown), side=liver.side,
+        mirror=liver.mirror, axial=liver.axial, label=liver.label),), truth.sagittal_plane)
+    errors, scales = {}, {}
+    for name, scale_range in (("similarity", (0.9, 1.1)), ("translation", (1.0, 1.0))):
+        refined, record = refine_anatomy(moved, subject.image, subject.labels.data > 0, "t1",
+                                         RefineParams(method="organs", scale_range=scale_range))
+        assert record.applied, record.refused
+        points = refined.structure("liver").mesh.points_ras_mm
+        errors[name] = float(np.linalg.norm(points - true, axis=1).mean())
+        scales[name] = record.to_dict()["scales"]["liver"]
+        assert np.allclose(points, grown @ record.transforms["liver"][:3, :3].T
+                           + record.transforms["liver"][:3, 3])
+    assert scales["similarity"] < 0.99 and scales["translation"] == 1.0, scales
+    assert errors["similarity"] < 0.8 * errors["translation"], errors
+
+
 def test_the_bspline_deformation_is_invertible_and_improves_its_metric(case):
     subject, truth, moved = case
     refined, record = refine_anatomy(moved, subject.image, subject.labels.data > 0, "t1",
@@ -105,7 +134,8 @@ def test_nothing_is_moved_unless_asked_or_when_the_deformation_is_not_trusted(ca
 
 
 @pytest.mark.parametrize("bad", [dict(method="demons"), dict(mesh_mm=0), dict(samples=1.5),
-                                 dict(intensities="guess"), dict(min_jacobian=1.0)])
+                                 dict(intensities="guess"), dict(min_jacobian=1.0),
+                                 dict(scale_range=(1.1, 1.2)), dict(scale_range=(0, 1.1))])
 def test_bad_parameters_are_refused(bad):
     with pytest.raises(ValueError):
         RefineParams(**bad)
