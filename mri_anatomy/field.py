@@ -102,6 +102,23 @@ class DisplacementField:
         pts = np.asarray(points_ras_mm, dtype=float).reshape(-1, 3)
         return pts + self.at(pts)
 
+    def then(self, displacement_at) -> DisplacementField:
+        """This map followed by another, as one field on this grid and domain.
+
+        ``displacement_at`` takes points (N, 3) to their displacements (N, 3) (a
+        :class:`DisplacementField`'s :meth:`at`, or a refinement's): the result's
+        displacement at ``x`` is ``u(x) + d(x + u(x))``, so its :meth:`warp` is the two warps
+        in turn (up to the trilinear interpolation of the composed values between voxel
+        centres) and its Jacobian determinant is theirs multiplied.
+        """
+        shape = self.shape
+        ijk = np.indices(shape, dtype=np.float64).reshape(3, -1).T
+        x = ijk @ self.affine[:3, :3].T + self.affine[:3, 3]
+        u = np.asarray(self.displacement.data, dtype=np.float64).reshape(-1, 3)
+        d = np.asarray(displacement_at(x + u), dtype=np.float64).reshape(-1, 3)
+        data = (u + d).reshape(*shape, 3).astype(self.displacement.data.dtype, copy=False)
+        return DisplacementField(Volume(data, self.affine), self.domain)
+
     def jacobian_determinant(self) -> NDArray[np.float64]:
         """``det(I + du/dx)`` at every voxel (central differences, one-sided at the edges),
         derivatives in world mm."""

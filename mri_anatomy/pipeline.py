@@ -258,6 +258,10 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
                                                  resolved.segment.contrast, resolved.refine,
                                                  held=moved.constraints)
             diagnostics["refinement"] = refinement.to_dict()
+            if refinement.applied and refinement.displacement is not None:
+                # the transfer's field followed by the refinement's: one map, still invertible
+                diagnostics["refinement"]["foldovers_composed"] = \
+                    moved.field.then(refinement.at).foldovers()
             timings["refine_s"] = round(refinement.seconds, 3)
             parts["refinement"] = refinement
         t0 = time.perf_counter()

@@ -27,6 +27,7 @@ from .volume import LabelVolume, Volume
 
 if TYPE_CHECKING:  # the stages' own objects, carried along, never read by io
     from .fat_editor import EditorParams, FatWeights
+    from .field import DisplacementField
     from .placement import Placement
     from .refine import Refinement
     from .register import SkinRegistration
@@ -149,6 +150,19 @@ class PipelineResult:
         """``transfer`` when a reference was transferred, else ``fatmap``."""
         return "transfer" if self.anatomy is not None or "transfer" in self.diagnostics \
             else "fatmap"
+
+    @property
+    def field(self) -> DisplacementField | None:
+        """The map from the reference into the subject as one displacement field (on the
+        transfer's grid): the transfer's final field, followed by the refinement's
+        deformation where it has one (``refine: bspline``; ``organs`` moves organs as solids,
+        not by a field); ``None`` without a transfer."""
+        if self.transfer is None:
+            return None
+        r = self.refinement
+        if r is not None and r.applied and r.displacement is not None:
+            return self.transfer.field.then(r.at)
+        return self.transfer.field
 
     @property
     def structures(self) -> dict[str, Structure]:

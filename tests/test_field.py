@@ -39,3 +39,22 @@ def test_a_folded_field_is_reported():
     field = DisplacementField(Volume(disp, affine), np.ones(shape, bool))
     report = field.foldovers()
     assert report["jacobian_min"] < 0 and 0 < report["nonpositive_share"] < 0.5
+
+
+def test_a_field_followed_by_another_is_their_composition():
+    """u(x) = (2, 0, 0) mm then d(y) = 0.1 y (a 10 % growth): u(x) + d(x + u(x)) at every voxel,
+    its warp the two warps in turn, its Jacobian the product of theirs (1 x 1.1^3)."""
+    affine = np.diag([2.0, 3.0, 4.0, 1.0])
+    affine[:3, 3] = [-10.0, 5.0, 20.0]
+    shape = (8, 7, 6)
+    u = np.zeros(shape + (3,), np.float32)
+    u[..., 0] = 2.0
+    first = DisplacementField(Volume(u, affine), np.ones(shape, bool))
+    composed = first.then(lambda p: 0.1 * p)
+    x = Volume(np.zeros(shape), affine).voxel_centers_ras()
+    assert np.allclose(composed.displacement.data, u + 0.1 * (x + u), atol=1e-5)
+    points = np.array([[-5.0, 10.0, 25.0], [0.3, 14.2, 31.0]])
+    assert np.allclose(composed.warp(points), 1.1 * first.warp(points), atol=1e-5)
+    assert np.allclose(composed.jacobian_determinant(), 1.1 ** 3, atol=1e-4)
+    assert np.array_equal(composed.domain, first.domain)
+    assert np.array_equal(composed.affine, first.affine)

@@ -98,6 +98,20 @@ def test_the_bspline_deformation_is_invertible_and_improves_its_metric(case):
     assert set(record.to_dict()["intensities"]) >= {"liver", "kidney", "fat"}
     liver = refined.structure("liver").mesh.points_ras_mm
     assert np.allclose(liver, record.warp(moved.structure("liver").mesh.points_ras_mm))
+    # composed after a field (here the identity on the scan's grid): one field, its warp and
+    # its Jacobian the refinement's
+    from mri_anatomy.field import DisplacementField
+    from mri_anatomy.volume import Volume
+
+    image = subject.image
+    identity = DisplacementField(Volume(np.zeros(image.shape + (3,), np.float32),
+                                        image.affine), subject.labels.data > 0)
+    composed = identity.then(record.at)
+    inside = image.ijk_to_ras(np.minimum(np.argwhere(subject.labels.data > 0)[::997] + 0.3,
+                                         np.asarray(image.shape) - 1))
+    assert np.allclose(composed.warp(inside), record.warp(inside), atol=1e-3)
+    # measured 0.89 against ITK's 0.96: one-sided differences at the body's edge
+    assert composed.foldovers()["jacobian_min"] == pytest.approx(record.jacobian_min, abs=0.1)
 
 
 def test_the_displacement_fades_to_zero_beyond_the_scan(case):
