@@ -392,8 +392,14 @@ def _say_refinement(record) -> None:
         return
     moved = {k: v for k, v in record.get("translations_mm", {}).items() if v is not None}
     if moved:
+        scales = record.get("scales", {})
+
+        def scaled(name):
+            scale = scales.get(name)
+            return f" scaled {scale:.2f}" if scale is not None and abs(scale - 1) > 5e-3 else ""
+
         print("refinement: " + ", ".join(f"{k} moved {sum(x * x for x in v) ** 0.5:.1f} mm"
-                                         for k, v in moved.items()))
+                                         + scaled(k) for k, v in moved.items()))
     else:
         print(f"refinement: B-spline, Jacobian {record['jacobian_min']:.2f}-"
               f"{record['jacobian_max']:.2f}")
