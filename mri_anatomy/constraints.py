@@ -266,10 +266,23 @@ def _outer(mesh: Surface, *, step_mm: float = 1.5) -> NDArray[np.bool_]:
     of its outside): all of a closed mesh's; of a mesh made of parts that share walls
     (BodyParts3D's liver is its segments), not the walls inside."""
     from scipy import ndimage
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
 
     from .transfer import Grid
 
     x = mesh.points_ras_mm
+    f = np.asarray(mesh.faces)
+    if len(f):
+        # one closed piece, every edge between two triangles: no wall inside, all outside
+        edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+        _, counts = np.unique(edges, axis=0, return_counts=True)
+        graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])),
+                           shape=(len(x), len(x)))
+        used = np.unique(f)
+        pieces = len(np.unique(connected_components(graph, directed=False)[1][used]))
+        if pieces == 1 and (counts == 2).all() and len(used) == len(x):
+            return np.ones(len(x), bool)
     grid = Grid.around(x, step_mm, 3 * step_mm)
     solid = voxelize(mesh, grid.affine, grid.shape)
     depth = ndimage.distance_transform_edt(solid, sampling=step_mm)
@@ -460,15 +473,26 @@ def overlap_report(structures, targets: Mapping[str, ConstraintTarget], *,
     out, worst = {}, 0.0
     for affine, shape, held in _by_grid(targets):
         voxel_mm3 = abs(float(np.linalg.det(affine[:3, :3])))
+        names = list(held)
+        # the held labels as one index image where they do not overlap (a label map's, or
+        # the CT bone's partition), each structure's voxels counted per label at once
+        index = np.zeros(shape, np.int32)
+        for i, name in enumerate(names, 1):
+            index[held[name]] = i
+        disjoint = int(np.count_nonzero(index)) == sum(int(m.sum()) for m in held.values())
         for s in structures:
             if s.name in targets:
                 continue
-            inside = voxelize(s.mesh, affine, shape, centres=True)
-            if not inside.any():
+            inside = np.flatnonzero(voxelize(s.mesh, affine, shape, centres=True))
+            if not inside.size:
                 continue
-            total = max(float(inside.sum()), abs(s.mesh.volume_mm3()) / voxel_mm3)
-            for name, mask in held.items():
-                share = float((inside & mask).sum()) / total
+            total = max(float(inside.size), abs(s.mesh.volume_mm3()) / voxel_mm3)
+            if disjoint:
+                counts = np.bincount(index.ravel()[inside], minlength=len(names) + 1)[1:]
+            else:
+                counts = [int(held[n].ravel()[inside].sum()) for n in names]
+            for name, count in zip(names, counts):
+                share = float(count) / total
                 if share >= min_share:
                     out.setdefault(name, {})[s.name] = round(share, 4)
                 worst = max(worst, share)

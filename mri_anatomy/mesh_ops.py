@@ -39,10 +39,20 @@ def mask_surface(mask: Volume | NDArray, affine: NDArray | None = None, *,
         raise ValueError("mask_surface needs an affine (or a Volume)")
     if not data.any() or data.all():
         raise ValueError("the mask is empty or full: it has no boundary")
-    field = data.astype(np.float32)
-    if smooth_voxels > 0:
+    # on the mask's bounding box, padded beyond the blur's reach (the same surface as on the
+    # whole grid: a box's edge is the array's only where the mask reaches the array's)
+    reach = int(4.0 * float(np.max(smooth_voxels)) + 0.5) + 2 if np.max(smooth_voxels) > 0 \
+        else 1
+    box = []
+    for axis in range(3):
+        hit = np.flatnonzero(data.any(axis=tuple(a for a in range(3) if a != axis)))
+        box.append(slice(max(int(hit[0]) - reach, 0), min(int(hit[-1]) + 1 + reach,
+                                                          data.shape[axis])))
+    field = data[tuple(box)].astype(np.float32)
+    if np.max(smooth_voxels) > 0:
         field = ndimage.gaussian_filter(field, smooth_voxels, mode="nearest")
     verts, faces, _, _ = marching_cubes(field, level=0.5, allow_degenerate=False)
+    verts = verts + [b.start for b in box]
     affine = np.asarray(affine, dtype=float)
     points = verts @ affine[:3, :3].T + affine[:3, 3]
     # marching cubes orients faces towards increasing values (inward here) in index space;

@@ -206,3 +206,33 @@ def test_a_ct_shows_its_bones_and_each_bone_finds_its_own():
         if n != "vertebrae_T12":
             assert (part & own).sum() > 0.5 * part.sum(), n
         assert targets[n].origin == "scan bone" and targets[n].label_ids == ()
+
+
+def test_the_overlap_share_is_counted_alike_for_disjoint_and_overlapping_labels():
+    """A cube structure half inside one label: its share 0.5 (of its whole volume); in a
+    second label apart from the first 0.25 (counted through one index image), in one that
+    overlaps the first 0.375 (counted mask by mask)."""
+    from types import SimpleNamespace
+
+    from mri_anatomy.constraints import ConstraintTarget
+
+    affine = np.diag([2.0, 2.0, 2.0, 1.0])
+    shape = (40, 40, 40)
+    cube = np.zeros(shape, bool)
+    cube[10:30, 10:30, 10:30] = True
+    structure = SimpleNamespace(name="cube", mesh=mask_surface(cube, affine, smooth_voxels=0))
+
+    def target(name, sl):
+        mask = np.zeros(shape, bool)
+        mask[sl] = True
+        return ConstraintTarget(name, mask, affine, mask_surface(mask, affine), (1,))
+
+    half = target("half", np.s_[0:20, :, :])
+    for second, apart, share in ((np.s_[20:40, 0:20, :], True, 0.25),
+                                 (np.s_[15:40, 20:40, :], False, 0.375)):
+        quarter = target("quarter", second)
+        assert apart == (not (half.mask & quarter.mask).any())
+        report = overlap_report([structure], {"half": half, "quarter": quarter})
+        shares = {c: d["cube"] for c, d in report["by_constraint"].items()}
+        assert shares == pytest.approx({"half": 0.5, "quarter": share}, abs=0.02), shares
+        assert report["max_share"] == pytest.approx(0.5, abs=0.02)
