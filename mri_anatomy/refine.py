@@ -375,9 +375,10 @@ def _refine_organs(anatomy, scan, body, data, params, t0, held=frozenset()):
         corner[:3, 3] = [b.start for b in box]
         own, others = own[box], (taken[box] - own[box]) > 0
         reasons = []
+        images = _organ_images(sitk, own, body[box], data[box], affine @ corner, spacing,
+                               params)
         for kind in kinds:
-            move = _organ_transform(sitk, own, body[box], data[box], affine @ corner, spacing,
-                                    params, kind)
+            move = _organ_transform(sitk, images, kind)
             if move is None or not np.isfinite(move).all():
                 reasons.append(f"{kind}: the registration failed")
                 continue
@@ -419,11 +420,11 @@ def _refine_organs(anatomy, scan, body, data, params, t0, held=frozenset()):
                                seconds=time.perf_counter() - t0)
 
 
-def _organ_transform(sitk, own, body, data, affine, spacing, params, kind):
-    """The map (4 x 4, RAS mm) that registers the organ's mask ``own`` onto the scan
-    (``data``, ``own`` and ``body`` on one grid, ``affine``) within ``margin_mm`` of it
-    (Mattes MI): a ``"translation"`` or a ``"similarity"`` about the organ's centroid; ``None``
-    when the registration fails."""
+def _organ_images(sitk, own, body, data, affine, spacing, params):
+    """What an organ's registration reads: its mask ``own`` blurred (the fixed image), the
+    scan around it (``data``, ``own`` and ``body`` on one grid, ``affine``), the region within
+    ``margin_mm`` of it (the metric's mask), the share of that region sampled, and the organ's
+    centroid (RAS mm)."""
     from .itk import volume_to_sitk
 
     near = (ndimage.distance_transform_edt(~own, sampling=spacing) <= params.margin_mm) & body
@@ -442,17 +443,25 @@ def _organ_transform(sitk, own, body, data, affine, spacing, params, kind):
     fixed = image(ndimage.gaussian_filter(own.astype(np.float32), 0.7), box[0], "the organ")
     moving = image(data, box[1], "the scan around the organ")
     mask = image(near, box[0], "the organ's region")
+    centre = affine[:3, :3] @ np.argwhere(own).mean(0) + affine[:3, 3]
+    return fixed, moving, mask, min(1.0, 20_000 / max(int(near.sum()), 1)), centre
+
+
+def _organ_transform(sitk, images, kind):
+    """The map (4 x 4, RAS mm) that registers an organ's mask onto the scan (``images``, from
+    :func:`_organ_images`) by Mattes MI: a ``"translation"`` or a ``"similarity"`` about the
+    organ's centroid; ``None`` when the registration fails."""
+    fixed, moving, mask, samples, centre = images
     if kind == "translation":
         tx = sitk.TranslationTransform(3)
     else:
         tx = sitk.Similarity3DTransform()
-        centre = affine[:3, :3] @ np.argwhere(own).mean(0) + affine[:3, 3]
         tx.SetCenter((centre * _LPS).tolist())
     reg = sitk.ImageRegistrationMethod()
     reg.SetMetricAsMattesMutualInformation(32)
     reg.SetMetricFixedMask(mask)
     reg.SetMetricSamplingStrategy(reg.RANDOM)
-    reg.SetMetricSamplingPercentage(min(1.0, 20_000 / max(int(near.sum()), 1)), seed=1)
+    reg.SetMetricSamplingPercentage(samples, seed=1)
     reg.SetInterpolator(sitk.sitkLinear)
     reg.SetOptimizerAsRegularStepGradientDescent(2.0, 0.05, 100)
     if kind != "translation":
