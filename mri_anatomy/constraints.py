@@ -37,7 +37,7 @@ from scipy.spatial import cKDTree
 
 from .affines import fit_similarity
 from .errors import InputError
-from .mesh_ops import closest_points, mask_surface, voxelize
+from .mesh_ops import closest_points, mask_surface, vertex_components, voxelize
 from .surface import Surface
 from .volume import LabelVolume
 
@@ -266,22 +266,17 @@ def _outer(mesh: Surface, *, step_mm: float = 1.5) -> NDArray[np.bool_]:
     of its outside): all of a closed mesh's; of a mesh made of parts that share walls
     (BodyParts3D's liver is its segments), not the walls inside."""
     from scipy import ndimage
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
 
     from .transfer import Grid
 
     x = mesh.points_ras_mm
     f = np.asarray(mesh.faces)
     if len(f):
-        # one closed piece, every edge between two triangles: no wall inside, all outside
+        # one closed piece (every vertex in it), every edge between two triangles: no wall
+        # inside, all outside
         edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
         _, counts = np.unique(edges, axis=0, return_counts=True)
-        graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])),
-                           shape=(len(x), len(x)))
-        used = np.unique(f)
-        pieces = len(np.unique(connected_components(graph, directed=False)[1][used]))
-        if pieces == 1 and (counts == 2).all() and len(used) == len(x):
+        if (counts == 2).all() and not vertex_components(mesh).any():
             return np.ones(len(x), bool)
     grid = Grid.around(x, step_mm, 3 * step_mm)
     solid = voxelize(mesh, grid.affine, grid.shape)

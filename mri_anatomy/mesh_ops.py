@@ -63,19 +63,26 @@ def mask_surface(mask: Volume | NDArray, affine: NDArray | None = None, *,
     return largest_component(surface) if largest else surface
 
 
-def largest_component(surface: Surface) -> Surface:
-    """The connected piece with the most triangles (vertices renumbered)."""
+def vertex_components(surface: Surface) -> NDArray[np.int64]:
+    """The connected piece (by the triangles' edges) each vertex belongs to, numbered from 0;
+    a vertex no triangle uses is a piece of its own."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
+
+    f = np.asarray(surface.faces)
+    n = surface.n_points
+    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]]]) if len(f) else np.zeros((0, 2), int)
+    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    return connected_components(graph, directed=False)[1]
+
+
+def largest_component(surface: Surface) -> Surface:
+    """The connected piece with the most triangles (vertices renumbered)."""
 
     f = surface.faces
     if not len(f):
         return surface
-    n = surface.n_points
-    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]]])
-    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
-    _, comp = connected_components(graph, directed=False)
-    face_comp = comp[f[:, 0]]
+    face_comp = vertex_components(surface)[f[:, 0]]
     keep_comp = np.bincount(face_comp).argmax()
     return _subset_faces(surface, face_comp == keep_comp)
 
