@@ -6,6 +6,8 @@ call to the library and saves what it returns (the shape of nibabel's ``cmdline`
 from __future__ import annotations
 
 import argparse
+import errno
+import functools
 import os
 import sys
 import time
@@ -74,6 +76,9 @@ def _chain_options(p, *, contrasts):
                         "recognised from the image (dixon with --water)")
     p.add_argument("--water", help="the Dixon water image (the scan is the fat image)")
     p.add_argument("--volume", type=int, help="for a 4-D scan, the volume to use")
+    p.add_argument("--nan-as-background", action="store_true",
+                   help="read NaN voxels (written outside the body by some tools) as the "
+                        "image's lowest value; by default a scan with NaN is refused")
     p.add_argument("--config", help="YAML with any of the sections segment:, forest:, "
                                     "register:, fatmap:, transfer: (an output's params.yaml "
                                     "reproduces its run); options below override it")
@@ -95,9 +100,16 @@ def _parser() -> argparse.ArgumentParser:
         description="Anatomy Transfer from MRI: fat maps, reference-anatomy transfer, "
                     "validation on slices.")
     parser.add_argument("--version", action="version", version=f"mri-anatomy {__version__}")
+    parser.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                        help="show the traceback of an error (for a bug report)")
+    # every command takes --debug after its name too
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                        help="show the traceback of an error (for a bug report)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    command = functools.partial(sub.add_parser, parents=[common])
 
-    demo = sub.add_parser("demo", help="run the built-in demo on the phantom (no data needed)")
+    demo = command("demo", help="run the built-in demo on the phantom (no data needed)")
     demo.add_argument("--out", required=True, help="output folder")
     demo.add_argument("--preset", default="android", help="phantom preset (default: android)")
     demo.add_argument("--contrast", default="t1", choices=["t1", "dixon", "ct", "t2fs"])
@@ -105,7 +117,7 @@ def _parser() -> argparse.ArgumentParser:
                       help="grid size I,J,K (default: 192,128,160)")
     demo.add_argument("--seed", type=int, default=0)
 
-    ph = sub.add_parser("phantom", help="generate a phantom subject: scan, labels, truth, meshes")
+    ph = command("phantom", help="generate a phantom subject: scan, labels, truth, meshes")
     ph.add_argument("--out", required=True, help="output folder")
     ph.add_argument("--config", help="YAML with 'phantom:' and 'scan:' sections "
                                      "(see sample_configs/phantom_*.yaml); flags override it")
@@ -132,8 +144,8 @@ def _parser() -> argparse.ArgumentParser:
     ph.add_argument("--mesh-step", type=float, default=2.0,
                     help="grid step of the structure meshes in mm (default: 2)")
 
-    fm = sub.add_parser("fatmap", help="segment skin and fat in a scan and measure the fat "
-                                       "thickness under every skin voxel")
+    fm = command("fatmap", help="segment skin and fat in a scan and measure the fat "
+                                "thickness under every skin voxel")
     fm.add_argument("scan", help="NIfTI, NRRD, MetaImage or DICOM folder (for Dixon: the fat "
                                  "image)")
     fm.add_argument("--out", required=True, help="output folder")
@@ -146,8 +158,8 @@ def _parser() -> argparse.ArgumentParser:
                                         "of meshes with a manifest, or a reference config")
     fm.add_argument("--texture-size", type=int, help="fat map texels per side (default 512)")
 
-    tr = sub.add_parser("transfer", help="transfer a reference anatomy (bones, muscles, organs) "
-                                         "into a scan or a skin mesh")
+    tr = command("transfer", help="transfer a reference anatomy (bones, muscles, organs) "
+                                  "into a scan or a skin mesh")
     tr.add_argument("target", help="a scan (its fat map is computed) or a skin mesh "
                                    "(.vtp/.ply/.obj/.stl, RAS mm) with --fatmap")
     tr.add_argument("--reference", default="phantom",
@@ -168,8 +180,8 @@ def _parser() -> argparse.ArgumentParser:
                          "validate --map (sample_configs/constraints_map_*.yaml)")
     _found_option(tr)
 
-    va = sub.add_parser("validate", help="compare a transfer's structures with a reference "
-                                         "segmentation: report.html, metrics CSV and JSON")
+    va = command("validate", help="compare a transfer's structures with a reference "
+                                  "segmentation: report.html, metrics CSV and JSON")
     va.add_argument("result", help="a 'mri-anatomy transfer' output folder")
     va.add_argument("--labels", required=True, help="the reference segmentation (label map)")
     va.add_argument("--map", required=True,
@@ -181,8 +193,8 @@ def _parser() -> argparse.ArgumentParser:
                     default="radiological", help="slice display convention")
     va.add_argument("--out", required=True, help="output folder")
 
-    fe = sub.add_parser("fat-edit", help="make a fat map from a few numbers per bone (bounded "
-                                         "biharmonic weights from the bones)")
+    fe = command("fat-edit", help="make a fat map from a few numbers per bone (bounded "
+                                  "biharmonic weights from the bones)")
     fe.add_argument("target", help="a 'mri-anatomy transfer' output folder (its registered "
                                    "skin and bones), or a skin mesh (RAS mm)")
     fe.add_argument("--reference", default="phantom",
@@ -192,8 +204,8 @@ def _parser() -> argparse.ArgumentParser:
     fe.add_argument("--texture-size", type=int, help="fat map texels per side")
     fe.add_argument("--out", required=True, help="output folder")
 
-    ba = sub.add_parser("batch", help="fat maps of a cohort (BIDS dataset or CSV manifest) on "
-                                      "dask.distributed, in a BIDS-derivatives layout")
+    ba = command("batch", help="fat maps of a cohort (BIDS dataset or CSV manifest) on "
+                               "dask.distributed, in a BIDS-derivatives layout")
     ba.add_argument("input", help="a BIDS dataset folder or a CSV manifest (subject, scan, "
                                   "optional contrast, session, labels, constraints)")
     ba.add_argument("--out", required=True, help="derivatives folder")
@@ -244,7 +256,7 @@ def _params(args) -> PipelineParams:
 def _scan(source, args, params: PipelineParams):
     """The scan ``source`` (for Dixon, its fat and water images), refused when bad or too
     large: (the image, what :func:`~mri_anatomy.pipeline.run` takes)."""
-    image = load_volume(source, volume=args.volume)
+    image = load_volume(source, volume=args.volume, nan_as_background=args.nan_as_background)
     check_fatmap_memory(image.shape, source)
     if params.segment.contrast != "dixon":
         if args.water:
@@ -254,7 +266,8 @@ def _scan(source, args, params: PipelineParams):
     if not args.water:
         raise InputError(source, "--contrast dixon needs --water WATER_IMAGE (the scan is the "
                                  "fat image)")
-    water = load_volume(args.water, volume=args.volume)
+    water = load_volume(args.water, volume=args.volume,
+                        nan_as_background=args.nan_as_background)
     if not water.same_grid(image):
         raise InputError(args.water, f"the water image is not on the grid of the fat image "
                                      f"{source}")
@@ -515,25 +528,57 @@ COMMANDS = {"demo": _demo, "phantom": _phantom, "fatmap": _fatmap, "transfer": _
             "validate": _validate, "fat-edit": _fat_edit, "batch": _batch}
 
 
+def one_line(exc: BaseException) -> str:
+    """An exception's message on one line (ITK's span several), no longer than a line of a
+    log should be."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= 300 else text[:297] + "..."
+
+
+def _fault(command: str, exc: BaseException) -> str:
+    """What a user is told of a fault that is not the input's: one line."""
+    if isinstance(exc, MemoryError):
+        return (f"mri-anatomy {command}: error: ran out of memory; crop the scan or resample it "
+                f"to coarser voxels (no result was written)")
+    if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EROFS,
+                                                  errno.EACCES):
+        where = f" {exc.filename}" if exc.filename else ""
+        return (f"mri-anatomy {command}: error: cannot write{where}: {exc.strerror}; no result "
+                f"was written (an earlier one is left as it was)")
+    return (f"mri-anatomy {command}: internal error: {type(exc).__name__}: {one_line(exc)} "
+            f"(rerun with --debug for the traceback, and report it)")
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point; returns the exit status (0 ok, 1 some batch subjects failed, 2 bad input
-    or arguments, 130 interrupted)."""
+    """Entry point; returns the exit status (0 ok, 1 a fault during the run or some batch
+    subjects failed, 2 bad input or arguments, 130 interrupted). Errors are one line on
+    stderr; ``--debug`` shows the traceback."""
     if "MPLBACKEND" not in os.environ:   # the command draws into files, never on a screen
         import matplotlib
 
         matplotlib.use("Agg")
     argv = list(sys.argv[1:] if argv is None else argv)
     args = _parser().parse_args(argv)
+    debug = getattr(args, "debug", False)
     try:
         return COMMANDS[args.command](args, argv)
     except (InputError, ValueError) as exc:
         # input and parameter errors name the file or the parameter; no traceback for users
-        print(f"mri-anatomy {args.command}: error: {exc}", file=sys.stderr)
+        if debug:
+            raise
+        print(f"mri-anatomy {args.command}: error: {one_line(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        if debug:
+            raise
         print(f"mri-anatomy {args.command}: interrupted; no result was written (an earlier "
               f"one is left as it was)", file=sys.stderr)
         return 130
+    except Exception as exc:   # a fault of the run, not of the input: one line, exit 1
+        if debug:
+            raise
+        print(_fault(args.command, exc), file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

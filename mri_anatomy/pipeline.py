@@ -42,6 +42,7 @@ from .reference import get_reference
 from .refine import refine_anatomy
 from .register import CONTROL_SPACING_MM, correspondence, register_skin
 from .result import FatEditResult, PipelineResult, SkinVoxels
+from .sanity import check_body, check_dixon_order, check_signal, fat_notes
 from .segment import segment
 from .surface import Surface
 from .thickness import thickness_forest, thickness_summary
@@ -191,15 +192,30 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
     else:
         scan = target if isinstance(target, Volume) else target["fat"]
         check_fatmap_memory(scan.shape, source)
+        signal = check_signal(scan, source)
+        if isinstance(target, Mapping):
+            check_signal(target["water"], f"{source} (its water image)")
         resolved = resolve_params(params, spacing=scan.spacing)
         resolved, told = _contrast(target, resolved)
-        parts, diagnostics = _fatmap(target, resolved, reference, fatmap, timings)
+        flat = min(scan.shape[:3]) < 3 and resolved.forest.thickness_from == "fascia"
+        if flat:
+            # a scan one or two slices thick has no fascia surface to fit planes to
+            resolved = resolved.updated({"forest": {"thickness_from": "euclidean"}},
+                                        source="a scan under three slices thick")
+        parts, diagnostics = _fatmap(target, resolved, reference, fatmap, timings, source)
         diagnostics["contrast"] = told
+        if flat:
+            diagnostics.setdefault("notes", []).append(
+                f"the scan is {min(scan.shape[:3])} voxel(s) thick: the fat's thickness is the "
+                f"straight distance to the deepest voxel of each tree (forest: thickness_from: "
+                f"euclidean), not to a fascia surface")
+        diagnostics["checks"] = {**signal, **diagnostics.get("checks", {})}
         if told.get("note"):
             diagnostics.setdefault("notes", []).insert(0, told["note"])
         skin = parts.get("subject_skin")
     if reference is None:
-        return PipelineResult(resolved, params, scan=scan, timings=timings, **parts)
+        return PipelineResult(resolved, params, scan=scan, timings=timings,
+                              diagnostics=diagnostics, **parts)
     registration = parts.get("registration")
     if registration is None:                      # a skin mesh target
         t0 = time.perf_counter()
@@ -329,10 +345,16 @@ def _contrast(image, params: PipelineParams) -> tuple[PipelineParams, dict]:
 
 
 def _fatmap(image, params: PipelineParams, reference: ReferenceAnatomy | None,
-            given: FatMap | None, timings: dict) -> tuple[dict, dict]:
-    """The fat-map stage of a scan: its parts of the result, and diagnostics."""
+            given: FatMap | None, timings: dict, source) -> tuple[dict, dict]:
+    """The fat-map stage of a scan: its parts of the result, and diagnostics. A segmentation
+    that found no body, or Dixon images given the wrong way round, are refused naming
+    ``source``; an implausible fat map is noted."""
     t0 = time.perf_counter()
     labels = segment(image, params=params.segment)
+    checks = check_body(labels.data > 0, labels.affine, source)
+    if params.segment.contrast == "dixon":
+        checks.update(check_dixon_order(image["fat"], image["water"], labels.data > 0,
+                                        source))
     t1 = time.perf_counter()
     forest = thickness_forest(labels, params=params.forest)
     t2 = time.perf_counter()
@@ -342,8 +364,10 @@ def _fatmap(image, params: PipelineParams, reference: ReferenceAnatomy | None,
                         forest.rooted)
     parts = {"tissue_labels": labels, "thickness": forest.thickness_volume(),
              "skin_voxels": voxels, "summary": summary, "forest": forest}
+    notes = fat_notes(summary)
+    diagnostics = {"checks": checks, **({"notes": notes} if notes else {})}
     if reference is None:
-        return parts, {}
+        return parts, diagnostics
     skin = mask_surface(labels.data > 0, labels.affine)
     placement = _placement(image, labels, skin, reference, params)
     t_place = time.perf_counter()
@@ -352,7 +376,7 @@ def _fatmap(image, params: PipelineParams, reference: ReferenceAnatomy | None,
     parts.update(_register_and_bake(reference, skin, forest, voxels, params,
                                     None if placement is None else placement.transform,
                                     given, timings))
-    diagnostics = {"fatmap": parts["fatmap"].stats()}
+    diagnostics["fatmap"] = parts["fatmap"].stats()
     if placement is not None:
         diagnostics["placement"] = placement.to_dict()
         if placement.ambiguous:

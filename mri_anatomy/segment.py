@@ -301,8 +301,13 @@ def beyond_view(body: np.ndarray, *, margin_voxels: int = 3) -> np.ndarray:
     """Background that is only a thin strip along the image border (at most ``margin_voxels``
     wide and not next to wider air): zeros a scanner pads a field of view with beside a body
     that it cuts. Treated as more body, not as air, so that no skin is drawn there."""
-    band = np.ones(body.shape, dtype=bool)
-    band[tuple(slice(margin_voxels, -margin_voxels) for _ in range(3))] = False
+    band = np.zeros(body.shape, dtype=bool)
+    for axis, n in enumerate(body.shape):
+        if n > 2 * margin_voxels:      # a slab a few voxels thick has no strip of its own
+            strip = [slice(None)] * 3
+            for part in (slice(None, margin_voxels), slice(-margin_voxels, None)):
+                strip[axis] = part
+                band[tuple(strip)] = True
     background = ~body
     air = background & ~band
     if not (background & band).any():
@@ -385,15 +390,32 @@ def _n4(vol: Volume, mask: np.ndarray, *, shrink: int = 6) -> np.ndarray:
     small_mask = mask[::factor[0], ::factor[1], ::factor[2]]
     affine = vol.affine.copy()
     affine[:3, :3] = affine[:3, :3] * np.asarray(factor, dtype=float)
-    image = sitk.Cast(volume_to_sitk(Volume(np.ascontiguousarray(small), affine), "n4.nii"),
-                      sitk.sitkFloat32)
-    mask_img = volume_to_sitk(Volume(np.ascontiguousarray(small_mask).astype(np.uint8), affine),
-                          "mask.nii")
-    mask_img.CopyInformation(image)
+    kept = [a for a in range(3) if data.shape[a] > 1]
+    if len(kept) < 2:
+        return data.copy()
+    if len(kept) == 3:
+        image = sitk.Cast(volume_to_sitk(Volume(np.ascontiguousarray(small), affine),
+                                         "n4.nii"), sitk.sitkFloat32)
+        mask_img = volume_to_sitk(Volume(np.ascontiguousarray(small_mask).astype(np.uint8),
+                                         affine), "mask.nii")
+        mask_img.CopyInformation(image)
+    else:
+        # N4 fits a B-spline over every axis of its image, and an axis one voxel long (a single
+        # slice) has none to fit: such an image is corrected in the two dimensions it has
+        spacing = np.sqrt((affine[:3, :3] ** 2).sum(axis=0))
+        flat = tuple(a for a in range(3) if a not in kept)
+
+        def image_of(values):
+            img = sitk.GetImageFromArray(np.ascontiguousarray(np.squeeze(values, flat).T))
+            img.SetSpacing([float(spacing[a]) for a in kept])
+            return img
+
+        image = sitk.Cast(image_of(small), sitk.sitkFloat32)
+        mask_img = image_of(small_mask.astype(np.uint8))
     n4 = sitk.N4BiasFieldCorrectionImageFilter()
     n4.SetMaximumNumberOfIterations([30, 20, 10])
     n4.Execute(image, mask_img)
-    log_field = sitk.GetArrayFromImage(n4.GetLogBiasFieldAsImage(image)).transpose(2, 1, 0)
+    log_field = sitk.GetArrayFromImage(n4.GetLogBiasFieldAsImage(image)).T.reshape(small.shape)
     # the field back on the full grid: linear interpolation one axis at a time (the same as
     # trilinear), the last axis slab by slab, so that no full-size float64 array is made
     field = np.asarray(log_field, np.float32)

@@ -273,8 +273,15 @@ def test_nan_or_infinite_voxels(tmp_path, bad):
     data = np.ones((5, 5, 5), np.float32)
     data[1, 2, 3] = bad
     nib.Nifti1Image(data, np.eye(4)).to_filename(path)
-    with pytest.raises(InputError, match=r"bad\.nii\.gz: data holds 1 NaN or infinite"):
+    with pytest.raises(InputError, match=r"bad\.nii\.gz: 1 voxel \(0\.8%\) is NaN or infinite, "
+                                         r"within i 1, j 2, k 3; .* --nan-as-background"):
         load_volume(path)
+    # read as background: the lowest finite value, the file untouched
+    data[0, 0, 0] = -2.0
+    nib.Nifti1Image(data, np.eye(4)).to_filename(path)
+    vol = load_volume(path, nan_as_background=True)
+    assert vol.data[1, 2, 3] == -2.0 and np.isfinite(vol.data).all()
+    assert not np.isfinite(np.asarray(nib.load(path).dataobj)[1, 2, 3])
 
 
 @pytest.mark.parametrize("kind", ["singular", "non-finite"])

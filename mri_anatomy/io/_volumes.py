@@ -8,7 +8,9 @@ this edge and nowhere else.
 
 from __future__ import annotations
 
+import contextlib
 import gzip
+import logging
 import os
 import zlib
 from collections.abc import Mapping
@@ -44,7 +46,7 @@ _MULTIFILE = (".mhd", ".nhdr")  # header + separate data file
 # loading
 # --------------------------------------------------------------------------------------------
 def load_volume(path: str | os.PathLike, *, volume: int | None = None,
-                series_uid: str | None = None) -> Volume:
+                series_uid: str | None = None, nan_as_background: bool = False) -> Volume:
     """Load a scan as a :class:`Volume` on the file's own grid.
 
     Parameters
@@ -56,6 +58,9 @@ def load_volume(path: str | os.PathLike, *, volume: int | None = None,
         For a 4-D file (a time series or several echoes), the index of the volume to take.
     series_uid : str, optional
         For a DICOM folder with several series, the SeriesInstanceUID to read.
+    nan_as_background : bool
+        Read NaN and infinite voxels (which some tools write outside the body) as the image's
+        lowest value; by default they are refused, with how many there are and where.
 
     Raises
     ------
@@ -79,7 +84,7 @@ def load_volume(path: str | os.PathLike, *, volume: int | None = None,
         raise InputError(path, f"unknown volume format {suffix_of(path)!r}; expected one of "
                                f"{', '.join(VOLUME_SUFFIXES)} or a DICOM folder")
     data = data if vector else _pick_volume(path, data, volume)
-    return _build(path, Volume, data, affine)
+    return _build(path, Volume, _finite(path, data, nan_as_background), affine)
 
 
 def load_labels(path: str | os.PathLike, *, names: Mapping[int, str] | str | os.PathLike |
@@ -173,6 +178,34 @@ def _pick_volume(path: Path, data: NDArray, volume: int | None) -> NDArray:
     raise InputError(path, f"image is {data.ndim}-D {data.shape}; expected 3-D")
 
 
+def _finite(path: Path, data: NDArray, as_background: bool) -> NDArray:
+    """``data`` with no NaN or infinite voxel: refused (how many, where, and what to do), or
+    with ``as_background`` set to the lowest finite value."""
+    if data.dtype.kind not in "fc":
+        return data
+    bad = ~np.isfinite(data)
+    if not bad.any():
+        return data
+    n = int(np.count_nonzero(bad))
+    if not as_background:
+        spatial = bad.reshape(bad.shape[:3] + (-1,)).any(axis=3) if bad.ndim > 3 else bad
+        where = []
+        for axis, name in enumerate("ijk"):
+            idx = np.flatnonzero(spatial.any(axis=tuple(a for a in range(3) if a != axis)))
+            where.append(f"{name} {idx[0]}" if idx[0] == idx[-1] else
+                         f"{name} {idx[0]}-{idx[-1]}")
+        raise InputError(path, f"{n} voxel{'s' if n > 1 else ''} ({100 * n / bad.size:.2g}%) "
+                               f"{'are' if n > 1 else 'is'} NaN or infinite, "
+                               f"within {', '.join(where)}; if they mark the outside of the "
+                               f"body, pass --nan-as-background (Python: "
+                               f"nan_as_background=True), else repair the file")
+    if n == bad.size:
+        raise InputError(path, "every voxel is NaN or infinite")
+    out = np.array(data, copy=True)
+    out[bad] = np.min(data[~bad])
+    return out
+
+
 def _check_memory(path: Path, shape, dtype) -> None:
     """Refuse up front a volume whose voxels would not fit in this machine's memory (a
     corrupt header's dimensions, or a scan too large), instead of being killed reading it."""
@@ -202,7 +235,10 @@ def _read_nifti(path: Path) -> tuple[NDArray, NDArray, bool]:
     from nibabel.spatialimages import HeaderDataError
 
     try:
-        img = nib.load(path)
+        # nibabel logs the repairs it makes to a header (pixdim 0 made 1 mm); what matters of
+        # them is refused below, by name
+        with _quiet_nibabel():
+            img = nib.load(path)
     except ImageFileError as exc:
         raise InputError(path, f"not a NIfTI image ({exc})") from None
     except (OSError, EOFError, zlib.error, gzip.BadGzipFile, ValueError, HeaderDataError,
@@ -211,7 +247,9 @@ def _read_nifti(path: Path) -> tuple[NDArray, NDArray, bool]:
                                f"({type(exc).__name__}: {exc})") from None
     if not isinstance(img, (nib.Nifti1Image, nib.Nifti2Image)):
         raise InputError(path, f"not a NIfTI image (nibabel read it as {type(img).__name__})")
+    _check_geometry(path, img)
     _check_memory(path, img.shape, img.get_data_dtype())
+    _check_size(path, img)
     try:
         data = np.asanyarray(img.dataobj)
     except (OSError, EOFError, zlib.error, gzip.BadGzipFile, ValueError, HeaderDataError,
@@ -224,6 +262,58 @@ def _read_nifti(path: Path) -> tuple[NDArray, NDArray, bool]:
     if data.ndim == 5 and data.shape[3] == 1:  # NIfTI's vector layout (I, J, K, 1, C)
         return data[:, :, :, 0, :], affine, True
     return data, affine, False
+
+
+@contextlib.contextmanager
+def _quiet_nibabel():
+    """nibabel's header log (its warnings) off for the block."""
+    from nibabel.imageglobals import logger
+
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
+def _check_geometry(path: Path, img) -> None:
+    """Refuse a NIfTI header that says nothing of the voxels' size: pixdim 0 and neither a
+    qform nor an sform (nibabel takes 1 mm then, with a log line; the header as stored is
+    read again, unrepaired)."""
+    from nibabel.openers import ImageOpener
+
+    with ImageOpener(path) as f:
+        header = type(img.header).from_fileobj(f, check=False)
+    zooms = np.asarray(header["pixdim"][1:4], dtype=np.float64)
+    if int(header["qform_code"]) == 0 and int(header["sform_code"]) == 0 and \
+            not np.all(np.isfinite(zooms) & (zooms != 0)):
+        raise InputError(path, f"its voxel sizes (pixdim {', '.join(f'{z:g}' for z in zooms)}) "
+                               f"are not given and it has no qform or sform: the scan's "
+                               f"geometry is absent; set its voxel sizes in the header (nibabel: "
+                               f"header.set_zooms; FSL: fslchpixdim)")
+
+
+def _check_size(path: Path, img) -> None:
+    """Refuse, from the file's size and before reading it, a NIfTI whose voxel data are
+    shorter than its header says (a truncated file, or a header claiming far more voxels):
+    the uncompressed size of a ``.nii``, the gzip trailer's of a ``.nii.gz`` (exact below
+    4 GiB, for the single-member files NIfTI tools write)."""
+    header = img.header
+    need = int(np.prod(img.shape, dtype=np.float64)) * np.dtype(img.get_data_dtype()).itemsize
+    offset = int(header.get("vox_offset", 0)) if "vox_offset" in header else 0
+    need += offset
+    size = path.stat().st_size
+    if suffix_of(path) == ".nii.gz":
+        if need >= 2 ** 32 or size < 18:
+            return
+        with open(path, "rb") as f:
+            f.seek(-4, os.SEEK_END)
+            size = int.from_bytes(f.read(4), "little")
+    if size < need:
+        raise InputError(path, f"is truncated: its header says {'x'.join(map(str, img.shape))} "
+                               f"voxels of {img.get_data_dtype()}, {need / 2 ** 20:.1f} MiB, but "
+                               f"it holds {size / 2 ** 20:.1f} MiB")
 
 
 def _read_itk(path: Path) -> tuple[NDArray, NDArray, bool]:

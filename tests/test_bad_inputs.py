@@ -1,0 +1,225 @@
+"""Scans that are not what they claim, and faults during a run: each gets one line that names
+the file and the problem, the exit status says which (2 bad input, 1 a fault), no traceback is
+printed, and an earlier result in the output folder is left as it was."""
+
+from __future__ import annotations
+
+import errno
+import hashlib
+
+import nibabel as nib
+import numpy as np
+import pytest
+
+from mri_anatomy.cli import main
+from mri_anatomy.io import save_volume
+from mri_anatomy.phantom import PhantomParams, ScanParams, make_subject
+
+SHAPE, SPACING = (96, 64, 40), (3.5, 3.5, 6.0)
+
+
+@pytest.fixture(scope="module")
+def scans(tmp_path_factory):
+    """A small T1 and Dixon phantom abdomen, and an earlier fat map of the T1 in ``out``."""
+    root = tmp_path_factory.mktemp("bad_inputs")
+    lean = PhantomParams.preset("lean")
+    for contrast in ("t1", "dixon"):
+        subject = make_subject(lean, ScanParams(contrast=contrast, shape=SHAPE,
+                                                spacing_mm=SPACING, region="abdomen"))
+        for name, image in subject.images.items():
+            save_volume(image, root / f"{name}.nii.gz")
+    out = root / "out"
+    assert main(["fatmap", str(root / "t1.nii.gz"), "--out", str(out)]) == 0
+    return root, out
+
+
+def _digest(folder):
+    if not folder.exists():
+        return {}
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.iterdir()) if p.is_file()}
+
+
+def _run(capsys, args, out):
+    """Exit status and stderr of a command writing to ``out``; the earlier result there
+    checked intact."""
+    before = _digest(out)
+    capsys.readouterr()
+    status = main([*args, "--out", str(out)])
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    if status != 0:
+        assert _digest(out) == before
+        lines = [line for line in err.splitlines() if "error" in line]
+        assert len(lines) == 1, err
+    return status, err
+
+
+def _nifti(path, data, affine=np.diag([3.0, 3.0, 3.0, 1.0])):
+    nib.Nifti1Image(np.asarray(data, np.float32), affine).to_filename(path)
+    return path
+
+
+@pytest.mark.parametrize("value, contrast", [(0.0, None), (1.0, None), (1.0, "fat"),
+                                             (-1000.0, "ct")])
+def test_a_constant_volume_is_refused(scans, capsys, tmp_path, value, contrast):
+    root, out = scans
+    scan = _nifti(tmp_path / "flat.nii.gz", np.full((40, 40, 30), value))
+    status, err = _run(capsys, ["fatmap", str(scan)] + (["--contrast", contrast] if contrast
+                                                        else []), out)
+    assert status == 2
+    assert f"flat.nii.gz: every voxel reads {value:g}: a constant image holds no body" in err
+
+
+def test_noise_and_masks_are_refused(scans, capsys, tmp_path):
+    root, out = scans
+    noise = _nifti(tmp_path / "noise.nii.gz", np.random.default_rng(0).random((60, 60, 40)))
+    status, err = _run(capsys, ["fatmap", str(noise)], out)
+    assert status == 2 and "noise.nii.gz: looks like noise, not a scan" in err
+    mask = np.zeros((60, 60, 40))
+    mask[10:50, 15:45, :] = 1
+    status, err = _run(capsys, ["fatmap", str(_nifti(tmp_path / "mask.nii.gz", mask))], out)
+    assert status == 2 and "mask.nii.gz: holds only the values 0, 1: it is a label map" in err
+
+
+def test_a_body_too_small_is_refused(scans, capsys, tmp_path):
+    """The phantom's own scan with its voxels written as 0.1 mm: a body 3 cm wide."""
+    root, out = scans
+    img = nib.load(root / "t1.nii.gz")
+    tiny = _nifti(tmp_path / "tiny.nii.gz", np.asarray(img.dataobj), np.diag([0.1] * 3 + [1]))
+    status, err = _run(capsys, ["fatmap", str(tiny)], out)
+    assert status == 2 and "tiny.nii.gz: the body found is only" in err
+    assert "too small for a human body" in err
+
+
+def test_absent_geometry_is_refused(scans, capsys, tmp_path):
+    root, out = scans
+    img = nib.Nifti1Image(np.asarray(nib.load(root / "t1.nii.gz").dataobj), None)
+    img.header["pixdim"][1:4] = 0
+    img.header.set_qform(None, code=0)
+    img.header.set_sform(None, code=0)
+    img.to_filename(tmp_path / "nogeom.nii.gz")
+    status, err = _run(capsys, ["fatmap", str(tmp_path / "nogeom.nii.gz")], out)
+    assert status == 2
+    assert "nogeom.nii.gz: its voxel sizes (pixdim 0, 0, 0) are not given" in err
+    assert "pixdim[1,2,3] should be non-zero" not in err      # nibabel's log stays quiet
+
+
+@pytest.mark.parametrize("suffix", [".nii", ".nii.gz"])
+def test_a_header_claiming_more_voxels_than_the_file_holds_is_refused_from_its_size(
+        capsys, tmp_path, suffix, scans):
+    """Refused from the file's size (the gzip trailer's for .nii.gz), before the 3.8 GiB the
+    header claims are allocated."""
+    import gzip
+    import resource
+
+    root, out = scans
+    header = nib.Nifti1Image(np.zeros((2, 2, 2), np.float32), np.eye(4)).header
+    header.set_data_shape((1000, 1000, 1000))
+    raw = header.binaryblock + b"\0" * 4 + bytes(100_000)
+    path = tmp_path / f"claims{suffix}"
+    path.write_bytes(gzip.compress(raw) if suffix == ".nii.gz" else raw)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    status, err = _run(capsys, ["fatmap", str(path)], out)
+    assert status == 2 and f"claims{suffix}: is truncated: its header says 1000x1000x1000" in err
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - peak < 500_000   # kB
+
+
+def test_nan_voxels_are_refused_with_where_and_the_fix(scans, capsys, tmp_path):
+    root, out = scans
+    img = nib.load(root / "t1.nii.gz")
+    data = np.asarray(img.dataobj, np.float32).copy()
+    data[data < np.percentile(data, 5)] = np.nan        # outside the body, as some tools do
+    scan = _nifti(tmp_path / "nan.nii.gz", data, img.affine)
+    status, err = _run(capsys, ["fatmap", str(scan)], out)
+    assert status == 2 and "nan.nii.gz: " in err and "are NaN or infinite, within i " in err
+    assert "--nan-as-background" in err
+    status, err = _run(capsys, ["fatmap", str(scan), "--nan-as-background"], tmp_path / "ok")
+    assert status == 0
+
+
+def test_dixon_images_swapped_are_refused(scans, capsys):
+    root, out = scans
+    fat, water = root / "fat.nii.gz", root / "water.nii.gz"
+    status, err = _run(capsys, ["fatmap", str(water), "--water", str(fat)], out)
+    assert status == 2 and "water.nii.gz: the fat image reads brighter than the water image" \
+        in err and "fat and water look swapped" in err
+    status, err = _run(capsys, ["fatmap", str(fat), "--water", str(water)], out.parent / "dx")
+    assert status == 0
+
+
+@pytest.mark.parametrize("bias", [True, False])
+def test_a_single_slice_gives_a_two_dimensional_fat_map(scans, capsys, tmp_path, bias):
+    """One axial slice of the phantom: its skin has the fat the same slice has in the 3-D
+    scan's fat map (N4 corrects it in 2-D; the cut faces above and below get no skin)."""
+    import json
+
+    root, out = scans
+    img = nib.load(root / "t1.nii.gz")
+    k = SHAPE[2] // 2
+    scan = _nifti(tmp_path / "slice.nii.gz", np.asarray(img.dataobj)[:, :, k:k + 1],
+                  img.affine @ np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, k], [0, 0, 0, 1]]))
+    status, err = _run(capsys, ["fatmap", str(scan)] + ([] if bias else
+                                                        ["--no-bias-correction"]),
+                       tmp_path / "slice")
+    assert status == 0 and "the scan is 1 voxel(s) thick" in err
+    record = json.loads((tmp_path / "slice" / "result.json").read_text())["summary"]
+    whole = json.loads((out / "result.json").read_text())["summary"]
+    assert record["skin_voxels_with_fat"] >= 0.95 * record["skin_voxels"] > 0
+    assert abs(record["overall"]["median_mm"] - whole["overall"]["median_mm"]) < 0.25 * \
+        whole["overall"]["median_mm"]
+
+
+def test_a_fault_during_the_run_is_one_line_and_debug_shows_it(scans, capsys, monkeypatch):
+    import mri_anatomy.pipeline as pipeline
+
+    root, out = scans
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("ITK ERROR: something\n   deep inside")
+
+    monkeypatch.setattr(pipeline, "thickness_forest", broken)
+    status, err = _run(capsys, ["fatmap", str(root / "t1.nii.gz")], out)
+    assert status == 1
+    assert "internal error: RuntimeError: ITK ERROR: something deep inside (rerun with " \
+           "--debug" in err
+    with pytest.raises(RuntimeError, match="deep inside"):
+        main(["fatmap", str(root / "t1.nii.gz"), "--out", str(out), "--debug"])
+
+
+@pytest.mark.parametrize("code", [errno.ENOSPC, errno.EROFS])
+def test_a_full_disk_while_writing_leaves_the_earlier_result(scans, capsys, monkeypatch, code):
+    import os
+
+    import mri_anatomy.io._records as records
+
+    root, out = scans
+
+    def full(path, *args, **kwargs):
+        raise OSError(code, os.strerror(code), str(path))
+
+    monkeypatch.setattr(records, "write_json", full)
+    status, err = _run(capsys, ["fatmap", str(root / "t1.nii.gz")], out)
+    assert status == 1 and "error: cannot write " in err and "result.json" in err
+    assert os.strerror(code) in err and "no result was written" in err
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(f".{out.name}.")]
+
+
+def test_texture_size_and_config_values_name_their_source(scans, capsys, tmp_path):
+    root, out = scans
+    for size in ("0", "-5"):
+        status, err = _run(capsys, ["fatmap", str(root / "t1.nii.gz"), "--texture-size", size,
+                                    "--reference", "phantom"], out)
+        assert status == 2 and f"texture_size must be 2 to 8192 texels, got {size}" in err
+    config = tmp_path / "big.yaml"
+    config.write_text("fatmap:\n  texture_size: big\n")
+    status, err = _run(capsys, ["fatmap", str(root / "t1.nii.gz"), "--config", str(config)], out)
+    assert status == 2 and "big.yaml: section 'fatmap': texture_size must be a whole number" in err
+
+
+def test_water_with_another_contrast_is_refused(scans, capsys):
+    root, out = scans
+    status, err = _run(capsys, ["fatmap", str(root / "t1.nii.gz"), "--contrast", "t1",
+                                "--water", str(root / "water.nii.gz")], out)
+    assert status == 2 and "water.nii.gz: --water is for --contrast dixon, not t1" in err
+
