@@ -76,6 +76,11 @@ def _chain_options(p, *, contrasts):
                         "recognised from the image (dixon with --water)")
     p.add_argument("--water", help="the Dixon water image (the scan is the fat image)")
     p.add_argument("--volume", type=int, help="for a 4-D scan, the volume to use")
+    p.add_argument("--series", metavar="UID",
+                   help="for a DICOM folder with several series, the SeriesInstanceUID to read")
+    p.add_argument("--resample-slices", action="store_true",
+                   help="for a DICOM series whose slices are not evenly spaced (one missing), "
+                        "interpolate them onto even slices; by default it is refused")
     p.add_argument("--nan-as-background", action="store_true",
                    help="read NaN voxels (written outside the body by some tools) as the "
                         "image's lowest value; by default a scan with NaN is refused")
@@ -253,10 +258,17 @@ def _params(args) -> PipelineParams:
     return params.updated(changes, source="the command's options") if changes else params
 
 
+def _reading(args) -> dict:
+    """How the options say a scan is read (:func:`~mri_anatomy.io.load_volume`)."""
+    return {"volume": args.volume, "series_uid": args.series,
+            "resample_slices": args.resample_slices,
+            "nan_as_background": args.nan_as_background}
+
+
 def _scan(source, args, params: PipelineParams):
     """The scan ``source`` (for Dixon, its fat and water images), refused when bad or too
     large: (the image, what :func:`~mri_anatomy.pipeline.run` takes)."""
-    image = load_volume(source, volume=args.volume, nan_as_background=args.nan_as_background)
+    image = load_volume(source, **_reading(args))
     check_fatmap_memory(image.shape, source)
     if params.segment.contrast != "dixon":
         if args.water:
@@ -266,8 +278,7 @@ def _scan(source, args, params: PipelineParams):
     if not args.water:
         raise InputError(source, "--contrast dixon needs --water WATER_IMAGE (the scan is the "
                                  "fat image)")
-    water = load_volume(args.water, volume=args.volume,
-                        nan_as_background=args.nan_as_background)
+    water = load_volume(args.water, **_reading(args))
     if not water.same_grid(image):
         raise InputError(args.water, f"the water image is not on the grid of the fat image "
                                      f"{source}")
@@ -559,6 +570,11 @@ def main(argv: list[str] | None = None) -> int:
         matplotlib.use("Agg")
     argv = list(sys.argv[1:] if argv is None else argv)
     args = _parser().parse_args(argv)
+    import SimpleITK
+
+    # ITK's warnings are many lines long; what they warn of (a DICOM series with uneven
+    # slices) is checked and said in one line
+    SimpleITK.ProcessObject_SetGlobalWarningDisplay(getattr(args, "debug", False))
     debug = getattr(args, "debug", False)
     try:
         return COMMANDS[args.command](args, argv)

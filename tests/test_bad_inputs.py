@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import errno
 import hashlib
+from pathlib import Path
 
 import nibabel as nib
 import numpy as np
@@ -14,6 +15,7 @@ import pytest
 from mri_anatomy.cli import main
 from mri_anatomy.io import save_volume
 from mri_anatomy.phantom import PhantomParams, ScanParams, make_subject
+from mri_anatomy.volume import Volume
 
 SHAPE, SPACING = (96, 64, 40), (3.5, 3.5, 6.0)
 
@@ -223,3 +225,75 @@ def test_water_with_another_contrast_is_refused(scans, capsys):
                                 "--water", str(root / "water.nii.gz")], out)
     assert status == 2 and "water.nii.gz: --water is for --contrast dixon, not t1" in err
 
+
+
+@pytest.fixture(scope="module")
+def dicom(scans, tmp_path_factory):
+    """The T1 phantom's middle 16 slices as DICOM series: whole, with three slices missing,
+    with one slice file cut in half, and two series in one folder."""
+    import shutil
+
+    import SimpleITK as sitk
+
+    from mri_anatomy.io import load_volume, save_dicom_series
+
+    root, _ = scans
+    vol = load_volume(root / "t1.nii.gz")
+    part = Volume(np.asarray(vol.data)[:, :, 12:28], vol.affine)
+    base = tmp_path_factory.mktemp("dicom")
+    folders = {name: save_dicom_series(part, base / name) for name in
+               ("whole", "gap", "cut", "two")}
+
+    def files(folder):
+        return sitk.ImageSeriesReader().GetGDCMSeriesFileNames(str(folder))
+
+    for name in files(folders["gap"])[6:9]:
+        Path(name).unlink()
+    cut = Path(files(folders["cut"])[5])
+    cut.write_bytes(cut.read_bytes()[: cut.stat().st_size // 2])
+    second = save_dicom_series(part, base / "second", series_description="localiser")
+    for item in second.iterdir():
+        shutil.move(item, folders["two"] / f"b_{item.name}")
+    return folders, cut.name
+
+
+def test_dicom_slices_missing_or_cut_are_refused_naming_the_gap(scans, dicom, capsys, tmp_path):
+    folders, cut = dicom
+    _, out = scans
+    status, err = _run(capsys, ["fatmap", str(folders["gap"]), "--contrast", "t1"], out)
+    assert status == 2 and "gap: its slices are not evenly spaced: 6 mm apart, but 24 mm " \
+        "between slice_0005.dcm and slice_0009.dcm (3 slices missing?)" in err
+    assert "--resample-slices" in err and "WARNING" not in err
+    status, err = _run(capsys, ["fatmap", str(folders["cut"]), "--contrast", "t1"], out)
+    assert status == 2 and f"(1 slice missing?); {cut} cannot be read (truncated" in err
+
+
+def test_dicom_slices_resampled_when_asked_keep_the_geometry(dicom):
+    from mri_anatomy.io import load_volume
+
+    folders, _ = dicom
+    whole = load_volume(folders["whole"])
+    for name in ("gap", "cut"):
+        even = load_volume(folders[name], resample_slices=True)
+        assert even.shape == whole.shape
+        np.testing.assert_allclose(even.affine, whole.affine, atol=1e-3)
+        # the slices read are the same; the missing ones lie between their neighbours
+        data, ref = np.asarray(even.data), np.asarray(whole.data, np.float32)
+        np.testing.assert_allclose(data[:, :, :5], ref[:, :, :5], atol=1e-3 * np.ptp(ref))
+        np.testing.assert_allclose(data[:, :, 10:], ref[:, :, 10:], atol=1e-3 * np.ptp(ref))
+
+
+def test_two_dicom_series_are_listed_and_one_picked_with_series(scans, dicom, capsys,
+                                                                tmp_path):
+    import SimpleITK as sitk
+
+    folders, _ = dicom
+    _, out = scans
+    status, err = _run(capsys, ["fatmap", str(folders["two"]), "--contrast", "t1"], out)
+    assert status == 2 and "two: holds 2 DICOM series: " in err
+    assert "('localiser', 16 files)" in err and "('mri_anatomy', 16 files)" in err
+    assert "pick one with --series UID" in err
+    uid = sitk.ImageSeriesReader().GetGDCMSeriesIDs(str(folders["two"]))[0]
+    status, _ = _run(capsys, ["fatmap", str(folders["two"]), "--contrast", "t1", "--series",
+                              uid], tmp_path / "picked")
+    assert status == 0

@@ -46,7 +46,8 @@ _MULTIFILE = (".mhd", ".nhdr")  # header + separate data file
 # loading
 # --------------------------------------------------------------------------------------------
 def load_volume(path: str | os.PathLike, *, volume: int | None = None,
-                series_uid: str | None = None, nan_as_background: bool = False) -> Volume:
+                series_uid: str | None = None, nan_as_background: bool = False,
+                resample_slices: bool = False) -> Volume:
     """Load a scan as a :class:`Volume` on the file's own grid.
 
     Parameters
@@ -58,6 +59,9 @@ def load_volume(path: str | os.PathLike, *, volume: int | None = None,
         For a 4-D file (a time series or several echoes), the index of the volume to take.
     series_uid : str, optional
         For a DICOM folder with several series, the SeriesInstanceUID to read.
+    resample_slices : bool
+        For a DICOM series whose slices are not evenly spaced (a slice missing), interpolate
+        them linearly onto even slices; by default such a series is refused, naming the gap.
     nan_as_background : bool
         Read NaN and infinite voxels (which some tools write outside the body) as the image's
         lowest value; by default they are refused, with how many there are and where.
@@ -79,7 +83,7 @@ def load_volume(path: str | os.PathLike, *, volume: int | None = None,
     elif suffix in _ITK:
         data, affine, vector = _read_itk(path)
     elif path.is_dir() or suffix in (".dcm", ".ima") or _looks_like_dicom(path):
-        data, affine, vector = _read_dicom(path, series_uid)
+        data, affine, vector = _read_dicom(path, series_uid, resample_slices=resample_slices)
     else:
         raise InputError(path, f"unknown volume format {suffix_of(path)!r}; expected one of "
                                f"{', '.join(VOLUME_SUFFIXES)} or a DICOM folder")
@@ -349,33 +353,117 @@ def read_dicom_series(folder: str | os.PathLike, *, series_uid: str | None = Non
     return _build(folder, Volume, _pick_volume(folder, data, None), affine)
 
 
-def _read_dicom(path: Path, series_uid: str | None) -> tuple[NDArray, NDArray, bool]:
+def _read_dicom(path: Path, series_uid: str | None, *, resample_slices: bool = False
+                ) -> tuple[NDArray, NDArray, bool]:
     sitk = _sitk()
     folder = path if path.is_dir() else path.parent
     reader = sitk.ImageSeriesReader()
     ids = list(reader.GetGDCMSeriesIDs(str(folder)))
     if not ids:
-        raise InputError(folder, "no DICOM series found in this folder")
+        raise InputError(folder, "no DICOM series found in this folder" +
+                         _unreadable_note(folder, set()))
     if series_uid is None:
         if not path.is_dir():
             series_uid = _dicom_tag(sitk, path, "0020|000e")
         elif len(ids) > 1:
-            raise InputError(folder, f"holds {len(ids)} DICOM series; pick one with series_uid="
-                                     f"one of {ids}")
+            raise InputError(folder, f"holds {len(ids)} DICOM series: "
+                                     f"{_series_list(sitk, reader, folder, ids)}; pick one with "
+                                     f"--series UID (Python: series_uid=UID)")
         else:
             series_uid = ids[0]
     if series_uid not in ids:
-        raise InputError(folder, f"no series {series_uid!r}; found {ids}")
+        raise InputError(folder, f"no series {series_uid!r}; it holds "
+                                 f"{_series_list(sitk, reader, folder, ids)}")
     files = reader.GetGDCMSeriesFileNames(str(folder), series_uid)
     if len(files) < 2:
         raise InputError(folder, f"series {series_uid} has {len(files)} slice; a volume needs "
                                  f"at least two slices")
     reader.SetFileNames(files)
+    reader.MetaDataDictionaryArrayUpdateOn()
     try:
         img = reader.Execute()
     except RuntimeError as exc:
         raise InputError(folder, f"cannot read the DICOM series ({_itk_reason(exc)})") from None
-    return sitk_to_array(img)
+    data, affine, vector = sitk_to_array(img)
+    if img.GetDimension() == 3 and not vector:
+        data, affine = _even_slices(folder, reader, files, data, affine, resample_slices)
+    return data, affine, vector
+
+
+def _series_list(sitk, reader, folder: Path, ids) -> str:
+    """The series of a folder as a user can tell them apart: UID, description, files."""
+    items = []
+    for uid in ids:
+        names = reader.GetGDCMSeriesFileNames(str(folder), uid)
+        try:
+            description = _dicom_tag(sitk, Path(names[0]), "0008|103e") or ""
+        except InputError:
+            description = ""
+        shown = uid if uid else "'' (no SeriesInstanceUID)"
+        items.append(f"{shown} ({f'{description!r}, ' if description else ''}"
+                     f"{len(names)} files)")
+    return ", ".join(items)
+
+
+def _unreadable_note(folder: Path, read: set) -> str:
+    """A note naming the DICOM files of ``folder`` that no series took (damaged, truncated)."""
+    sitk = _sitk()
+    bad = []
+    for item in sorted(folder.iterdir()):
+        if not item.is_file() or str(item) in read or item.name.startswith("."):
+            continue
+        if _looks_like_dicom(item) or suffix_of(item) in (".dcm", ".ima"):
+            try:
+                _dicom_tag(sitk, item, "0020|000e")
+                reader = sitk.ImageFileReader()
+                reader.SetFileName(str(item))
+                reader.Execute()
+            except (InputError, RuntimeError):
+                bad.append(item.name)
+    if not bad:
+        return ""
+    shown = ", ".join(bad[:3]) + (f" and {len(bad) - 3} more" if len(bad) > 3 else "")
+    return f"; {shown} cannot be read (truncated or damaged)"
+
+
+def _even_slices(folder: Path, reader, files, data, affine, resample: bool):
+    """The series' slices checked for even spacing along their normal (ITK spreads them
+    evenly whatever their positions, so a missing slice would stretch the scan): refused,
+    naming the gap, or with ``resample`` interpolated linearly onto even slices."""
+    positions = []
+    for i in range(len(files)):
+        if not reader.HasMetaDataKey(i, "0020|0032"):
+            return data, affine                     # no positions: nothing to check
+        positions.append([float(v) for v in reader.GetMetaData(i, "0020|0032").split("\\")])
+    lps_axis = (LPS_TO_RAS @ affine)[:3, 2]
+    normal = lps_axis / np.linalg.norm(lps_axis)
+    along = (np.asarray(positions) - positions[0]) @ normal
+    steps = np.diff(along)
+    step = float(np.median(steps))
+    uneven = np.flatnonzero(np.abs(steps - step) > max(0.01, 0.05 * abs(step)))
+    if step <= 0 or not uneven.size:
+        return data, affine
+    if not resample:
+        i = int(uneven[0])
+        gap = float(steps[i])
+        missing = int(round(gap / step)) - 1
+        guess = f" ({missing} slice{'s' if missing != 1 else ''} missing?)" if missing > 0 \
+            else ""
+        raise InputError(folder, f"its slices are not evenly spaced: {step:.3g} mm apart, but "
+                                 f"{gap:.3g} mm between {Path(files[i]).name} and "
+                                 f"{Path(files[i + 1]).name}{guess}"
+                                 f"{_unreadable_note(folder, set(files))}; pass "
+                                 f"--resample-slices to interpolate them onto even slices "
+                                 f"(Python: resample_slices=True)")
+    n = int(round(along[-1] / step)) + 1
+    target = np.arange(n) * step
+    k = np.clip(np.searchsorted(along, target, side="right") - 1, 0, len(along) - 2)
+    t = ((target - along[k]) / (along[k + 1] - along[k])).astype(np.float32)
+    values = np.asarray(data, np.float32)
+    out = values[:, :, k] * (1 - t) + values[:, :, k + 1] * t
+    even = affine.copy()
+    even[:3, 2] = affine[:3, 2] / np.linalg.norm(affine[:3, 2]) * step
+    return out, even
 
 
 def _dicom_tag(sitk, path: Path, tag: str) -> str | None:
