@@ -34,8 +34,10 @@ from __future__ import annotations
 
 import csv
 import io
+import logging
 import os
 import re
+import signal
 import sys
 import time
 from dataclasses import dataclass, field
@@ -143,13 +145,17 @@ def read_cohort(path: str | os.PathLike) -> list[BatchSubject]:
     if path.is_dir():
         return _read_bids(path)
     try:
-        rows = list(csv.DictReader(io.StringIO(path.read_text(encoding="utf-8"))))
+        reader = csv.DictReader(io.StringIO(path.read_text(encoding="utf-8")))
+        rows = list(reader)
     except (OSError, UnicodeDecodeError, csv.Error) as err:
         raise InputError(path, f"not a readable CSV manifest: {err}") from err
-    if not rows or not {"subject", "scan"} <= set(rows[0]):
+    if not {"subject", "scan"} <= set(reader.fieldnames or ()):
         raise InputError(path, "a manifest needs a header with the columns 'subject' and "
                                "'scan' (and optionally 'contrast', 'session', 'labels', "
                                "'constraints')")
+    if not rows:
+        raise InputError(path, "the manifest has its header but no subjects: add a line per "
+                               "subject (subject,scan,...)")
     out, seen = [], set()
     for n, row in enumerate(rows, start=2):
         sid = (row.get("subject") or "").strip().removeprefix("sub-")
@@ -232,27 +238,54 @@ def run_subject(subject: BatchSubject, out_root: str, params: BatchParams, *,
     folder; never raises: returns a summary row (status ``ok``, ``skipped`` when already
     complete, or ``failed`` with the error)."""
     t0 = time.perf_counter()
-    folder = Path(out_root) / subject.folder
-    report = folder.parent / "validation"
     row = {"subject": subject.subject, "session": subject.session or "", "scan": subject.scan,
            "contrast": subject.contrast, "labels": subject.labels or ""}
     try:
-        requested = _subject_params(subject, params)
-        row["sha256"] = checksum(subject.scan)
-        validate = params.name_map is not None and subject.labels is not None
-        sums = [checksum(subject.labels), checksum(params.name_map)] if validate else []
-        held = [checksum(p) for p in _constraint_files(subject, params)]
-        done = not force and \
-            _result_done(folder, row["sha256"], requested, params.transfer, held) \
-            and (not validate or _report_done(report, sums))
+        state = _state(subject, out_root, params)
+        row["sha256"] = state["sha256"]
+        done = not force and state["done"]
         if not done:
-            _one_subject(subject, folder, report, requested, params, validate=validate)
+            _one_subject(subject, state["folder"], state["report"], state["requested"], params,
+                         validate=state["validate"])
         row.update(status="skipped" if done else "ok", error="",
-                   **_stats_row(folder, report if validate else None))
+                   **_stats_row(state["folder"], state["report"] if state["validate"]
+                                else None))
     except Exception as err:  # noqa: BLE001 - a bad subject fails alone, with its reason
         row.update(status="failed", error=_one_line(err))
     row["seconds"] = round(time.perf_counter() - t0, 2)
     return row
+
+
+def _state(subject: BatchSubject, out_root: str, params: BatchParams) -> dict:
+    """Where a subject's result goes, what it is asked for, and whether a complete result
+    of the same input and parameters is there already."""
+    folder = Path(out_root) / subject.folder
+    report = folder.parent / "validation"
+    requested = _subject_params(subject, params)
+    sha256 = checksum(subject.scan)
+    validate = params.name_map is not None and subject.labels is not None
+    sums = [checksum(subject.labels), checksum(params.name_map)] if validate else []
+    held = [checksum(p) for p in _constraint_files(subject, params)]
+    done = _result_done(folder, sha256, requested, params.transfer, held) and \
+        (not validate or _report_done(report, sums))
+    return {"folder": folder, "report": report, "requested": requested, "sha256": sha256,
+            "validate": validate, "done": done}
+
+
+def _interrupted_row(subject: BatchSubject, out_root: str, params: BatchParams) -> dict:
+    """The summary row of a subject whose task was not collected when the batch was
+    interrupted: ``ok`` when its result is complete on disk, else ``interrupted``."""
+    row = {"subject": subject.subject, "session": subject.session or "", "scan": subject.scan,
+           "contrast": subject.contrast, "labels": subject.labels or ""}
+    try:
+        state = _state(subject, out_root, params)
+        if state["done"]:
+            return {**row, "status": "ok", "error": "", "sha256": state["sha256"],
+                    **_stats_row(state["folder"], state["report"] if state["validate"]
+                                 else None)}
+    except Exception:  # noqa: BLE001 - whatever its state, it is reported as not done
+        pass
+    return {**row, "status": "interrupted", "error": "not finished: the batch was interrupted"}
 
 
 def _one_line(err: Exception) -> str:
@@ -350,7 +383,8 @@ def _write_summary(out: Path, rows: list[dict]) -> None:
     for r in sorted(rows, key=lambda r: (r["subject"], r.get("session", ""))):
         w.writerow({k: ("n/a" if r.get(k) is None else r.get(k)) for k in SUMMARY_COLUMNS})
     write_text(out / "summary.tsv", buf.getvalue())
-    counts = {s: sum(r["status"] == s for r in rows) for s in ("ok", "skipped", "failed")}
+    counts = {s: sum(r["status"] == s for r in rows)
+              for s in ("ok", "skipped", "failed", "interrupted")}
     write_json(out / "summary.json", {"subjects": rows, "counts": counts})
 
 
@@ -379,8 +413,15 @@ def run_batch(input_path: str | os.PathLike, out_dir: str | os.PathLike, params=
     if scheduler:
         client = Client(scheduler)
     else:
-        cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
-                               dashboard_address=None)
+        # the workers are started with Ctrl-C ignored: it is meant for this process, which
+        # writes the summary and stops them (else each prints its own traceback)
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1,
+                                   processes=True, dashboard_address=None,
+                                   silence_logs=logging.ERROR)
+        finally:
+            signal.signal(signal.SIGINT, previous)
         client = Client(cluster)
     rows: list[dict] = []
     t0 = time.perf_counter()
@@ -395,7 +436,7 @@ def run_batch(input_path: str | os.PathLike, out_dir: str | os.PathLike, params=
             except Exception as err:  # noqa: BLE001 — a worker died under this subject
                 row = {"subject": s.subject, "session": s.session or "", "scan": s.scan,
                        "contrast": s.contrast, "status": "failed",
-                       "error": f"worker lost: {type(err).__name__}: {err}"}
+                       "error": f"worker lost: {_one_line(err)}"}
             rows.append(row)
             _write_summary(out, rows)
             if progress is not None:
@@ -406,8 +447,22 @@ def run_batch(input_path: str | os.PathLike, out_dir: str | os.PathLike, params=
                       file=progress, flush=True)
         if progress is not None:
             print(file=progress)
+    except KeyboardInterrupt:
+        interrupted = True
+    else:
+        interrupted = False
     finally:
         client.close()
         if cluster is not None:
             cluster.close()
+    if interrupted:
+        # every subject in the summary, once the workers have stopped: those finished on disk
+        # but not yet collected, and the others marked as interrupted
+        seen = {(r["subject"], r["session"]) for r in rows}
+        rows += [_interrupted_row(s, str(out), params) for s in subjects
+                 if (s.subject, s.session or "") not in seen]
+        _write_summary(out, rows)
+        if progress is not None:
+            print(file=progress)
+        raise KeyboardInterrupt
     return rows

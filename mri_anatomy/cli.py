@@ -587,8 +587,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         if debug:
             raise
-        print(f"mri-anatomy {args.command}: interrupted; no result was written (an earlier "
-              f"one is left as it was)", file=sys.stderr)
+        if args.command == "batch":
+            print(f"mri-anatomy batch: interrupted; the subjects finished are in "
+                  f"{Path(args.out) / 'summary.tsv'}, and the same command again goes on "
+                  f"with the rest", file=sys.stderr)
+        else:
+            print(f"mri-anatomy {args.command}: interrupted; no result was written (an "
+                  f"earlier one is left as it was)", file=sys.stderr)
         return 130
     except Exception as exc:   # a fault of the run, not of the input: one line, exit 1
         if debug:

@@ -86,6 +86,38 @@ def test_a_killed_batch_resumes(bids, tmp_path):
     assert not list(out.glob("sub-*/.anat.*"))            # nothing half-written is left
 
 
+def test_ctrl_c_ends_in_one_line_and_the_summary_holds_every_subject(bids, tmp_path):
+    """SIGINT to the whole process group, as a terminal's Ctrl-C sends it, once a subject is
+    done: exit 130, one line and no traceback (the workers ignore it), and every subject in
+    the summary: those finished as ok (collected or found complete on disk), the rest as
+    interrupted; a rerun finishes them."""
+    out = tmp_path / "derivatives"
+    proc = subprocess.Popen([sys.executable, "-m", "mri_anatomy.cli", "batch", str(bids),
+                             "--out", str(out), "--workers", "1"], start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 300
+        while time.time() < deadline and not list(out.glob("sub-*/anat/result.json")):
+            time.sleep(0.2)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130
+    assert "Traceback" not in err and "mri-anatomy batch: interrupted; the subjects " \
+        "finished are in" in err
+    rows = summary(out)
+    assert set(rows) == {"01", "02", "03", "04"}
+    done = {p.parts[-3].removeprefix("sub-") for p in out.glob("sub-*/anat/result.json")}
+    assert done and all(rows[s]["status"] == "ok" for s in done)
+    assert all(rows[s]["status"] in ("interrupted", "failed") for s in set(rows) - done)
+    assert main(["batch", str(bids), "--out", str(out), "--workers", "2"]) == 1
+    rows = summary(out)
+    assert all(rows[s]["status"] in ("ok", "skipped") for s in ("01", "02", "03"))
+
+
 def test_manifests(tmp_path, bids):
     m = tmp_path / "cohort.csv"
     m.write_text(f"subject,scan,contrast\nA1,{bids}/sub-01/anat/sub-01_T1w.nii.gz,t1\n"
@@ -96,7 +128,8 @@ def test_manifests(tmp_path, bids):
     for text, message in [("id,path\nA,x.nii\n", "header"),
                           ("subject,scan\nA_1,x.nii\n", "letters"),
                           ("subject,scan,contrast\nA,x.nii,pet\n", "contrast"),
-                          ("subject,scan\nA,x.nii\nA,y.nii\n", "twice")]:
+                          ("subject,scan\nA,x.nii\nA,y.nii\n", "twice"),
+                          ("subject,scan\n", "has its header but no subjects")]:
         m.write_text(text)
         with pytest.raises(InputError, match=message):
             read_cohort(m)
