@@ -60,6 +60,9 @@ __all__ = ["FATMAP_BASE_BYTES", "FATMAP_BYTES_PER_VOXEL", "check_fatmap_memory",
 FATMAP_BYTES_PER_VOXEL = 34
 FATMAP_BASE_BYTES = 600 * 2 ** 20
 
+#: a CT of a body holds fat, darker than this (HU); MR magnitudes never are
+CT_FAT_HU_MAX = -50.0
+
 #: how far a skin voxel looks for a tree when its own has none, in largest voxel spacings
 INHERIT_VOXELS = 2.5
 
@@ -196,7 +199,7 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
         if isinstance(target, Mapping):
             check_signal(target["water"], f"{source} (its water image)")
         resolved = resolve_params(params, spacing=scan.spacing)
-        resolved, told = _contrast(target, resolved)
+        resolved, told = _contrast(target, resolved, source)
         flat = min(scan.shape[:3]) < 3 and resolved.forest.thickness_from == "fascia"
         if flat:
             # a scan one or two slices thick has no fascia surface to fit planes to
@@ -319,7 +322,26 @@ def _constraints(constraints, reference: ReferenceAnatomy, scan: Volume | None,
                               source=labels_source)
 
 
-def _contrast(image, params: PipelineParams) -> tuple[PipelineParams, dict]:
+def _check_contrast(image, given: str, seen: str, evidence: dict, source) -> None:
+    """Refuse a contrast the image cannot be: CT given for an image with nothing as dark as
+    fat in Hounsfield units (MR magnitudes, or a CT stored without its rescale intercept),
+    and an MR contrast given for an image a share of which reads as air in HU."""
+    if given == "ct":
+        scan = image["fat"] if isinstance(image, Mapping) else image
+        lowest = float(np.min(np.asarray(scan.data)))
+        if lowest > CT_FAT_HU_MAX:
+            raise InputError(source, f"--contrast ct was given, but its lowest value is "
+                                     f"{lowest:g}: a CT in Hounsfield units reads about -1000 "
+                                     f"in air and -100 in fat; is it MRI (leave --contrast "
+                                     f"out), or a CT stored without its rescale intercept?")
+    elif given in ("t1", "t2fs", "fat", "dixon") and seen == "ct":
+        raise InputError(source, f"--contrast {given} was given, but "
+                                 f"{100 * evidence['share_below_-500']:.0f}% of it reads below "
+                                 f"-500, as air in a CT does (MR magnitudes are not negative); "
+                                 f"leave --contrast out or give --contrast ct")
+
+
+def _contrast(image, params: PipelineParams, source) -> tuple[PipelineParams, dict]:
     """The segmentation's contrast decided (``auto``: recognised from the image; with it the
     deepest subcutaneous fat, when left ``None``), and what
     the image says of it: a note when an explicit contrast is not what the image looks like
@@ -328,6 +350,7 @@ def _contrast(image, params: PipelineParams) -> tuple[PipelineParams, dict]:
 
     given = params.segment.contrast
     seen, evidence = recognise_contrast(image)
+    _check_contrast(image, given, seen, evidence, source)
     told = {"used": seen if given == "auto" else given, "recognised": seen,
             "evidence": evidence, "given": given}
     if given == "auto":

@@ -11,6 +11,8 @@ from pathlib import Path
 import nibabel as nib
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from mri_anatomy.cli import main
 from mri_anatomy.io import save_volume
@@ -219,6 +221,18 @@ def test_texture_size_and_config_values_name_their_source(scans, capsys, tmp_pat
     assert status == 2 and "big.yaml: section 'fatmap': texture_size must be a whole number" in err
 
 
+def test_a_contrast_the_image_cannot_be_is_refused(scans, capsys):
+    root, out = scans
+    status, err = _run(capsys, ["fatmap", str(root / "t1.nii.gz"), "--contrast", "ct"], out)
+    assert status == 2 and "t1.nii.gz: --contrast ct was given, but its lowest value is" in err
+    t1 = np.asarray(nib.load(root / "t1.nii.gz").dataobj)
+    hu = np.where(t1 > 0.1 * t1.max(), 40.0, -1000.0)
+    ct = _nifti(root / "ct.nii.gz", hu + np.random.default_rng(1).normal(0, 10, t1.shape))
+    status, err = _run(capsys, ["fatmap", str(ct), "--contrast", "t1"], out)
+    assert status == 2 and "ct.nii.gz: --contrast t1 was given, but " in err
+    assert "reads below -500, as air in a CT does" in err
+
+
 def test_water_with_another_contrast_is_refused(scans, capsys):
     root, out = scans
     status, err = _run(capsys, ["fatmap", str(root / "t1.nii.gz"), "--contrast", "t1",
@@ -297,3 +311,72 @@ def test_two_dicom_series_are_listed_and_one_picked_with_series(scans, dicom, ca
     status, _ = _run(capsys, ["fatmap", str(folders["two"]), "--contrast", "t1", "--series",
                               uid], tmp_path / "picked")
     assert status == 0
+
+
+def _body(shape, spacing, rng, *, fat_mm=12.0):
+    """A T1-like trunk section: an elliptic body (skin, a bright fat ring, darker muscle)
+    centred in the grid, with a little noise."""
+    centre = (np.asarray(shape) - 1) / 2
+    i, j = np.meshgrid(*[(np.arange(n) - c) * s for n, c, s in
+                         zip(shape[:2], centre[:2], spacing[:2])], indexing="ij")
+    r = np.sqrt((i / 110.0) ** 2 + (j / 80.0) ** 2)
+    slab = np.where(r < 1, 1.0, 0.02)
+    slab = np.where((r < 1 - 2.0 / 90) & (r >= 1 - (2.0 + fat_mm) / 90), 3.0, slab)
+    slab = np.where(r < 1 - (2.0 + fat_mm) / 90, 1.1, slab)
+    data = np.repeat(slab[:, :, None], shape[2], axis=2)
+    return data * (1 + 0.03 * rng.standard_normal(shape))
+
+
+@settings(max_examples=30, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(kind=st.sampled_from(["body", "constant", "noise", "tiny", "slice", "huge", "int"]),
+       value=st.floats(-1e6, 1e6, allow_nan=False),
+       depth=st.integers(1, 10), signs=st.tuples(*[st.sampled_from([-1.0, 1.0])] * 3),
+       spacing=st.tuples(st.floats(2.0, 8.0), st.floats(2.0, 8.0), st.floats(2.0, 8.0)),
+       contrast=st.sampled_from([None, "t1", "t2fs", "ct", "fat"]),
+       bias=st.booleans(), skin=st.one_of(st.none(), st.floats(-1.0, 6.0)),
+       seed=st.integers(0, 2 ** 16))
+def test_any_small_volume_and_options_give_a_result_or_one_line(
+        tmp_path, capsys, kind, value, depth, signs, spacing, contrast, bias, skin, seed):
+    """Whatever the volume (a body, constant, noise, a speck, one slice, huge values, integer
+    data; any voxel size, axes flipped) and the options, ``fatmap`` either writes a plausible
+    result or exits 2 with one line naming the scan; it never faults or prints a traceback."""
+    import json
+
+    rng = np.random.default_rng(seed)
+    shape = (40, 32, 1 if kind == "slice" else depth + 1)
+    data = _body(shape, spacing, rng)
+    if kind == "constant":
+        data = np.full(shape, value)
+    elif kind == "noise":
+        data = rng.random(shape) * max(abs(value), 1.0)
+    elif kind == "tiny":
+        spacing = (0.2, 0.2, 0.2)
+    elif kind == "huge":
+        data = data * 1e30
+    elif kind == "int":
+        data = np.round(data * 300).astype(np.int16)
+    affine = np.diag([*(np.multiply(signs, spacing)), 1.0])
+    import tempfile
+
+    case = Path(tempfile.mkdtemp(dir=tmp_path))     # one tmp_path serves every example
+    scan = case / f"case-{seed}.nii.gz"
+    nib.Nifti1Image(data if data.dtype.kind == "i" else data.astype(np.float32),
+                    affine).to_filename(scan)
+    out = case / "out"
+    args = ["fatmap", str(scan), "--out", str(out)]
+    args += ["--contrast", contrast] if contrast else []
+    args += [] if bias else ["--no-bias-correction"]
+    args += [f"--skin-mm={skin:g}"] if skin is not None else []
+    capsys.readouterr()
+    status = main(args)
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and status in (0, 2), err
+    if status == 2:
+        lines = [line for line in err.splitlines() if "error:" in line]
+        assert len(lines) == 1 and (scan.name in lines[0] or "skin_mm" in lines[0]), err
+        assert not (out / "result.json").exists()
+        return
+    record = json.loads((out / "result.json").read_text())
+    median = record["summary"]["overall"].get("median_mm")
+    assert median is None or 0 < median < 200
