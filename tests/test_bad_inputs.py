@@ -191,6 +191,39 @@ def test_a_fault_during_the_run_is_one_line_and_debug_shows_it(scans, capsys, mo
         main(["fatmap", str(root / "t1.nii.gz"), "--out", str(out), "--debug"])
 
 
+def test_ctrl_c_is_one_line_and_leaves_the_earlier_result(scans, capsys, monkeypatch):
+    import mri_anatomy.pipeline as pipeline
+
+    root, out = scans
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pipeline, "thickness_forest", interrupted)
+    before = _digest(out)
+    assert main(["fatmap", str(root / "t1.nii.gz"), "--out", str(out)]) == 130
+    err = capsys.readouterr().err
+    assert err.strip() == ("mri-anatomy fatmap: interrupted; no result was written (an earlier "
+                           "one is left as it was)")
+    assert _digest(out) == before
+
+
+@pytest.mark.parametrize("where", ["file", "under a file"])
+def test_an_output_that_is_a_file_is_refused_before_any_work(scans, capsys, tmp_path,
+                                                             monkeypatch, where):
+    import mri_anatomy.pipeline as pipeline
+
+    root, _ = scans
+    existing = tmp_path / "notes.txt"
+    existing.write_text("mine")
+    out = existing if where == "file" else existing / "out"
+    monkeypatch.setattr(pipeline, "segment", None)        # no work may start
+    assert main(["fatmap", str(root / "t1.nii.gz"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert ("exists and is not a folder" if where == "file" else "which is a file") in err
+    assert "notes.txt" in err and existing.read_text() == "mine"
+
+
 @pytest.mark.parametrize("code", [errno.ENOSPC, errno.EROFS])
 def test_a_full_disk_while_writing_leaves_the_earlier_result(scans, capsys, monkeypatch, code):
     import os
