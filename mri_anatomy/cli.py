@@ -331,6 +331,8 @@ def _say_placement(result, source) -> None:
 
 
 def _transfer(args, argv) -> int:
+    if not 0.25 <= args.mesh_step <= 50:
+        raise ValueError(f"--mesh-step must be 0.25 to 50 mm, got {args.mesh_step:g}")
     params = _params(args)
     inputs = _inputs(args.target, args.water, args.fatmap, args.config, args.reference,
                      args.constraints, args.constraints_map)

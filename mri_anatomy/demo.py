@@ -36,6 +36,10 @@ STRUCTURES = ("vertebrae_T12", "vertebrae_L1", "vertebrae_L2", "vertebrae_L3", "
               "autochthon_left", "autochthon_right")
 
 
+#: the fewest voxels along an axis on which the demo's chain has a body to work on
+MIN_SHAPE = 16
+
+
 @dataclass(frozen=True)
 class DemoParams:
     """What the demo scans: a phantom preset on a grid over the trunk."""
@@ -45,6 +49,12 @@ class DemoParams:
     shape: tuple[int, int, int] = (192, 128, 160)
     region: str = "trunk"
     seed: int = 0
+
+    def __post_init__(self):
+        shape = tuple(self.shape)
+        if len(shape) != 3 or min(shape) < MIN_SHAPE:
+            raise ValueError(f"--shape {','.join(map(str, shape))}: the demo's phantom needs at "
+                             f"least {MIN_SHAPE} voxels along each axis")
 
 
 def run_demo(out_dir: str | os.PathLike, params: DemoParams = DemoParams(), *,

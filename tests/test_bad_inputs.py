@@ -413,3 +413,16 @@ def test_any_small_volume_and_options_give_a_result_or_one_line(
     record = json.loads((out / "result.json").read_text())
     median = record["summary"]["overall"].get("median_mm")
     assert median is None or 0 < median < 200
+
+
+@pytest.mark.parametrize("args, message", [
+    (["demo", "--shape", "4,4,4"], "--shape 4,4,4: the demo's phantom needs at least 16 voxels"),
+    (["transfer", "{scan}", "--mesh-step", "0"], "--mesh-step must be 0.25 to 50 mm, got 0"),
+])
+def test_option_values_out_of_range_are_refused_up_front(scans, capsys, tmp_path, args,
+                                                         message):
+    root, _ = scans
+    args = [a.format(scan=root / "t1.nii.gz") for a in args]
+    assert main([*args, "--out", str(tmp_path / "out")]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "out" / "result.json").exists()
