@@ -40,6 +40,7 @@ from .phantom import PhantomParams, ScanParams, load_phantom_config, make_subjec
 from .phantom._config import phantom_from_section
 from .phantom._write import write_subject
 from .pipeline import check_fatmap_memory, fat_edit, run
+from .progress import Stages
 from .reference import get_reference
 from .validate import check_name_map, check_overlap, compare, load_name_map
 from .viz import comparison_figures, fat_edit_figures, result_figures
@@ -90,6 +91,10 @@ def _chain_options(p, *, contrasts):
     p.add_argument("--init", choices=["auto", "moments", "search", "identity"],
                    help="initial alignment of the reference skin (default auto; landmarks or "
                         "a transform go in --config's register: section)")
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress bar (it shows on a terminal's stderr only)")
+    p.add_argument("--profile", action="store_true",
+                   help="print each stage's time and peak memory as a table at the end")
 
 
 def _found_option(p):
@@ -295,10 +300,14 @@ def _fatmap(args, argv) -> int:
     check_folder(args.out, inputs=inputs)
     _, target = _scan(args.scan, args, params)
     # the structures place a partial scan by its content (place: method: skin: the skin only)
-    reference = get_reference(args.reference, structures=params.place.method != "skin",
-                              step_mm=4.0) if args.reference else None
+    stages = Stages(False if args.quiet else "auto")
+    reference = None
+    if args.reference:
+        with stages.stage("reference", "building the reference"):
+            reference = get_reference(args.reference,
+                                      structures=params.place.method != "skin", step_mm=4.0)
     result = run(target, reference=reference, params=params, transfer=False,
-                 source=args.scan)
+                 source=args.scan, progress=stages)
     save_result(result, args.out, figures=result_figures(result, title=str(args.scan)),
                 inputs=inputs, command=["mri-anatomy", *argv])
     overall = result.summary["overall"]
@@ -315,8 +324,15 @@ def _fatmap(args, argv) -> int:
         print(f"registered {result.reference} ({d['init']} start): mean distance "
               f"{d['mean_distance_mm']:.2f} mm over {100 * d['overlap_share']:.0f}% of its "
               f"skin; fat map {result.fatmap}")
+    _say_profile(args, stages)
     print(f"wrote {args.out}")
     return 0
+
+
+def _say_profile(args, stages: Stages) -> None:
+    """With ``--profile``: each stage's time and peak memory, as a table."""
+    if args.profile:
+        print(stages.table())
 
 
 def _say_placement(result, source) -> None:
@@ -352,8 +368,11 @@ def _transfer(args, argv) -> int:
         _, target = _scan(args.target, args, params)
     fatmap = load_fatmap(args.fatmap) if args.fatmap else None
     constraint_labels = _constraint_labels(args, None if is_mesh else target)
+    stages = Stages(False if args.quiet else "auto")
     t0 = time.perf_counter()
-    reference = get_reference(args.reference, structures=True, step_mm=args.mesh_step)
+    with stages.stage("reference", "building the reference"):
+        reference = get_reference(args.reference, structures=True, step_mm=args.mesh_step)
+    stages.close()
     print(f"{reference} in {time.perf_counter() - t0:.1f} s")
     if not reference.structures:
         raise InputError(args.reference, "the reference holds no structures to transfer")
@@ -365,7 +384,7 @@ def _transfer(args, argv) -> int:
         constraints = constraint_targets(constraint_labels, args.constraints_map, reference,
                                          params=params.constrain, source=args.constraints)
     result = run(target, reference=reference, params=params, fatmap=fatmap,
-                 transfer=True, constraints=constraints, source=args.target)
+                 transfer=True, constraints=constraints, source=args.target, progress=stages)
     for note in result.diagnostics.get("target_repairs", []):
         print(f"{args.target}: {note}", file=sys.stderr)
     _say_placement(result, args.target)
@@ -375,6 +394,7 @@ def _transfer(args, argv) -> int:
     print(f"{result.transfer}; {fold['nonpositive_voxels']} voxels with Jacobian <= 0")
     _say_constraints(result.diagnostics.get("constraints"))
     _say_refinement(result.diagnostics.get("refinement"))
+    _say_profile(args, stages)
     print(f"wrote {args.out}")
     return 0
 

@@ -38,6 +38,7 @@ from .io import total_memory_bytes
 from .mesh_ops import mask_surface, skin_surface
 from .params import PipelineParams
 from .placement import place_reference
+from .progress import Stages
 from .reference import get_reference
 from .refine import refine_anatomy
 from .register import CONTROL_SPACING_MM, correspondence, register_skin
@@ -126,7 +127,8 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
         reference: ReferenceAnatomy | str | os.PathLike | None = None,
         params: PipelineParams | None = None, contrast: str | None = None,
         fatmap: FatMap | None = None, transfer: bool | None = None,
-        constraints=None, source: str | os.PathLike = "target") -> PipelineResult:
+        constraints=None, source: str | os.PathLike = "target",
+        progress: Stages | bool | str = "auto") -> PipelineResult:
     """Fat map, and with a reference the registration, the (u,v) fat map and the transfer.
 
     Parameters
@@ -158,7 +160,21 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
         :func:`~.constraints.constraint_targets` made of them.
     source : str or path
         What the target is called in error messages (its file).
+    progress : Stages, bool or "auto"
+        Show the stages as they go (one bar; ``"auto"``: in a notebook, or on a terminal's
+        stderr), or a :class:`~.progress.Stages` to report to. Each stage's time and peak
+        memory are recorded in ``diagnostics["stages"]``.
     """
+    stages = progress if isinstance(progress, Stages) else Stages(progress)
+    try:
+        return _run(target, reference, params, contrast, fatmap, transfer, constraints, source,
+                    stages)
+    finally:
+        stages.close()
+
+
+def _run(target, reference, params, contrast, fatmap, transfer, constraints, source,
+         stages: Stages) -> PipelineResult:
     params = params or PipelineParams()
     if contrast is not None:
         params = params.updated({"segment": {"contrast": contrast}}, source="contrast")
@@ -178,6 +194,8 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
         raise InputError(source, f"its fat map was baked on reference {fatmap.reference!r}, "
                                  f"not {reference.name!r}")
     timings: dict[str, float] = {}
+    stages.expect((0 if isinstance(target, Surface) else 2) + (2 if reference else 0) +
+                  (3 if transfer else 0))
     if isinstance(target, Surface):
         if fatmap is None:
             raise InputError(source, "a skin mesh target needs a fat map (its fat thickness in "
@@ -205,7 +223,8 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
             # a scan one or two slices thick has no fascia surface to fit planes to
             resolved = resolved.updated({"forest": {"thickness_from": "euclidean"}},
                                         source="a scan under three slices thick")
-        parts, diagnostics = _fatmap(target, resolved, reference, fatmap, timings, source)
+        parts, diagnostics = _fatmap(target, resolved, reference, fatmap, timings, source,
+                                     stages)
         diagnostics["contrast"] = told
         if flat:
             diagnostics.setdefault("notes", []).append(
@@ -217,13 +236,15 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
             diagnostics.setdefault("notes", []).insert(0, told["note"])
         skin = parts.get("subject_skin")
     if reference is None:
+        diagnostics["stages"] = stages.records
         return PipelineResult(resolved, params, scan=scan, timings=timings,
                               diagnostics=diagnostics, **parts)
     registration = parts.get("registration")
     if registration is None:                      # a skin mesh target
         t0 = time.perf_counter()
-        registration = parts["registration"] = register_skin(reference, skin,
-                                                             resolved.register)
+        with stages.stage("register", "registering the reference skin"):
+            registration = parts["registration"] = register_skin(reference, skin,
+                                                                 resolved.register)
         timings["register_s"] = round(time.perf_counter() - t0, 3)
     parts["registered_skin"] = registration.deformed
     diagnostics["registration"] = {k: v for k, v in registration.diagnostics.items()
@@ -241,9 +262,11 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
             scan_bone = (ct_bone_mask(data[..., 0] if data.ndim > 3 else data,
                                       parts["tissue_labels"].data > 0,
                                       hu=resolved.constrain.bone_hu), scan.affine)
-        moved = transfer_anatomy(reference, registration, parts["fatmap"], resolved.transfer,
-                                 forest=parts.get("forest"), constraints=targets,
-                                 constraint_params=resolved.constrain, scan_bone=scan_bone)
+        with stages.stage("transfer", "transferring the anatomy (harmonic fields, bones)"):
+            moved = transfer_anatomy(reference, registration, parts["fatmap"],
+                                     resolved.transfer, forest=parts.get("forest"),
+                                     constraints=targets, constraint_params=resolved.constrain,
+                                     scan_bone=scan_bone)
         placement = parts.get("placement")
         replaced = None
         if moved.constraints and placement is not None and resolved.constrain.replace:
@@ -273,9 +296,10 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
         labels = parts.get("tissue_labels")
         anatomy = moved.anatomy
         if scan is not None and labels is not None and resolved.refine.method != "none":
-            anatomy, refinement = refine_anatomy(anatomy, scan, labels.data > 0,
-                                                 resolved.segment.contrast, resolved.refine,
-                                                 held=moved.constraints)
+            with stages.stage("refine", "refining the organs on the image"):
+                anatomy, refinement = refine_anatomy(anatomy, scan, labels.data > 0,
+                                                     resolved.segment.contrast,
+                                                     resolved.refine, held=moved.constraints)
             diagnostics["refinement"] = refinement.to_dict()
             if refinement.applied and refinement.displacement is not None:
                 # the transfer's field followed by the refinement's: one map, still invertible
@@ -284,10 +308,11 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
             timings["refine_s"] = round(refinement.seconds, 3)
             parts["refinement"] = refinement
         t0 = time.perf_counter()
-        if scan is not None:
-            parts["transferred_labels"] = anatomy_labels(anatomy.structures, scan.affine,
-                                                         scan.shape[:3])
-        diagnostics["transfer"] = transfer_checks(reference, moved, body=labels)
+        with stages.stage("labels", "voxelising the structures, checking the transfer"):
+            if scan is not None:
+                parts["transferred_labels"] = anatomy_labels(anatomy.structures, scan.affine,
+                                                             scan.shape[:3])
+            diagnostics["transfer"] = transfer_checks(reference, moved, body=labels)
         if "constraints" in diagnostics["transfer"]:
             diagnostics["constraints"] = diagnostics["transfer"].pop("constraints")
             if replaced is not None:
@@ -295,6 +320,7 @@ def run(target: Volume | Mapping[str, Volume] | Surface, *,
         timings["labels_s"] = round(time.perf_counter() - t0, 3)
         parts.update(anatomy=anatomy, eroded_skin=moved.eroded_skin,
                      bone_affines=moved.bone_affines, transfer=moved)
+    diagnostics["stages"] = stages.records
     return PipelineResult(resolved, params, reference=reference.name, diagnostics=diagnostics,
                           timings=timings, scan=scan, **parts)
 
@@ -368,18 +394,20 @@ def _contrast(image, params: PipelineParams, source) -> tuple[PipelineParams, di
 
 
 def _fatmap(image, params: PipelineParams, reference: ReferenceAnatomy | None,
-            given: FatMap | None, timings: dict, source) -> tuple[dict, dict]:
+            given: FatMap | None, timings: dict, source, stages: Stages) -> tuple[dict, dict]:
     """The fat-map stage of a scan: its parts of the result, and diagnostics. A segmentation
     that found no body, or Dixon images given the wrong way round, are refused naming
     ``source``; an implausible fat map is noted."""
     t0 = time.perf_counter()
-    labels = segment(image, params=params.segment)
-    checks = check_body(labels.data > 0, labels.affine, source)
-    if params.segment.contrast == "dixon":
-        checks.update(check_dixon_order(image["fat"], image["water"], labels.data > 0,
-                                        source))
+    with stages.stage("segment", "segmenting skin and fat"):
+        labels = segment(image, params=params.segment)
+        checks = check_body(labels.data > 0, labels.affine, source)
+        if params.segment.contrast == "dixon":
+            checks.update(check_dixon_order(image["fat"], image["water"], labels.data > 0,
+                                            source))
     t1 = time.perf_counter()
-    forest = thickness_forest(labels, params=params.forest)
+    with stages.stage("forest", "measuring the fat (forest of shortest paths)"):
+        forest = thickness_forest(labels, params=params.forest)
     t2 = time.perf_counter()
     timings.update(segment_s=round(t1 - t0, 3), forest_s=round(t2 - t1, 3))
     summary = thickness_summary(forest, labels)
@@ -391,14 +419,16 @@ def _fatmap(image, params: PipelineParams, reference: ReferenceAnatomy | None,
     diagnostics = {"checks": checks, **({"notes": notes} if notes else {})}
     if reference is None:
         return parts, diagnostics
-    skin = mask_surface(labels.data > 0, labels.affine)
-    placement = _placement(image, labels, skin, reference, params)
+    with stages.stage("place", "placing the reference from the image"):
+        skin = mask_surface(labels.data > 0, labels.affine)
+        placement = _placement(image, labels, skin, reference, params)
     t_place = time.perf_counter()
     timings["place_s"] = round(t_place - t2, 3)
     parts.update(subject_skin=skin, placement=placement)
-    parts.update(_register_and_bake(reference, skin, forest, voxels, params,
-                                    None if placement is None else placement.transform,
-                                    given, timings))
+    with stages.stage("register", "registering the reference skin, baking the fat map"):
+        parts.update(_register_and_bake(reference, skin, forest, voxels, params,
+                                        None if placement is None else placement.transform,
+                                        given, timings))
     diagnostics["fatmap"] = parts["fatmap"].stats()
     if placement is not None:
         diagnostics["placement"] = placement.to_dict()
