@@ -701,7 +701,7 @@ def recognise_contrast(image: Volume | Mapping[str, Volume]) -> tuple[str, dict]
     from skimage.filters import threshold_otsu
 
     logs = np.log1p(np.maximum(np.nan_to_num(sub), 0))
-    t_body = float(np.expm1(threshold_otsu(logs))) if np.ptp(logs) > 0 else 0.0
+    t_body = float(np.expm1(threshold_otsu(logs.ravel()))) if np.ptp(logs) > 0 else 0.0
     body = ndimage.binary_fill_holes(ndimage.binary_opening(sub > t_body, iterations=1))
     spacing = np.asarray(image.spacing, float) * np.asarray(step)
     depth = ndimage.distance_transform_edt(np.pad(body, 1), sampling=spacing)[1:-1, 1:-1, 1:-1]

@@ -94,7 +94,10 @@ def test_ctrl_c_ends_in_one_line_and_the_summary_holds_every_subject(bids, tmp_p
     out = tmp_path / "derivatives"
     proc = subprocess.Popen([sys.executable, "-m", "mri_anatomy.cli", "batch", str(bids),
                              "--out", str(out), "--workers", "1"], start_new_session=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            # as from a terminal: a test run in the background (a shell's
+                            # `&`) passes SIGINT on ignored
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.time() + 300
         while time.time() < deadline and not list(out.glob("sub-*/anat/result.json")):
@@ -105,7 +108,7 @@ def test_ctrl_c_ends_in_one_line_and_the_summary_holds_every_subject(bids, tmp_p
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-    assert proc.returncode == 130
+    assert proc.returncode == 130, err
     assert "Traceback" not in err and "mri-anatomy batch: interrupted; the subjects " \
         "finished are in" in err
     rows = summary(out)
