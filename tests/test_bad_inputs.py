@@ -426,3 +426,17 @@ def test_option_values_out_of_range_are_refused_up_front(scans, capsys, tmp_path
     assert main([*args, "--out", str(tmp_path / "out")]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "out" / "result.json").exists()
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("units", "furlongs", "units must be one of ['cm', 'm', 'mm', 'um'], got 'furlongs'"),
+    ("frame", "XYZ", "frame must be three axis codes"),
+])
+def test_a_reference_config_value_names_the_file(scans, capsys, tmp_path, key, value, message):
+    root, _ = scans
+    config = tmp_path / "my_reference.yaml"
+    config.write_text(f"reference:\n  path: meshes\n  {key}: {value}\n")
+    assert main(["transfer", str(root / "t1.nii.gz"), "--reference", str(config), "--out",
+                 str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert f"my_reference.yaml: section 'reference': {message}" in err

@@ -23,7 +23,7 @@ from ._fatmaps import load_fatmap, save_fatmap
 from ._records import read_record, write_record
 from ._references import read_manifest, read_saved_reference, save_reference, write_reference
 from ._results import load_report, load_result, save_fat_edit, save_report, save_result
-from ._surfaces import SURFACE_SUFFIXES, frame_to_ras, load_surface, save_surface
+from ._surfaces import SURFACE_SUFFIXES, UNITS_MM, frame_to_ras, load_surface, save_surface
 from ._volumes import (
     VOLUME_SUFFIXES,
     labels_sidecar,
@@ -40,6 +40,7 @@ __all__ = [
     "RECORD",
     "RESULT_FORMAT",
     "SURFACE_SUFFIXES",
+    "UNITS_MM",
     "VOLUME_SUFFIXES",
     "atomic_files",
     "atomic_path",

@@ -14,6 +14,8 @@ from ..config import from_mapping, load_config, read_yaml
 from ..errors import InputError, MissingInputError
 from ..io import (
     SURFACE_SUFFIXES,
+    UNITS_MM,
+    frame_to_ras,
     load_labels,
     load_surface,
     load_volume,
@@ -112,6 +114,10 @@ class ReferenceConfig:
         if (self.path is None) == (self.labels is None):
             raise ValueError("give 'path' (a folder of meshes) or 'labels' (a label volume), "
                              "one of the two")
+        if self.units is not None and self.units not in UNITS_MM:
+            raise ValueError(f"units must be one of {sorted(UNITS_MM)}, got {self.units!r}")
+        if self.frame is not None:
+            frame_to_ras(self.frame)        # refused, saying what a frame is
 
 
 def _is_config(path: Path) -> bool:
