@@ -183,3 +183,38 @@ def test_the_deepest_fat_is_the_contrasts_own_unless_given():
         contrast="t2fs", max_fat_depth_mm=90.0)))
     assert cut.thickness_mm.max() <= 30.0 + 2 * 4.0, cut.thickness_mm.max()
     assert kept.thickness_mm.max() >= deep - 2 * 4.0, (kept.thickness_mm.max(), deep)
+
+
+@pytest.mark.parametrize("spacing, radius", [((1.0, 1.0, 1.0), 3.0), ((0.9, 0.9, 4.4), 3.0),
+                                             ((3.0, 3.0, 3.0), 3.0), ((1.25, 1.25, 7.7), 5.0)])
+def test_the_opening_is_that_of_distance_maps(spacing, radius):
+    """Erosion and dilation by the ball of voxel offsets give the voxels of thresholded
+    distance maps exactly (anisotropic voxels, a radius a whole number of voxels, the image
+    border not eroding)."""
+    from scipy import ndimage
+
+    from mri_anatomy.segment import _open
+
+    rng = np.random.default_rng(3)
+    mask = ndimage.gaussian_filter(rng.random((48, 40, 24)), 2.0) > 0.5
+    mask[:, :, :3] = True                                   # a body cut by the border
+    eroded = ndimage.distance_transform_edt(mask, sampling=spacing) > radius
+    expected = ndimage.distance_transform_edt(~eroded, sampling=spacing) <= radius
+    np.testing.assert_array_equal(_open(mask, radius, spacing), expected)
+    assert expected.sum() > 0.3 * mask.sum()
+
+
+def test_holes_are_filled_as_binary_fill_holes_does():
+    """One labelling gives the voxels of ndimage.binary_fill_holes: in 3-D, and slice by slice
+    on a stack (each slice's own holes, none through its neighbours)."""
+    from scipy import ndimage
+
+    from mri_anatomy.segment import fill_holes
+
+    rng = np.random.default_rng(5)
+    for _ in range(4):
+        mask = ndimage.gaussian_filter(rng.random((40, 36, 20)), 1.2) > 0.5
+        np.testing.assert_array_equal(fill_holes(mask), ndimage.binary_fill_holes(mask))
+        per_slice = np.stack([ndimage.binary_fill_holes(m) for m in mask])
+        np.testing.assert_array_equal(fill_holes(mask, axes=(1, 2)), per_slice)
+        assert (per_slice & ~mask).sum() > (ndimage.binary_fill_holes(mask) & ~mask).sum()
