@@ -240,6 +240,8 @@ def _parser() -> argparse.ArgumentParser:
                     help="with --transfer: structures to hold to each subject's own labels "
                          "(the manifest's constraints column), as for transfer")
     ba.add_argument("--force", action="store_true", help="redo subjects already complete")
+    ba.add_argument("--quiet", action="store_true",
+                    help="no progress bar (it shows on a terminal's stderr only)")
     return parser
 
 
@@ -538,8 +540,10 @@ def _batch(args, argv) -> int:
                         name_map=str(Path(args.name_map).resolve()) if args.name_map else None,
                         constraints_map=str(Path(args.constraints_map).resolve())
                         if args.constraints_map else None)
+    shown = not args.quiet and sys.stderr.isatty()
     rows = run_batch(args.input, args.out, batch, scheduler=args.scheduler,
-                     workers=args.workers, force=args.force)
+                     workers=args.workers, force=args.force,
+                     progress=sys.stderr if shown else None)
     failed = [r for r in rows if r["status"] == "failed"]
     print(f"{len(rows)} subjects: {len(rows) - len(failed)} done, {len(failed)} failed; "
           f"summary in {Path(args.out) / 'summary.tsv'}")
