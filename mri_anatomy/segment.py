@@ -214,7 +214,7 @@ def body_mask(candidate: np.ndarray, affine, *, opening_mm: float = 3.0,
     spacing = voxel_sizes(affine)
     mask = np.asarray(candidate, dtype=bool)
     if opening_mm > 0 and opening_mm >= spacing.min():
-        mask = _open(mask, opening_mm, spacing)
+        mask = _open(mask, opening_mm, spacing, _slice_axis(affine))
     labels, n = ndimage.label(mask)
     if n == 0:
         return mask
@@ -224,15 +224,29 @@ def body_mask(candidate: np.ndarray, affine, *, opening_mm: float = 3.0,
     return _fill_holes(mask, _slice_axis(affine), frame=frame)
 
 
-def _open(mask: np.ndarray, radius_mm: float, sampling) -> np.ndarray:
-    """Morphological opening by a ball of ``radius_mm``: erosion, then dilation, by the voxel
-    offsets within ``radius_mm`` (through the spacing), the image border not eroding. Exact:
-    the same voxels as thresholding distance maps (``distance_transform_edt(mask) >
-    radius_mm``, then of its complement ``<= radius_mm``), which it replaces at a twentieth
-    of the time (a 256x256x200 scan: 7.7 s -> 0.34 s) and a byte a voxel."""
+#: the largest ball (voxels) the opening erodes and dilates by; past it, distance maps are
+#: faster and use less memory (the offsets ndimage keeps grow with the ball)
+_BALL_VOXELS = 9 ** 3
+
+
+def _open(mask: np.ndarray, radius_mm: float, sampling, axis: int = 2) -> np.ndarray:
+    """Morphological opening by a ball of ``radius_mm``, the image border not eroding: the
+    voxels of thresholded distance maps (``distance_transform_edt(mask) > radius_mm``, then
+    of its complement ``<= radius_mm``). For a ball of a few voxels across (up to
+    :data:`_BALL_VOXELS`) by erosion and dilation with the ball of voxel offsets, the same
+    voxels at a twentieth of the time (a 256x256x200 scan: 7.7 s -> 0.34 s); for a larger
+    one (fine voxels) by the distance maps themselves, slab by slab along ``axis``."""
     ball = _ball(radius_mm, sampling)
-    eroded = ndimage.binary_erosion(mask, structure=ball, border_value=1)
-    return ndimage.binary_dilation(eroded, structure=ball)
+    if ball.size <= _BALL_VOXELS:
+        eroded = ndimage.binary_erosion(mask, structure=ball, border_value=1)
+        return ndimage.binary_dilation(eroded, structure=ball)
+    sampling = np.asarray(sampling, float)
+
+    def opening(part, part_sampling):
+        eroded = ndimage.distance_transform_edt(part, sampling=part_sampling) > radius_mm
+        return ndimage.distance_transform_edt(~eroded, sampling=part_sampling) <= radius_mm
+
+    return _by_slabs(opening, mask, sampling, axis, 2.0 * radius_mm)
 
 
 def _by_slabs(fn, mask: np.ndarray, sampling, axis: int, reach_mm: float,

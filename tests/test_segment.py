@@ -186,17 +186,20 @@ def test_the_deepest_fat_is_the_contrasts_own_unless_given():
 
 
 @pytest.mark.parametrize("spacing, radius", [((1.0, 1.0, 1.0), 3.0), ((0.9, 0.9, 4.4), 3.0),
-                                             ((3.0, 3.0, 3.0), 3.0), ((1.25, 1.25, 7.7), 5.0)])
+                                             ((3.0, 3.0, 3.0), 3.0), ((1.25, 1.25, 7.7), 5.0),
+                                             ((0.4, 0.4, 0.4), 3.0)])
 def test_the_opening_is_that_of_distance_maps(spacing, radius):
     """Erosion and dilation by the ball of voxel offsets give the voxels of thresholded
     distance maps exactly (anisotropic voxels, a radius a whole number of voxels, the image
-    border not eroding)."""
+    border not eroding); a ball too large for that (fine voxels) is opened by the distance
+    maps, slab by slab, to the same voxels."""
     from scipy import ndimage
 
     from mri_anatomy.segment import _open
 
     rng = np.random.default_rng(3)
-    mask = ndimage.gaussian_filter(rng.random((48, 40, 24)), 2.0) > 0.5
+    blob = max(2.0, radius / min(spacing))               # blobs a ball wide, in voxels
+    mask = ndimage.gaussian_filter(rng.random((48, 40, 24)), blob) > 0.5
     mask[:, :, :3] = True                                   # a body cut by the border
     eroded = ndimage.distance_transform_edt(mask, sampling=spacing) > radius
     expected = ndimage.distance_transform_edt(~eroded, sampling=spacing) <= radius
