@@ -440,3 +440,27 @@ def test_a_reference_config_value_names_the_file(scans, capsys, tmp_path, key, v
                  str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err
     assert f"my_reference.yaml: section 'reference': {message}" in err
+
+
+def test_an_output_on_a_read_only_file_system_is_refused_before_any_work(scans, capsys,
+                                                                          tmp_path,
+                                                                          monkeypatch):
+    """A folder the system will not let us write (a read-only mount answers access(2) with
+    EROFS even for root, which these tests may run as): refused, naming it, before any work."""
+    import os
+
+    import mri_anatomy.io._atomic as atomic
+    import mri_anatomy.pipeline as pipeline
+
+    root, _ = scans
+    mount = tmp_path / "readonly"
+    mount.mkdir()
+    real = os.access
+    monkeypatch.setattr(atomic.os, "access",
+                        lambda path, mode: False if str(path).startswith(str(mount))
+                        else real(path, mode))
+    monkeypatch.setattr(pipeline, "segment", None)        # no work may start
+    assert main(["fatmap", str(root / "t1.nii.gz"), "--out", str(mount / "out")]) == 2
+    err = capsys.readouterr().err
+    assert f"{mount / 'out'}: cannot be written: {mount} is not writable" in err
+    assert list(mount.iterdir()) == []
