@@ -45,7 +45,7 @@ from pathlib import Path
 
 from . import __version__
 from .constraints import constraint_targets
-from .errors import InputError, MissingInputError
+from .errors import InputError, MissingInputError, one_line
 from .io import (
     check_folder,
     is_result_folder,
@@ -238,8 +238,7 @@ def run_subject(subject: BatchSubject, out_root: str, params: BatchParams, *,
     folder; never raises: returns a summary row (status ``ok``, ``skipped`` when already
     complete, or ``failed`` with the error)."""
     t0 = time.perf_counter()
-    row = {"subject": subject.subject, "session": subject.session or "", "scan": subject.scan,
-           "contrast": subject.contrast, "labels": subject.labels or ""}
+    row = _row(subject)
     try:
         state = _state(subject, out_root, params)
         row["sha256"] = state["sha256"]
@@ -254,6 +253,12 @@ def run_subject(subject: BatchSubject, out_root: str, params: BatchParams, *,
         row.update(status="failed", error=_one_line(err))
     row["seconds"] = round(time.perf_counter() - t0, 2)
     return row
+
+
+def _row(subject: BatchSubject) -> dict:
+    """The columns of a subject's summary row that its manifest gives."""
+    return {"subject": subject.subject, "session": subject.session or "", "scan": subject.scan,
+            "contrast": subject.contrast, "labels": subject.labels or ""}
 
 
 def _state(subject: BatchSubject, out_root: str, params: BatchParams) -> dict:
@@ -275,8 +280,7 @@ def _state(subject: BatchSubject, out_root: str, params: BatchParams) -> dict:
 def _interrupted_row(subject: BatchSubject, out_root: str, params: BatchParams) -> dict:
     """The summary row of a subject whose task was not collected when the batch was
     interrupted: ``ok`` when its result is complete on disk, else ``interrupted``."""
-    row = {"subject": subject.subject, "session": subject.session or "", "scan": subject.scan,
-           "contrast": subject.contrast, "labels": subject.labels or ""}
+    row = _row(subject)
     try:
         state = _state(subject, out_root, params)
         if state["done"]:
@@ -289,8 +293,9 @@ def _interrupted_row(subject: BatchSubject, out_root: str, params: BatchParams) 
 
 
 def _one_line(err: Exception) -> str:
-    text = " ".join(str(err).split())
-    return f"{type(err).__name__}: {text}" if not isinstance(err, InputError) else text
+    """A subject's error for the summary: one line, the type named unless it is bad input."""
+    return one_line(err) if isinstance(err, InputError) else \
+        f"{type(err).__name__}: {one_line(err)}"
 
 
 _REFERENCES: dict = {}
@@ -434,8 +439,7 @@ def run_batch(input_path: str | os.PathLike, out_dir: str | os.PathLike, params=
             try:
                 row = future.result()
             except Exception as err:  # noqa: BLE001 — a worker died under this subject
-                row = {"subject": s.subject, "session": s.session or "", "scan": s.scan,
-                       "contrast": s.contrast, "status": "failed",
+                row = {**_row(s), "status": "failed",
                        "error": f"worker lost: {_one_line(err)}"}
             rows.append(row)
             _write_summary(out, rows)

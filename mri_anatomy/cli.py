@@ -19,7 +19,7 @@ from . import __version__
 from .batch import BatchParams, run_batch
 from .constraints import constraint_targets
 from .demo import DemoParams, run_demo
-from .errors import InputError
+from .errors import InputError, one_line
 from .fat_editor import load_editor_params
 from .io import (
     SURFACE_SUFFIXES,
@@ -563,13 +563,6 @@ def _demo(args, argv) -> int:
 
 COMMANDS = {"demo": _demo, "phantom": _phantom, "fatmap": _fatmap, "transfer": _transfer,
             "validate": _validate, "fat-edit": _fat_edit, "batch": _batch}
-
-
-def one_line(exc: BaseException) -> str:
-    """An exception's message on one line (ITK's span several), no longer than a line of a
-    log should be."""
-    text = " ".join(str(exc).split()) or type(exc).__name__
-    return text if len(text) <= 300 else text[:297] + "..."
 
 
 def _fault(command: str, exc: BaseException) -> str:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["InputError", "MissingInputError"]
+__all__ = ["InputError", "MissingInputError", "one_line"]
 
 
 class InputError(ValueError):
@@ -34,3 +34,10 @@ class MissingInputError(InputError, FileNotFoundError):
 
     def __init__(self, source: str | os.PathLike, problem: str = "no such file or folder"):
         super().__init__(source, problem)
+
+
+def one_line(exc: BaseException, *, limit: int = 300) -> str:
+    """An exception's message on one line (ITK's span several), at most ``limit`` characters:
+    for a terminal's error line or a row of a batch summary."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= limit else text[:limit - 3] + "..."
