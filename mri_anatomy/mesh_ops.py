@@ -16,8 +16,8 @@ from .errors import InputError
 from .surface import Surface
 from .volume import Volume
 
-__all__ = ["ClosestPoints", "boundary_edges", "boundary_vertices", "closest_points", "mask_surface",
-           "skin_surface", "weld"]
+__all__ = ["ClosestPoints", "boundary_edges", "boundary_vertices", "closest_points", "is_closed",
+           "mask_surface", "skin_surface", "voxelize", "weld", "winding_inside", "winding_numbers"]
 
 
 def mask_surface(mask: Volume | NDArray, affine: NDArray | None = None, *,
@@ -313,12 +313,20 @@ def surface_samples(surface: Surface, step_mm: float) -> tuple[NDArray, NDArray,
 
 
 def voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int], *,
-             centres: bool = False) -> NDArray[np.bool_]:
-    """Voxels of a grid inside a closed surface (or touched by it): the surface is sampled
-    finer than the voxels, its voxels marked (and closed over one voxel), and the enclosed
-    cavities filled. A surface with a hole (a mesh not quite watertight) leaks in 3-D; then
-    each slice is filled in 2-D along each axis and a voxel is inside when two of the three
-    say so.
+             centres: bool = False, by: str = "fill") -> NDArray[np.bool_]:
+    """Voxels of a grid inside a surface (or touched by it).
+
+    ``by="fill"`` (the default): the surface is sampled finer than the voxels, its voxels
+    marked (and closed over one voxel), and the enclosed cavities filled; where the marking
+    still leaks in 3-D, each slice is filled in 2-D along each axis and a voxel is inside when
+    two of the three say so. Right for a closed surface in one piece. ``by="winding"``: a
+    surface that is not (a triangle soup, holes, several parts, which may overlap:
+    BodyParts3D's liver is 940 open pieces) is filled by its generalized winding number
+    (:func:`winding_inside`), which a filling of its marks gets wrong: they leak through the
+    holes, and the walls between overlapping parts split the inside (the liver kept 984 of
+    1903 ml on case_19 of CHAOS). Not yet the default: the placement's drawing of the
+    reference moved with it, and a surface open where a box cut it reads under one half near
+    the cut.
 
     With ``centres`` a voxel the surface touches is kept only when its centre lies inside
     (on the inner side of the closest point's normal, interpolated from the vertex normals):
@@ -339,6 +347,10 @@ def voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int], *,
     # whole, then cropped
     lo = ijk.min(0) - 2
     hi = ijk.max(0) + 3
+    if by not in ("fill", "winding"):
+        raise ValueError(f"by must be fill or winding, got {by!r}")
+    if by == "winding" and (not is_closed(surface) or vertex_components(surface).max() > 0):
+        return _soup_inside(surface, affine, shape, ijk[ok], lo, hi, centres)
     box = tuple(int(h - l) for l, h in zip(lo, hi))
     shell = np.zeros(box, dtype=bool)
     shell[tuple((ijk - lo).T)] = True
@@ -358,6 +370,88 @@ def voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int], *,
     filled, shell = filled[inner], shell[inner]
     if centres:
         filled &= ~_outside_centres(surface, shell, g_lo, affine)
+    out[tuple(slice(int(a), int(b)) for a, b in zip(g_lo, g_hi))] = filled
+    return out
+
+
+def is_closed(surface: Surface) -> bool:
+    """Whether every edge of ``surface`` borders exactly two triangles (a closed manifold,
+    or several)."""
+    f = surface.faces
+    if len(f) < 4:
+        return False
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    return bool((counts == 2).all())
+
+
+def winding_numbers(surface: Surface, points: NDArray) -> NDArray[np.float64]:
+    """The generalized winding number of ``surface`` at ``points`` (N, 3; RAS mm): how many
+    times the surface wraps around each point, signed so that its inside reads positive. It
+    is 1 inside a closed surface and 0 outside, and for a triangle soup with holes a smooth
+    vote that still reads about 1 inside (Jacobson, Kavan, Sorkine-Hornung, SIGGRAPH 2013;
+    libigl's fast hierarchical evaluation, Barill et al. 2018)."""
+    import igl
+
+    points = np.ascontiguousarray(np.asarray(points, float).reshape(-1, 3))
+    if not len(points) or not len(surface.faces):
+        return np.zeros(len(points))
+    w = igl.fast_winding_number(np.ascontiguousarray(surface.points_ras_mm, float),
+                                np.ascontiguousarray(surface.faces, np.int64), points)
+    return w if surface.volume_mm3() >= 0 else -w
+
+
+def winding_inside(surface: Surface, affine: NDArray, lo, hi, *,
+                   exact: NDArray[np.bool_] | None = None) -> NDArray[np.bool_]:
+    """The voxels of the box ``lo:hi`` (voxel indices on the grid of ``affine``) whose centres
+    ``surface`` winds around at least half a turn (:func:`winding_numbers`).
+
+    The winding number is evaluated on a lattice of every few voxels (about 3 mm), and again
+    exactly in each cell whose corners disagree and at the voxels of ``exact`` (a mask on the
+    box: those the surface touches, where a part thinner than a cell, or a cavity, may hide
+    between the corners)."""
+    affine = np.asarray(affine, float)
+    lo, hi = np.asarray(lo, int), np.asarray(hi, int)
+    box = tuple(int(v) for v in hi - lo)
+    spacing = np.linalg.norm(affine[:3, :3], axis=0)
+    stride = np.clip(np.floor(3.0 / spacing), 1, 4).astype(int)
+    nodes = [np.unique(np.r_[np.arange(0, n, s), n - 1]) for n, s in zip(box, stride)]
+
+    def inside(ijk):
+        return winding_numbers(surface, (ijk + lo) @ affine[:3, :3].T + affine[:3, 3]) >= 0.5
+
+    lattice = np.stack(np.meshgrid(*nodes, indexing="ij"), -1).reshape(-1, 3)
+    at = inside(lattice).reshape([len(n) for n in nodes])
+    if min(at.shape) > 1:           # each cell: all of its corners in, or all out
+        a, b, c = (n - 1 for n in at.shape)
+        corners = [at[i:a + i, j:b + j, k:c + k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]
+        all_in = np.logical_and.reduce(corners)
+        any_in = np.logical_or.reduce(corners)
+        cell = [np.clip(np.searchsorted(n, np.arange(b), side="right") - 1, 0, len(n) - 2)
+                for n, b in zip(nodes, box)]
+        out = all_in[np.ix_(*cell)]
+        unsure = out != any_in[np.ix_(*cell)]
+    else:                           # a box one voxel thick: every voxel exactly
+        out = np.zeros(box, bool)
+        unsure = np.ones(box, bool)
+    if exact is not None:
+        unsure |= exact
+    idx = np.argwhere(unsure)
+    out[tuple(idx.T)] = inside(idx)
+    return out
+
+
+def _soup_inside(surface, affine, shape, ijk, lo, hi, centres):
+    """:func:`voxelize` for a surface that is not closed: the winding number on the grid's
+    part of the box ``lo:hi``, plus the voxels the surface touches (``ijk``) unless
+    ``centres``."""
+    g_lo, g_hi = np.maximum(lo, 0), np.minimum(hi, shape)
+    touched = np.zeros(tuple(int(v) for v in g_hi - g_lo), bool)
+    touched[tuple((ijk - g_lo).T)] = True
+    filled = winding_inside(surface, affine, g_lo, g_hi, exact=touched)
+    if not centres:
+        filled |= touched
+    out = np.zeros(shape, dtype=bool)
     out[tuple(slice(int(a), int(b)) for a, b in zip(g_lo, g_hi))] = filled
     return out
 

@@ -5,15 +5,19 @@ Two methods (:class:`RefineParams`):
 
 ``organs``
     Each organ of the transferred anatomy that the scan covers (at least 200 voxels inside its
-    body) is moved by its own registration: its mask (blurred over 0.7 voxel) onto the scan,
-    by Mattes mutual information within ``margin_mm`` of it (SimpleITK, both images cropped
-    around it). The organ is first fitted by a similarity (translation, rotation and one
-    scale, about its centroid); a similarity whose scale leaves ``scale_range``, or that is
-    refused, gives way to a translation alone. A move longer than ``max_shift_mm``, or one
+    body) is first looked for among the translations up to ``search_mm`` (:func:`search_organ`:
+    every candidate scored, coarse to fine, by the mutual information of the organ's mask and
+    its surroundings with the scan), then moved from there by its own registration: its mask
+    (blurred over 0.7 voxel) onto the scan, by Mattes mutual information within
+    ``margin_mm`` of it (SimpleITK, both images cropped around it). The organ is first
+    fitted by a similarity (translation, rotation and one scale, about its centroid); a
+    similarity whose scale leaves ``scale_range``, or that is refused, gives way to a
+    translation alone. A move longer than ``max_shift_mm`` from the search's place, or one
     that moves the organ into the others (``max_overlap`` more of its voxels inside them than
-    before), is refused and the organ stays. Hollow organs (``hollow``: the stomach, the bowel,
-    the bladder, the oesophagus), whose shape is their content's, are left where the transfer
-    put them. The organs move as solids; the bones, muscles and skin stay the transfer's.
+    before), is refused and the organ stays where the search put it. Hollow organs
+    (``hollow``: the stomach, the bowel, the bladder, the oesophagus), whose shape is their
+    content's, are left where the transfer put them. The organs move as solids; the bones,
+    muscles and skin stay the transfer's.
 ``bspline``
     The transferred anatomy drawn as an image on the scan's grid (:func:`~.placement.
     reference_classes` inside the scan's own body), each tissue class at the scan's own median
@@ -43,6 +47,14 @@ CT torso, 21        0.487     0.492 translations only (the stomach pulled 0.373 
                               kidneys 0.56/0.43 -> 0.66/0.65)
 ==================  ========  ==========================================  ===============
 
+The search (``search_mm: 45``, not yet the default), measured with every voxelisation by
+winding numbers (:func:`~.mesh_ops.voxelize`, ``by="winding"``; that alone moved the
+placement of some scans: CHAOS 0.436 -> 0.407 scored the same way): CHAOS 0.407 -> 0.554
+(liver 0.66 -> 0.74, kidneys 0.35/0.47 -> 0.54/0.63, spleen 0.15 -> 0.31; median centroid
+distances 26/35/17/38 -> 13/10/5/32 mm); CT torso 0.510 -> 0.520 (spleen 0.26 -> 0.61, liver
+0.77 -> 0.81, gallbladder 0.20 -> 0). On a phantom CT cohort (``tests/test_batch.py``), whose
+organs the transfer put well, it moved some off (mean surface distance 9.2 mm against < 8).
+
 hence ``method="auto"``: ``organs`` for fat-suppressed T2 and CT (:data:`AUTO`), ``none`` for
 the contrasts where it did not measure better or was not measured on real scans.
 """
@@ -58,9 +70,10 @@ from numpy.typing import NDArray
 from scipy import ndimage
 
 from .anatomy import ReferenceAnatomy, Structure
+from .placement import _nmi
 from .volume import Volume
 
-__all__ = ["AUTO", "RefineParams", "Refinement", "refine_anatomy"]
+__all__ = ["AUTO", "RefineParams", "Refinement", "refine_anatomy", "search_organ"]
 
 #: ``method: auto`` per contrast: where a refinement measured better through the whole chain
 AUTO = {"t2fs": "organs", "ct": "organs"}
@@ -82,8 +95,16 @@ class RefineParams:
         transfer's anatomy as it is; ``auto``: per contrast, as measured (:data:`AUTO`).
     margin_mm : float
         ``organs``: how far around the organ its registration looks.
+    search_mm : float
+        ``organs``: each organ is first looked for among the translations up to this far
+        (:func:`search_organ`): where its mask, and the scan within ``margin_mm`` around it,
+        read most alike (normalised mutual information of the two regions and the scan's
+        intensities); its registration starts there. 0 (the default): no search. Measured
+        with 45 mm and the winding-number voxelisation (the module's notes): better on the
+        CHAOS scans and the CT torso, worse on a phantom CT cohort, so not yet the default.
     max_shift_mm : float
-        ``organs``: a longer translation is refused.
+        ``organs``: a registration that moves the organ further than this from where it
+        starts (the search's place) is refused.
     max_overlap : float
         ``organs``: a translation that puts this much more of the organ's voxels inside the
         other organs (where they were) is refused.
@@ -112,6 +133,7 @@ class RefineParams:
 
     method: str = "auto"
     margin_mm: float = 15.0
+    search_mm: float = 0.0
     max_shift_mm: float = 30.0
     max_overlap: float = 0.1
     scale_range: tuple[float, float] = (0.9, 1.1)
@@ -132,6 +154,8 @@ class RefineParams:
         for name in ("mesh_mm", "iterations", "max_step_mm", "margin_mm", "max_shift_mm"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
+        if not self.search_mm >= 0:
+            raise ValueError(f"search_mm must be >= 0 (0: no search), got {self.search_mm!r}")
         if not 0 < self.samples <= 1:
             raise ValueError(f"samples must be a share in (0, 1], got {self.samples!r}")
         if not 0 <= self.max_overlap <= 1:
@@ -169,8 +193,11 @@ class Refinement:
         ``organs``: each organ registered -> its centroid's move (mm) and its map (4 x 4,
         RAS mm; a point ``p`` goes to ``A p``), ``None`` where refused.
     refused : dict
-        ``organs``: why an organ's fits were refused (an organ that stayed, or one
-        translated after its similarity was refused).
+        ``organs``: why an organ's fits were refused (an organ that stayed where its search
+        put it, or one translated after its similarity was refused).
+    searched : dict
+        ``organs``: each organ searched for -> the translation (mm) where its registration
+        started.
     seconds : float
     """
 
@@ -187,6 +214,7 @@ class Refinement:
     translations: dict = field(default_factory=dict)
     transforms: dict = field(default_factory=dict)
     refused: dict = field(default_factory=dict)
+    searched: dict = field(default_factory=dict)
 
     def at(self, points_ras_mm) -> NDArray[np.float64]:
         """The displacement at points (N, 3): trilinear inside the scan's grid, the nearest
@@ -220,6 +248,7 @@ class Refinement:
                                if v is not None else None)
                            for k, v in self.transforms.items()},
                 "refused": dict(self.refused),
+                "searched_mm": {k: np.round(v, 2).tolist() for k, v in self.searched.items()},
                 "seconds": round(self.seconds, 3)}
 
 
@@ -343,28 +372,46 @@ def _intensities(classes: NDArray, data: NDArray, contrast: str, how: str) -> ND
 
 
 def _refine_organs(anatomy, scan, body, data, params, t0, held=frozenset()):
-    """Each organ moved by its own registration of its mask onto the scan within
-    ``margin_mm`` of it: a similarity, or a translation where the similarity's scale leaves
-    ``scale_range`` or it is refused. A move is refused when the organ's centroid goes further
-    than ``max_shift_mm``, or when it moves the organ into the others (as they were): the
-    share of its voxels inside another organ grows by more than ``max_overlap``."""
+    """Each organ looked for by :func:`search_organ` (``search_mm``), then moved by its own
+    registration of its mask onto the scan within ``margin_mm`` of it: a similarity, or a
+    translation where the similarity's scale leaves ``scale_range`` or it is refused. A
+    registration is refused when it moves the organ's centroid further than
+    ``max_shift_mm`` from where the search put it, or when it moves the organ into the
+    others (as the search left them): the share of its voxels inside another organ grows by
+    more than ``max_overlap``. A refused organ stays where the search put it."""
     from .itk import sitk_module
     from .mesh_ops import voxelize
 
     sitk = sitk_module()
     spacing = np.asarray(scan.spacing, float)[:3]
     affine = np.asarray(scan.affine, float)
-    organs = {s.name: voxelize(s.mesh, affine, body.shape, centres=True) & body
-              for s in anatomy.structures if s.tissue_class == "organ"}
+
+    def mask(structure):
+        return voxelize(structure.mesh, affine, body.shape, centres=True) & body
+
+    organs = {s.name: mask(s) for s in anatomy.structures if s.tissue_class == "organ"}
+    wanted = [s.name for s in anatomy.structures if s.name in organs and s.name not in held
+              and s.name not in params.hollow and organs[s.name].sum() >= 200]
+    searched = {}
+    if params.search_mm > 0:
+        edges = _intensity_bins(data[body])
+        for name in wanted:
+            searched[name] = search_organ(anatomy.structure(name).mesh, scan, body, params,
+                                          data=data, edges=edges)
+    start = tuple(_moved(s, _translation(searched[s.name]))
+                  if np.any(searched.get(s.name, 0.0)) else s for s in anatomy.structures)
+    for s in start:
+        if np.any(searched.get(s.name, 0.0)):
+            organs[s.name] = mask(s)
     taken = np.zeros(body.shape, np.int16)              # how many organs hold each voxel
     for own in organs.values():
         taken += own
     lo, hi = params.scale_range
     kinds = ("similarity", "translation") if (lo, hi) != (1.0, 1.0) else ("translation",)
     moves, why = {}, {}
-    for s in anatomy.structures:
+    for s in start:
         own = organs.get(s.name)
-        if own is None or own.sum() < 200 or s.name in held or s.name in params.hollow:
+        if s.name not in wanted or own.sum() < 200:
             continue
         # all of it on a box around the organ, as far as it may look and move
         idx = np.argwhere(own)
@@ -405,10 +452,14 @@ def _refine_organs(anatomy, scan, body, data, params, t0, held=frozenset()):
             moves[s.name] = None
         if reasons:
             why[s.name] = "refused (" + "; ".join(reasons) + ")"
-    out = tuple(Structure(s.name, s.tissue_class, s.mesh.with_points(
-        s.mesh.points_ras_mm @ moves[s.name][:3, :3].T + moves[s.name][:3, 3]), side=s.side,
-        mirror=s.mirror, axial=s.axial, label=s.label) if moves.get(s.name) is not None else s
-        for s in anatomy.structures)
+    # each organ's whole map: the search's translation, then its registration
+    for name in set(moves) | set(searched):
+        first = _translation(searched.get(name, np.zeros(3)))
+        moves[name] = first if moves.get(name) is None else moves[name] @ first
+        if np.allclose(moves[name], np.eye(4)):
+            moves[name] = None
+    out = tuple(_moved(s, moves[s.name]) if moves.get(s.name) is not None else s
+                for s in anatomy.structures)
     translations = {n: None if m is None else
                     anatomy.structure(n).mesh.points_ras_mm.mean(0) @ (m[:3, :3] - np.eye(3)).T
                     + m[:3, 3] for n, m in moves.items()}
@@ -417,7 +468,85 @@ def _refine_organs(anatomy, scan, body, data, params, t0, held=frozenset()):
         else anatomy
     return refined, Refinement(applied, "applied" if applied else "none (no organ moved)",
                                translations=translations, transforms=moves, refused=why,
-                               seconds=time.perf_counter() - t0)
+                               searched=searched, seconds=time.perf_counter() - t0)
+
+
+def search_organ(mesh, scan: Volume, body: NDArray[np.bool_], params: RefineParams | None = None,
+                 *, data: NDArray | None = None, edges: NDArray | None = None,
+                 samples: int = 10_000) -> NDArray[np.float64]:
+    """The translation (RAS mm, at most ``params.search_mm`` long) that puts an organ
+    (``mesh``, transferred into ``scan``) where the scan reads most like it: the normalised
+    mutual information of two regions, the organ's inside and the ``margin_mm`` around it,
+    with the scan's intensities (in 24 bins of equal counts over ``body``; no intensity
+    model assumed), on samples of a 2.5 mm lattice. Candidates every 15 mm within the
+    reach, then every 5 and 2 mm around the best; a candidate that takes the organ mostly
+    out of the scan's body is not scored. A global search, where the registration that
+    follows is local: an organ the transfer left 40 mm off (the kidneys of a supine
+    breath-hold scan sit higher and further back than the reference's) is found again."""
+    from .mesh_ops import voxelize
+
+    params = params or RefineParams()
+    data = np.asarray(scan.data, np.float32) if data is None else data
+    if data.ndim > 3:
+        data = data[..., 0]
+    if edges is None:
+        edges = _intensity_bins(data[body])
+    step, margin, reach = 2.5, params.margin_mm, params.search_mm
+    pts = mesh.points_ras_mm
+    lo = pts.min(0) - margin - 2 * step
+    shape = tuple(int(v) for v in np.ceil((pts.max(0) + margin + 2 * step - lo) / step) + 1)
+    grid = np.diag([step, step, step, 1.0])
+    grid[:3, 3] = lo
+    own = voxelize(mesh, grid, shape, centres=True, by="winding")
+    near = ndimage.distance_transform_edt(~own, sampling=step) <= margin
+    idx = np.argwhere(near)
+    if len(idx) > samples:
+        idx = idx[np.random.default_rng(0).choice(len(idx), samples, replace=False)]
+    points = idx * step + lo
+    inside = own[tuple(idx.T)].astype(np.int64)
+    if inside.sum() < 20:
+        return np.zeros(3)
+    to_ijk = np.linalg.inv(np.asarray(scan.affine, float))
+    bounds = np.asarray(data.shape) - 1
+
+    def score(t):
+        ijk = (points + t) @ to_ijk[:3, :3].T + to_ijk[:3, 3]
+        r = np.rint(ijk).astype(np.int64)
+        ok = np.all((r >= 0) & (r <= bounds), axis=1)
+        ok[ok] = body[tuple(r[ok].T)]
+        if ok.sum() < 0.5 * len(points) or inside[ok].sum() < 0.3 * inside.sum():
+            return -np.inf
+        values = ndimage.map_coordinates(data, ijk[ok].T, order=1)
+        return _nmi(np.searchsorted(edges, values), inside[ok], len(edges) + 1, 2)
+
+    best = np.zeros(3)
+    for spacing_mm, half in ((15.0, reach), (5.0, 10.0), (2.0, 4.0)):
+        axis = np.arange(-half, half + 1e-6, spacing_mm)
+        cands = best + np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+        cands = cands[np.linalg.norm(cands, axis=1) <= reach + 1e-6]
+        scores = np.array([score(t) for t in cands])
+        if not np.isfinite(scores).any():
+            break
+        best = cands[int(np.argmax(scores))]
+    return best
+
+
+def _intensity_bins(values: NDArray, n: int = 24) -> NDArray:
+    """The inner edges of ``n`` bins of equal counts of ``values``."""
+    return np.quantile(values, np.linspace(0, 1, n + 1)[1:-1])
+
+
+def _translation(t) -> NDArray:
+    out = np.eye(4)
+    out[:3, 3] = t
+    return out
+
+
+def _moved(s: Structure, m: NDArray) -> Structure:
+    """``s`` with its mesh mapped by ``m`` (4 x 4, RAS mm)."""
+    return Structure(s.name, s.tissue_class, s.mesh.with_points(
+        s.mesh.points_ras_mm @ m[:3, :3].T + m[:3, 3]), side=s.side, mirror=s.mirror,
+        axial=s.axial, label=s.label)
 
 
 def _organ_images(sitk, own, body, data, affine, spacing, params):

@@ -136,8 +136,9 @@ def test_nothing_is_moved_unless_asked_or_when_the_deformation_is_not_trusted(ca
                                       RefineParams(method=method))
         assert same is moved and not record.applied and record.reason.startswith("none")
     same, record = refine_anatomy(moved, subject.image, subject.labels.data > 0, "t1",
-                                  RefineParams(method="organs", max_shift_mm=1.0))
-    assert same is moved and not record.applied
+                                  RefineParams(method="organs", search_mm=0.0,
+                                               max_shift_mm=1.0))
+    assert same is moved and not record.applied and not record.searched
     assert all(t is None for t in record.translations.values())
     assert set(record.refused) == set(ORGANS) and "too far" in record.refused["liver"]
     same, record = refine_anatomy(moved, subject.image, subject.labels.data > 0, "t1",
@@ -147,7 +148,33 @@ def test_nothing_is_moved_unless_asked_or_when_the_deformation_is_not_trusted(ca
     assert "Jacobian" in record.reason and record.jacobian_min < 0.9999
 
 
+def test_organs_far_off_are_found_by_the_search_where_the_registration_alone_refuses(case):
+    """Each organ 38 mm off (beyond the registration's 30 mm): the search finds it again, the
+    registration finishes the fit from there; without the search it stays where it was."""
+    subject, truth, _ = case
+    far = np.array([22.0, -18.0, 25.0])
+    structures = tuple(type(s)(s.name, s.tissue_class, s.mesh.with_points(
+        s.mesh.points_ras_mm + far), side=s.side, mirror=s.mirror, axial=s.axial,
+        label=s.label) for s in truth.structures)
+    moved = type(truth)(truth.name, truth.skin, structures, truth.sagittal_plane)
+    body = subject.labels.data > 0
+    refined, record = refine_anatomy(moved, subject.image, body, "t1",
+                                     RefineParams(method="organs", search_mm=45.0))
+    after = _centroid_errors(refined, truth)
+    for name in ("liver", "kidney_left", "kidney_right"):
+        assert np.linalg.norm(record.searched[name] + far) < 12.0, (name, record.searched)
+        assert np.linalg.norm(after[name]) < 8.0, (name, after[name])
+        assert record.to_dict()["searched_mm"][name] == pytest.approx(
+            record.searched[name].tolist(), abs=0.01)
+    alone, record = refine_anatomy(moved, subject.image, body, "t1",   # the default: none
+                                   RefineParams(method="organs"))
+    assert not record.searched
+    after = _centroid_errors(alone, truth)
+    assert np.linalg.norm(after["liver"]) > 20.0
+
+
 @pytest.mark.parametrize("bad", [dict(method="demons"), dict(mesh_mm=0), dict(samples=1.5),
+                                 dict(search_mm=-1.0),
                                  dict(intensities="guess"), dict(min_jacobian=1.0),
                                  dict(scale_range=(1.1, 1.2)), dict(scale_range=(0, 1.1))])
 def test_bad_parameters_are_refused(bad):

@@ -89,6 +89,57 @@ def test_voxelising_by_centres_keeps_the_volume():
     assert touched > 1.3 * mesh.volume_mm3()      # the conservative one is larger
 
 
+def _balls_mask(affine, shape, balls):
+    ijk = np.indices(shape).reshape(3, -1).T
+    ras = ijk @ affine[:3, :3].T + affine[:3, 3]
+    return np.any([np.linalg.norm(ras - c, axis=1) <= r for c, r in balls], 0).reshape(shape)
+
+
+def _dice(a, b):
+    return 2 * (a & b).sum() / (a.sum() + b.sum())
+
+
+def test_a_triangle_soup_with_holes_and_overlapping_parts_is_voxelised_as_its_union():
+    """BodyParts3D's liver is 940 open pieces: filling the voxels its triangles touch leaked
+    through the holes and split the inside along the walls between pieces (half its volume
+    lost on a CHAOS grid). The winding number gives the union of the pieces."""
+    rng = np.random.default_rng(3)
+    affine = oblique_affine(spacing=(1.25, 1.25, 4.0))
+    shape = (90, 80, 30)
+    balls = [((0.0, 5.0, 8.0), 18.0), ((14.0, 5.0, 12.0), 14.0)]   # overlapping
+    pieces = []
+    for centre, radius in balls:
+        s = sphere(centre, radius)
+        keep = rng.random(len(s.faces)) > 0.08                    # 8 % of the faces gone
+        tri = s.points_ras_mm[s.faces[keep]].reshape(-1, 3)       # every triangle on its own
+        pieces.append(tri)
+    points = np.vstack(pieces)
+    soup = Surface(points, np.arange(len(points)).reshape(-1, 3))
+    truth = _balls_mask(affine, shape, balls)
+    assert _dice(voxelize(soup, affine, shape, centres=True), truth) < 0.96     # the fill
+    inside = voxelize(soup, affine, shape, centres=True, by="winding")
+    assert _dice(inside, truth) > 0.97
+    touched = voxelize(soup, affine, shape, by="winding")
+    assert touched.sum() > inside.sum() and (touched | truth).sum() < 1.6 * truth.sum()
+
+
+@pytest.mark.parametrize("spacing", [(1.0, 1.0, 1.0), (1.25, 1.25, 7.7)])
+def test_closed_parts_that_overlap_are_voxelised_as_their_union(spacing):
+    """Loops of BodyParts3D's small intestine are closed parts that pass through each other:
+    each voxel whose centre lies just outside one part's wall, but inside the other part, was
+    dropped by the fill (4 % of the union at 1 mm, 18 % on CHAOS's 7.7 mm slices)."""
+    affine = oblique_affine(spacing=spacing)
+    shape = (90, 80, int(100 / spacing[2]))
+    balls = [((0.0, 5.0, 8.0), 18.0), ((14.0, 5.0, 12.0), 14.0)]
+    a, b = sphere(*balls[0]), sphere(*balls[1])
+    mesh = Surface(np.vstack([a.points_ras_mm, b.points_ras_mm]),
+                   np.vstack([a.faces, b.faces + a.n_points]))
+    inside = voxelize(mesh, affine, shape, centres=True, by="winding")
+    truth = _balls_mask(affine, shape, balls)
+    assert (truth & ~inside).sum() < 0.01 * truth.sum()
+    assert _dice(inside, truth) > 0.98
+
+
 def test_per_slice_metrics_find_the_drifting_slices():
     affine = np.diag([1.0, 1.0, 2.0, 1.0])
     a = np.zeros((30, 30, 20), bool)
