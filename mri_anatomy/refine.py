@@ -5,9 +5,10 @@ Two methods (:class:`RefineParams`):
 
 ``organs``
     Each organ of the transferred anatomy that the scan covers (at least 200 voxels inside its
-    body) is first looked for among the translations up to ``search_mm`` (:func:`search_organ`:
-    every candidate scored, coarse to fine, by the mutual information of the organ's mask and
-    its surroundings with the scan), then moved from there by its own registration: its mask
+    body) is first looked for, when ``search_mm`` > 0 (off by default), among the translations
+    up to it (:func:`search_organ`: every candidate scored, coarse to fine, by the mutual
+    information of the organ's mask and its surroundings with the scan), then moved from
+    there by its own registration: its mask
     (blurred over 0.7 voxel) onto the scan, by Mattes mutual information within
     ``margin_mm`` of it (SimpleITK, both images cropped around it). The organ is first
     fitted by a similarity (translation, rotation and one scale, about its centroid); a
