@@ -404,6 +404,11 @@ class _Drawing:
         return out
 
 
+def _intensity_bins(values: NDArray, n: int = 24) -> NDArray:
+    """The inner edges of ``n`` bins of equal counts of ``values``."""
+    return np.quantile(values, np.linspace(0, 1, n + 1)[1:-1])
+
+
 def _nmi(a_bins: NDArray, b: NDArray, na: int, nb: int) -> float:
     """Normalised mutual information (H(A) + H(B)) / H(A, B) of two label arrays."""
     joint = np.bincount(a_bins * nb + b, minlength=na * nb).astype(float)
@@ -491,7 +496,7 @@ def place_reference(reference: ReferenceAnatomy, scan: Volume, contrast: str, *,
     pts, values = pts[keep], values[keep]
     # the intensities in 24 bins of equal counts (ranks: no intensity model assumed)
     na, nb = 24, len(CLASSES)
-    a_bins = np.searchsorted(np.quantile(values, np.linspace(0, 1, na + 1)[1:-1]), values)
+    a_bins = np.searchsorted(_intensity_bins(values, na), values)
 
     # the subject's band: its centre and extent along the superior axis, its outline per height
     allb = apply_affine(scan.affine, np.argwhere(body[sl]) * stride + stride // 2)

@@ -71,7 +71,7 @@ from numpy.typing import NDArray
 from scipy import ndimage
 
 from .anatomy import ReferenceAnatomy, Structure
-from .placement import _nmi
+from .placement import _intensity_bins, _nmi
 from .volume import Volume
 
 __all__ = ["AUTO", "RefineParams", "Refinement", "refine_anatomy", "search_organ"]
@@ -530,11 +530,6 @@ def search_organ(mesh, scan: Volume, body: NDArray[np.bool_], params: RefinePara
             break
         best = cands[int(np.argmax(scores))]
     return best
-
-
-def _intensity_bins(values: NDArray, n: int = 24) -> NDArray:
-    """The inner edges of ``n`` bins of equal counts of ``values``."""
-    return np.quantile(values, np.linspace(0, 1, n + 1)[1:-1])
 
 
 def _translation(t) -> NDArray:
