@@ -87,7 +87,14 @@ def structure_mesh(body: PhantomBody, name: str, *, step_mm: float = 1.5) -> Sur
     if index is None:
         raise KeyError(f"no structure {name!r}; known: {[st.name for st in structures]}")
     st = structures[index]
-    origin, phi = _narrow_band(_effective_sdf(body, index), st.lo, st.hi, step_mm)
+    fn = _effective_sdf(body, index)
+
+    def clipped(q):
+        # the painting keeps a structure to its box (``_body``): so does its mesh, closed by
+        # the box's faces where the function reaches them, not left open there
+        return np.maximum(fn(q), np.max(np.maximum(st.lo - q, q - st.hi), axis=1))
+
+    origin, phi = _narrow_band(clipped, st.lo, st.hi, step_mm)
     return _to_surface(body, phi, origin, step_mm)
 
 
