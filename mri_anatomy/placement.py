@@ -623,18 +623,25 @@ def _refine_affine(drawing: _Drawing, scan: Volume, data: NDArray, body: NDArray
     return refined, "affine"
 
 
-def _refine(score, h0, s0, step):
-    """Coordinate search around a coarse candidate: height, axial scale, in-plane scale,
-    in-plane shift, rotation about the axis; steps halved when nothing improves."""
+def _refine(score, h0, s0, step, *, rounds: int = 60):
+    """Coordinate search around a coarse candidate: height (within one coarse ``step``),
+    axial scale, in-plane scale (within 10 % of the bodies' depth ratio), in-plane shift,
+    rotation about the axis (within 6 degrees), each tried both ways and the first gain taken;
+    all steps halved when none gains, until the height's step is under 0.5 mm (or after
+    ``rounds`` moves). Stopped after four moves, as it was, it left a phantom pelvis band
+    10-25 mm off, and the smallest change to the reference's drawing turned it; run to
+    convergence it lands within 7 mm. With the in-plane scale and the rotation free to 25 %
+    and 12 degrees, converged, case_10 of CHAOS went 80 mm off at both limits."""
     x = {"h": h0, "sz": s0, "f": 1.0, "dx": 0.0, "dy": 0.0, "a": 0.0}
     steps = {"h": step / 2, "sz": 0.04, "f": 0.04, "dx": 8.0, "dy": 8.0, "a": np.radians(4)}
-    limits = {"sz": (0.7, 1.4), "f": (0.8, 1.25), "a": (-np.radians(12), np.radians(12))}
+    limits = {"h": (h0 - step, h0 + step), "sz": (0.7, 1.4), "f": (0.9, 1.1),
+              "a": (-np.radians(6), np.radians(6))}
 
     def value(p):
         return score(p["h"], p["sz"], p["a"], (p["dx"], p["dy"]), p["f"])
 
     cur, m = value(x)
-    for _ in range(4):
+    for _ in range(rounds):
         improved = False
         for key in ("h", "sz", "dx", "dy", "f", "a"):
             for sign in (1.0, -1.0):
@@ -647,7 +654,11 @@ def _refine(score, h0, s0, step):
                 if v > cur:
                     x, cur, m, improved = trial, v, mt, True
                     break
+            if improved:
+                break
         if not improved:
+            if steps["h"] < 0.5:
+                break
             steps = {k: v / 2 for k, v in steps.items()}
     return cur, m, x["h"]
 

@@ -202,8 +202,8 @@ def test_the_chaos_mri_are_placed_by_their_organs(bodyparts3d):
     """The ten fat-suppressed T2 scans of the upper abdomen (manual labels): each recognised
     as t2fs; the placed reference's liver and kidneys along the axis, per scan the median of
     the three offsets: within 30 mm in the median over the ten, none beyond 80 mm (the skin
-    alone put them 47-193 mm off). Measured (benchmarks/bench_placement.py, with the spleen):
-    seven within 10 mm, cases 01, 02 and 08 50-60 mm."""
+    alone put them 47-193 mm off). Measured: seven within 16 mm (median 12.9), cases 01, 02
+    and 08 44-67 mm."""
     folder = data_path("scans", "mr_abdomen_chaos")
     offsets = []
     for scan in sorted(folder.glob("case_*_t2spir.nii.gz")):
