@@ -313,20 +313,18 @@ def surface_samples(surface: Surface, step_mm: float) -> tuple[NDArray, NDArray,
 
 
 def voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int], *,
-             centres: bool = False, by: str = "fill") -> NDArray[np.bool_]:
+             centres: bool = False, by: str = "winding") -> NDArray[np.bool_]:
     """Voxels of a grid inside a surface (or touched by it).
 
-    ``by="fill"`` (the default): the surface is sampled finer than the voxels, its voxels
-    marked (and closed over one voxel), and the enclosed cavities filled; where the marking
-    still leaks in 3-D, each slice is filled in 2-D along each axis and a voxel is inside when
-    two of the three say so. Right for a closed surface in one piece. ``by="winding"``: a
-    surface that is not (a triangle soup, holes, several parts, which may overlap:
-    BodyParts3D's liver is 940 open pieces) is filled by its generalized winding number
-    (:func:`winding_inside`), which a filling of its marks gets wrong: they leak through the
-    holes, and the walls between overlapping parts split the inside (the liver kept 984 of
-    1903 ml on case_19 of CHAOS). Not yet the default: the placement's drawing of the
-    reference moved with it, and a surface open where a box cut it reads under one half near
-    the cut.
+    ``by="winding"`` (the default): a closed surface in one piece is filled as ``"fill"``
+    does; any other (a triangle soup, holes, several parts, which may overlap: BodyParts3D's
+    liver is 940 open pieces) by its generalized winding number (:func:`winding_inside`),
+    which a filling of its marks gets wrong: they leak through the holes, and the walls
+    between overlapping parts split the inside (the liver kept 984 of 1903 ml on case_19 of
+    CHAOS). ``by="fill"``: the surface is sampled finer than the voxels, its voxels marked
+    (and closed over one voxel), and the enclosed cavities filled; where the marking still
+    leaks in 3-D, each slice is filled in 2-D along each axis and a voxel is inside when two
+    of the three say so.
 
     With ``centres`` a voxel the surface touches is kept only when its centre lies inside
     (on the inner side of the closest point's normal, interpolated from the vertex normals):

@@ -5,10 +5,10 @@ Two methods (:class:`RefineParams`):
 
 ``organs``
     Each organ of the transferred anatomy that the scan covers (at least 200 voxels inside its
-    body) is first looked for, when ``search_mm`` > 0 (off by default), among the translations
-    up to it (:func:`search_organ`: every candidate scored, coarse to fine, by the mutual
-    information of the organ's mask and its surroundings with the scan), then moved from
-    there by its own registration: its mask
+    body) is first looked for, when ``search_mm`` > 0 (``auto``: 45 mm for fat-suppressed T2,
+    :data:`SEARCH`; none elsewhere), among the translations up to it (:func:`search_organ`:
+    every candidate scored, coarse to fine, by the mutual information of the organ's mask and
+    its surroundings with the scan), then moved from there by its own registration: its mask
     (blurred over 0.7 voxel) onto the scan, by Mattes mutual information within
     ``margin_mm`` of it (SimpleITK, both images cropped around it). The organ is first
     fitted by a similarity (translation, rotation and one scale, about its centroid); a
@@ -48,13 +48,14 @@ CT torso, 21        0.487     0.492 translations only (the stomach pulled 0.373 
                               kidneys 0.56/0.43 -> 0.66/0.65)
 ==================  ========  ==========================================  ===============
 
-The search (``search_mm: 45``, not yet the default), measured with every voxelisation by
-winding numbers (:func:`~.mesh_ops.voxelize`, ``by="winding"``; that alone moved the
-placement of some scans: CHAOS 0.436 -> 0.407 scored the same way): CHAOS 0.407 -> 0.554
-(liver 0.66 -> 0.74, kidneys 0.35/0.47 -> 0.54/0.63, spleen 0.15 -> 0.31; median centroid
-distances 26/35/17/38 -> 13/10/5/32 mm); CT torso 0.510 -> 0.520 (spleen 0.26 -> 0.61, liver
-0.77 -> 0.81, gallbladder 0.20 -> 0). On a phantom CT cohort (``tests/test_batch.py``), whose
-organs the transfer put well, it moved some off (mean surface distance 9.2 mm against < 8).
+The search (``search_mm: 45``), measured with every voxelisation by winding numbers
+(:func:`~.mesh_ops.voxelize`, ``by="winding"``; that alone moved the placement of some scans:
+CHAOS 0.436 -> 0.407 scored the same way): CHAOS 0.407 -> 0.554 (liver 0.66 -> 0.74, kidneys
+0.35/0.47 -> 0.54/0.63, spleen 0.15 -> 0.31; median centroid distances 26/35/17/38 ->
+13/10/5/32 mm); CT torso 0.510 -> 0.520 (spleen 0.26 -> 0.61, liver 0.77 -> 0.81, gallbladder
+0.20 -> 0). On a phantom CT cohort (``tests/test_batch.py``), whose organs the transfer put
+well, it moved some off (mean surface distance 9.2 mm against < 8). Hence ``search_mm: auto``
+searches for fat-suppressed T2 only (:data:`SEARCH`).
 
 hence ``method="auto"``: ``organs`` for fat-suppressed T2 and CT (:data:`AUTO`), ``none`` for
 the contrasts where it did not measure better or was not measured on real scans.
@@ -74,10 +75,14 @@ from .anatomy import ReferenceAnatomy, Structure
 from .placement import _intensity_bins, _nmi
 from .volume import Volume
 
-__all__ = ["AUTO", "RefineParams", "Refinement", "refine_anatomy", "search_organ"]
+__all__ = ["AUTO", "SEARCH", "RefineParams", "Refinement", "refine_anatomy", "search_organ"]
 
 #: ``method: auto`` per contrast: where a refinement measured better through the whole chain
 AUTO = {"t2fs": "organs", "ct": "organs"}
+
+#: ``search_mm: auto`` per contrast (``organs``): where the search measured better through the
+#: whole chain (the module's notes); elsewhere no search
+SEARCH = {"t2fs": 45.0}
 
 #: organs whose shape is their content's: ``organs`` leaves them where the transfer put them
 HOLLOW = ("organ_stomach", "organ_small_intestine", "organ_large_intestine", "organ_bladder",
@@ -96,13 +101,14 @@ class RefineParams:
         transfer's anatomy as it is; ``auto``: per contrast, as measured (:data:`AUTO`).
     margin_mm : float
         ``organs``: how far around the organ its registration looks.
-    search_mm : float
+    search_mm : float or "auto"
         ``organs``: each organ is first looked for among the translations up to this far
         (:func:`search_organ`): where its mask, and the scan within ``margin_mm`` around it,
         read most alike (normalised mutual information of the two regions and the scan's
-        intensities); its registration starts there. 0 (the default): no search. Measured
-        with 45 mm and the winding-number voxelisation (the module's notes): better on the
-        CHAOS scans and the CT torso, worse on a phantom CT cohort, so not yet the default.
+        intensities); its registration starts there. 0: no search. ``auto`` (the default):
+        per contrast, as measured (:data:`SEARCH`: 45 mm for fat-suppressed T2, better on
+        the ten CHAOS scans; none for CT, where it measured worse on a phantom cohort and
+        little better on the CT torso).
     max_shift_mm : float
         ``organs``: a registration that moves the organ further than this from where it
         starts (the search's place) is refused.
@@ -134,7 +140,7 @@ class RefineParams:
 
     method: str = "auto"
     margin_mm: float = 15.0
-    search_mm: float = 0.0
+    search_mm: float | str = "auto"
     max_shift_mm: float = 30.0
     max_overlap: float = 0.1
     scale_range: tuple[float, float] = (0.9, 1.1)
@@ -155,8 +161,10 @@ class RefineParams:
         for name in ("mesh_mm", "iterations", "max_step_mm", "margin_mm", "max_shift_mm"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
-        if not self.search_mm >= 0:
-            raise ValueError(f"search_mm must be >= 0 (0: no search), got {self.search_mm!r}")
+        if self.search_mm != "auto" and not (isinstance(self.search_mm, (int, float))
+                                             and self.search_mm >= 0):
+            raise ValueError(f"search_mm must be auto or a distance >= 0 (0: no search), got "
+                             f"{self.search_mm!r}")
         if not 0 < self.samples <= 1:
             raise ValueError(f"samples must be a share in (0, 1], got {self.samples!r}")
         if not 0 <= self.max_overlap <= 1:
@@ -281,6 +289,8 @@ def refine_anatomy(anatomy: ReferenceAnatomy, scan: Volume, body: NDArray[np.boo
         return anatomy, Refinement(False, "none (the scan's body is too small to register on)",
                                    seconds=time.perf_counter() - t0)
     if method == "organs":
+        if params.search_mm == "auto":
+            params = replace(params, search_mm=SEARCH.get(contrast, 0.0))
         return _refine_organs(anatomy, scan, body, data, params, t0, set(held))
     classes = reference_classes(anatomy, scan.affine, data.shape, body=body)
     lut = _intensities(classes, data, contrast, params.intensities)
@@ -492,7 +502,11 @@ def search_organ(mesh, scan: Volume, body: NDArray[np.bool_], params: RefinePara
         data = data[..., 0]
     if edges is None:
         edges = _intensity_bins(data[body])
-    step, margin, reach = 2.5, params.margin_mm, params.search_mm
+    reach = params.search_mm
+    if reach == "auto":
+        raise ValueError("search_organ needs a distance (search_mm), not auto: auto is chosen "
+                         "per contrast by refine_anatomy (SEARCH)")
+    step, margin = 2.5, params.margin_mm
     pts = mesh.points_ras_mm
     lo = pts.min(0) - margin - 2 * step
     shape = tuple(int(v) for v in np.ceil((pts.max(0) + margin + 2 * step - lo) / step) + 1)

@@ -9,7 +9,7 @@ import pytest
 
 from mri_anatomy.phantom import PhantomParams, ScanParams, make_subject
 from mri_anatomy.reference import phantom_reference
-from mri_anatomy.refine import RefineParams, refine_anatomy
+from mri_anatomy.refine import SEARCH, RefineParams, refine_anatomy, search_organ
 
 ORGANS = ["liver", "spleen", "kidney_left", "kidney_right"]
 SHIFT = np.array([9.0, -6.0, 0.0])
@@ -166,15 +166,20 @@ def test_organs_far_off_are_found_by_the_search_where_the_registration_alone_ref
         assert np.linalg.norm(after[name]) < 8.0, (name, after[name])
         assert record.to_dict()["searched_mm"][name] == pytest.approx(
             record.searched[name].tolist(), abs=0.01)
-    alone, record = refine_anatomy(moved, subject.image, body, "t1",   # the default: none
+    alone, record = refine_anatomy(moved, subject.image, body, "t1",   # auto: none for t1
                                    RefineParams(method="organs"))
     assert not record.searched
     after = _centroid_errors(alone, truth)
     assert np.linalg.norm(after["liver"]) > 20.0
+    # auto: the search for a fat-suppressed T2 (SEARCH), as far as it measured better
+    _, record = refine_anatomy(moved, subject.image, body, "t2fs", RefineParams(method="organs"))
+    assert SEARCH["t2fs"] > 38.0 and set(record.searched) >= {"liver", "kidney_left"}
+    with pytest.raises(ValueError, match="auto"):
+        search_organ(truth.structure("liver").mesh, subject.image, body, RefineParams())
 
 
 @pytest.mark.parametrize("bad", [dict(method="demons"), dict(mesh_mm=0), dict(samples=1.5),
-                                 dict(search_mm=-1.0),
+                                 dict(search_mm=-1.0), dict(search_mm="far"),
                                  dict(intensities="guess"), dict(min_jacobian=1.0),
                                  dict(scale_range=(1.1, 1.2)), dict(scale_range=(0, 1.1))])
 def test_bad_parameters_are_refused(bad):

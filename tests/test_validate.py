@@ -116,10 +116,10 @@ def test_a_triangle_soup_with_holes_and_overlapping_parts_is_voxelised_as_its_un
     points = np.vstack(pieces)
     soup = Surface(points, np.arange(len(points)).reshape(-1, 3))
     truth = _balls_mask(affine, shape, balls)
-    assert _dice(voxelize(soup, affine, shape, centres=True), truth) < 0.96     # the fill
-    inside = voxelize(soup, affine, shape, centres=True, by="winding")
+    assert _dice(voxelize(soup, affine, shape, centres=True, by="fill"), truth) < 0.96
+    inside = voxelize(soup, affine, shape, centres=True)            # by winding number
     assert _dice(inside, truth) > 0.97
-    touched = voxelize(soup, affine, shape, by="winding")
+    touched = voxelize(soup, affine, shape)
     assert touched.sum() > inside.sum() and (touched | truth).sum() < 1.6 * truth.sum()
 
 
@@ -134,8 +134,10 @@ def test_closed_parts_that_overlap_are_voxelised_as_their_union(spacing):
     a, b = sphere(*balls[0]), sphere(*balls[1])
     mesh = Surface(np.vstack([a.points_ras_mm, b.points_ras_mm]),
                    np.vstack([a.faces, b.faces + a.n_points]))
-    inside = voxelize(mesh, affine, shape, centres=True, by="winding")
+    inside = voxelize(mesh, affine, shape, centres=True)
     truth = _balls_mask(affine, shape, balls)
+    fill = voxelize(mesh, affine, shape, centres=True, by="fill")
+    assert (truth & ~fill).sum() > 0.03 * truth.sum()              # what the fill lost
     assert (truth & ~inside).sum() < 0.01 * truth.sum()
     assert _dice(inside, truth) > 0.98
 
