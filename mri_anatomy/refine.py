@@ -207,6 +207,8 @@ class Refinement:
     searched : dict
         ``organs``: each organ searched for -> the translation (mm) where its registration
         started.
+    search_mm : float
+        ``organs``: how far the search looked (``search_mm: auto`` resolved; 0: no search).
     seconds : float
     """
 
@@ -224,6 +226,7 @@ class Refinement:
     transforms: dict = field(default_factory=dict)
     refused: dict = field(default_factory=dict)
     searched: dict = field(default_factory=dict)
+    search_mm: float = 0.0
 
     def at(self, points_ras_mm) -> NDArray[np.float64]:
         """The displacement at points (N, 3): trilinear inside the scan's grid, the nearest
@@ -258,6 +261,7 @@ class Refinement:
                            for k, v in self.transforms.items()},
                 "refused": dict(self.refused),
                 "searched_mm": {k: np.round(v, 2).tolist() for k, v in self.searched.items()},
+                "search_mm": float(self.search_mm),
                 "seconds": round(self.seconds, 3)}
 
 
@@ -479,7 +483,8 @@ def _refine_organs(anatomy, scan, body, data, params, t0, held=frozenset()):
         else anatomy
     return refined, Refinement(applied, "applied" if applied else "none (no organ moved)",
                                translations=translations, transforms=moves, refused=why,
-                               searched=searched, seconds=time.perf_counter() - t0)
+                               searched=searched, search_mm=float(params.search_mm),
+                               seconds=time.perf_counter() - t0)
 
 
 def search_organ(mesh, scan: Volume, body: NDArray[np.bool_], params: RefineParams | None = None,

@@ -174,6 +174,7 @@ def test_organs_far_off_are_found_by_the_search_where_the_registration_alone_ref
     # auto: the search for a fat-suppressed T2 (SEARCH), as far as it measured better
     _, record = refine_anatomy(moved, subject.image, body, "t2fs", RefineParams(method="organs"))
     assert SEARCH["t2fs"] > 38.0 and set(record.searched) >= {"liver", "kidney_left"}
+    assert record.to_dict()["search_mm"] == SEARCH["t2fs"]
     with pytest.raises(ValueError, match="auto"):
         search_organ(truth.structure("liver").mesh, subject.image, body, RefineParams())
 
