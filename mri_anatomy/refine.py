@@ -109,6 +109,11 @@ class RefineParams:
         per contrast, as measured (:data:`SEARCH`: 45 mm for fat-suppressed T2, better on
         the ten CHAOS scans; none for CT, where it measured worse on a phantom cohort and
         little better on the CT torso).
+    neighbours : bool
+        ``organs``, with a search: after every organ's search and registration, each also
+        tries the moves its neighbours took (the other organs' centroid translations, and
+        the mirror image of its partner's), refined by a search within 10 mm, and is
+        registered again from the one the search's score prefers to its own (two rounds).
     max_shift_mm : float
         ``organs``: a registration that moves the organ further than this from where it
         starts (the search's place) is refused.
@@ -141,6 +146,7 @@ class RefineParams:
     method: str = "auto"
     margin_mm: float = 15.0
     search_mm: float | str = "auto"
+    neighbours: bool = True
     max_shift_mm: float = 30.0
     max_overlap: float = 0.1
     scale_range: tuple[float, float] = (0.9, 1.1)
@@ -209,6 +215,9 @@ class Refinement:
         started.
     search_mm : float
         ``organs``: how far the search looked (``search_mm: auto`` resolved; 0: no search).
+    taken_from : dict
+        ``organs``: each organ whose registration started from a neighbour's move
+        (``neighbours``) -> that neighbour.
     seconds : float
     """
 
@@ -227,6 +236,7 @@ class Refinement:
     refused: dict = field(default_factory=dict)
     searched: dict = field(default_factory=dict)
     search_mm: float = 0.0
+    taken_from: dict = field(default_factory=dict)
 
     def at(self, points_ras_mm) -> NDArray[np.float64]:
         """The displacement at points (N, 3): trilinear inside the scan's grid, the nearest
@@ -262,6 +272,7 @@ class Refinement:
                 "refused": dict(self.refused),
                 "searched_mm": {k: np.round(v, 2).tolist() for k, v in self.searched.items()},
                 "search_mm": float(self.search_mm),
+                "taken_from": dict(self.taken_from),
                 "seconds": round(self.seconds, 3)}
 
 
@@ -388,45 +399,86 @@ def _intensities(classes: NDArray, data: NDArray, contrast: str, how: str) -> ND
 
 def _refine_organs(anatomy, scan, body, data, params, t0, held=frozenset()):
     """Each organ looked for by :func:`search_organ` (``search_mm``), then moved by its own
-    registration of its mask onto the scan within ``margin_mm`` of it: a similarity, or a
+    registration (:func:`_register_organs`); then, with ``params.neighbours``, each tries
+    the moves its neighbours took (:func:`_neighbours_starts`) and is registered again from
+    the one its search's score prefers. A refused organ stays where its search put it."""
+    from .mesh_ops import voxelize
+
+    affine = np.asarray(scan.affine, float)
+    # each organ's voxels where it is now (name -> mask), kept up to date as organs move
+    masks = {s.name: voxelize(s.mesh, affine, body.shape, centres=True) & body
+             for s in anatomy.structures if s.tissue_class == "organ"}
+    wanted = [s.name for s in anatomy.structures if s.name in masks and s.name not in held
+              and s.name not in params.hollow and masks[s.name].sum() >= 200]
+    searched, taken_from, scores = {}, {}, {}
+    if params.search_mm > 0:
+        edges = _intensity_bins(data[body])
+        for name in wanted:
+            scores[name] = _organ_score(anatomy.structure(name).mesh, scan, body, data, edges,
+                                        params.margin_mm)
+            searched[name] = _search(scores[name], params.search_mm)
+    moves, why = _register_organs(anatomy, wanted, searched, masks, scan, body, data, params)
+    sources = set(wanted)                   # whose moves the others have not tried yet
+    for _ in range(2 if scores and params.neighbours and len(wanted) > 1 else 0):
+        better = _neighbours_starts(anatomy, moves, sources, scores)
+        if not better:
+            break
+        sources = set(better)
+        for name, (start, other) in better.items():
+            searched[name], taken_from[name] = start, other
+        again, why_again = _register_organs(anatomy, list(better), searched, masks, scan,
+                                            body, data, params)
+        moves.update(again)
+        for name in better:
+            why.pop(name, None)
+        why.update(why_again)
+    moves = {n: None if np.allclose(m, np.eye(4)) else m for n, m in moves.items()}
+    out = tuple(_moved(s, moves[s.name]) if moves.get(s.name) is not None else s
+                for s in anatomy.structures)
+    translations = {n: None if m is None else _centroid_shift(anatomy.structure(n), m)
+                    for n, m in moves.items()}
+    applied = any(v is not None for v in moves.values())
+    refined = _rebuilt(anatomy, out, dict(anatomy.surfaces), "organs") if applied \
+        else anatomy
+    return refined, Refinement(applied, "applied" if applied else "none (no organ moved)",
+                               translations=translations, transforms=moves, refused=why,
+                               searched=searched, search_mm=float(params.search_mm),
+                               taken_from=taken_from, seconds=time.perf_counter() - t0)
+
+
+def _register_organs(anatomy, names, starts, masks, scan, body, data, params):
+    """The organs ``names`` of ``anatomy``, each translated to its start (``starts``: name ->
+    translation, mm; none: where it is), registered onto the scan: a similarity, or a
     translation where the similarity's scale leaves ``scale_range`` or it is refused. A
     registration is refused when it moves the organ's centroid further than
-    ``max_shift_mm`` from where the search put it, or when it moves the organ into the
-    others (as the search left them): the share of its voxels inside another organ grows by
-    more than ``max_overlap``. A refused organ stays where the search put it."""
+    ``max_shift_mm`` from its start, or when it moves the organ into the others (where
+    ``masks``, name -> voxels, puts them; an organ without a start is where its mask is):
+    the share of its voxels inside another organ grows by more than ``max_overlap``.
+    ``masks`` is updated with where each organ ends.
+
+    Returns (name -> its whole map from ``anatomy``: the start's translation, then the
+    registration; name -> why a fit was refused).
+    """
     from .itk import sitk_module
     from .mesh_ops import voxelize
 
     sitk = sitk_module()
     spacing = np.asarray(scan.spacing, float)[:3]
     affine = np.asarray(scan.affine, float)
-
-    def mask(structure):
-        return voxelize(structure.mesh, affine, body.shape, centres=True) & body
-
-    organs = {s.name: mask(s) for s in anatomy.structures if s.tissue_class == "organ"}
-    wanted = [s.name for s in anatomy.structures if s.name in organs and s.name not in held
-              and s.name not in params.hollow and organs[s.name].sum() >= 200]
-    searched = {}
-    if params.search_mm > 0:
-        edges = _intensity_bins(data[body])
-        for name in wanted:
-            searched[name] = search_organ(anatomy.structure(name).mesh, scan, body, params,
-                                          data=data, edges=edges)
-    start = tuple(_moved(s, _translation(searched[s.name]))
-                  if np.any(searched.get(s.name, 0.0)) else s for s in anatomy.structures)
-    for s in start:
-        if np.any(searched.get(s.name, 0.0)):
-            organs[s.name] = mask(s)
+    first = {n: _translation(starts.get(n, np.zeros(3))) for n in names}
+    at = {n: _moved(anatomy.structure(n), first[n]) for n in names}
+    for name in set(names) & set(starts):
+        masks[name] = voxelize(at[name].mesh, affine, body.shape, centres=True) & body
     taken = np.zeros(body.shape, np.int16)              # how many organs hold each voxel
-    for own in organs.values():
+    for own in masks.values():
         taken += own
     lo, hi = params.scale_range
     kinds = ("similarity", "translation") if (lo, hi) != (1.0, 1.0) else ("translation",)
     moves, why = {}, {}
-    for s in start:
-        own = organs.get(s.name)
-        if s.name not in wanted or own.sum() < 200:
+    for name in names:
+        s, own = at[name], masks[name]
+        moves[name] = first[name]
+        if own.sum() < 200:
             continue
         # all of it on a box around the organ, as far as it may look and move
         idx = np.argwhere(own)
@@ -461,30 +513,58 @@ def _refine_organs(anatomy, scan, body, data, params, t0, held=frozenset()):
             if after > before + params.max_overlap:
                 reasons.append(f"{kind}: into another organ ({before:.0%} -> {after:.0%})")
                 continue
-            moves[s.name] = move
+            moves[name] = move @ first[name]
+            # where it ends (the box holds it: it moved at most max_shift_mm)
+            masks[name] = np.zeros(body.shape, bool)
+            masks[name][box] = moved & body[box]
             break
-        else:
-            moves[s.name] = None
         if reasons:
-            why[s.name] = "refused (" + "; ".join(reasons) + ")"
-    # each organ's whole map: the search's translation, then its registration
-    for name in set(moves) | set(searched):
-        first = _translation(searched.get(name, np.zeros(3)))
-        moves[name] = first if moves.get(name) is None else moves[name] @ first
-        if np.allclose(moves[name], np.eye(4)):
-            moves[name] = None
-    out = tuple(_moved(s, moves[s.name]) if moves.get(s.name) is not None else s
-                for s in anatomy.structures)
-    translations = {n: None if m is None else
-                    anatomy.structure(n).mesh.points_ras_mm.mean(0) @ (m[:3, :3] - np.eye(3)).T
-                    + m[:3, 3] for n, m in moves.items()}
-    applied = any(v is not None for v in moves.values())
-    refined = _rebuilt(anatomy, out, dict(anatomy.surfaces), "organs") if applied \
-        else anatomy
-    return refined, Refinement(applied, "applied" if applied else "none (no organ moved)",
-                               translations=translations, transforms=moves, refused=why,
-                               searched=searched, search_mm=float(params.search_mm),
-                               seconds=time.perf_counter() - t0)
+            why[name] = "refused (" + "; ".join(reasons) + ")"
+    return moves, why
+
+
+def _neighbours_starts(anatomy, moves, sources, scores):
+    """For each organ of ``scores`` (name -> its search's score, :func:`_organ_score`), the
+    moves its neighbours of ``sources`` took (``moves``: name -> 4 x 4 map), as starts: each
+    neighbour's centroid translation (and its mirror image across the sagittal plane for
+    the organ's own partner, as the other kidney), each more than 5 mm from the organ's own
+    and from the others, refined by a search around it (every 5 mm, then 2 mm, up to 7 mm a side;
+    the best of all the neighbours' moves by their raw score alone lost a kidney that an
+    adrenal's move found on case_08 of CHAOS). Where one scores better than the organ's own
+    move, it is the organ's new start.
+
+    An organ's own search is local to it; the neighbours share what moved them all (the
+    subject's proportions, the breath). Measured on the ten CHAOS scans: a kidney that the
+    transfer left 60 mm off, beyond the search's reach, is found again from the other's move.
+
+    Returns name -> (the new start, mm; the neighbour whose move it came from).
+    """
+    shifts = {n: _centroid_shift(anatomy.structure(n), m) for n, m in moves.items()}
+    normal = np.asarray(anatomy.sagittal_plane.normal, float)
+    better = {}
+    for name, score in scores.items():
+        own = shifts.get(name, np.zeros(3))
+        best = score(own)
+        starts = []                                      # (start, neighbour)
+        for other in sorted(sources & set(shifts) - {name}):
+            shift = shifts[other]
+            mirrored = shift - 2 * (shift @ normal) * normal
+            for start in (shift, mirrored) if other == anatomy.structure(name).mirror \
+                    else (shift,):
+                if all(np.linalg.norm(start - t) > 5.0 for t in [own, *(x[0] for x in starts)]):
+                    starts.append((start, other))
+        for start, other in starts:
+            found = start + _search(score, 14.0, start, ((5.0, 5.0), (2.0, 2.0)))
+            value = score(found)
+            if value > best + 1e-4:
+                best, better[name] = value, (found, other)
+    return better
+
+
+def _centroid_shift(s: Structure, m: NDArray) -> NDArray[np.float64]:
+    """How far the map ``m`` moves the centroid of ``s`` (mm)."""
+    c = s.mesh.points_ras_mm.mean(0)
+    return c @ m[:3, :3].T + m[:3, 3] - c
 
 
 def search_organ(mesh, scan: Volume, body: NDArray[np.bool_], params: RefineParams | None = None,
@@ -499,19 +579,25 @@ def search_organ(mesh, scan: Volume, body: NDArray[np.bool_], params: RefinePara
     out of the scan's body is not scored. A global search, where the registration that
     follows is local: an organ the transfer left 40 mm off (the kidneys of a supine
     breath-hold scan sit higher and further back than the reference's) is found again."""
-    from .mesh_ops import voxelize
-
     params = params or RefineParams()
     data = np.asarray(scan.data, np.float32) if data is None else data
     if data.ndim > 3:
         data = data[..., 0]
     if edges is None:
         edges = _intensity_bins(data[body])
-    reach = params.search_mm
-    if reach == "auto":
+    if params.search_mm == "auto":
         raise ValueError("search_organ needs a distance (search_mm), not auto: auto is chosen "
                          "per contrast by refine_anatomy (SEARCH)")
-    step, margin = 2.5, params.margin_mm
+    score = _organ_score(mesh, scan, body, data, edges, params.margin_mm, samples)
+    return _search(score, params.search_mm)
+
+
+def _organ_score(mesh, scan, body, data, edges, margin, samples=10_000):
+    """The search's score of an organ (``mesh``) translated by ``t`` (mm): a function of
+    ``t``, ``-inf`` where the organ is mostly out of the scan's body (:func:`search_organ`)."""
+    from .mesh_ops import voxelize
+
+    step = 2.5
     pts = mesh.points_ras_mm
     lo = pts.min(0) - margin - 2 * step
     shape = tuple(int(v) for v in np.ceil((pts.max(0) + margin + 2 * step - lo) / step) + 1)
@@ -524,12 +610,13 @@ def search_organ(mesh, scan: Volume, body: NDArray[np.bool_], params: RefinePara
         idx = idx[np.random.default_rng(0).choice(len(idx), samples, replace=False)]
     points = idx * step + lo
     inside = own[tuple(idx.T)].astype(np.int64)
-    if inside.sum() < 20:
-        return np.zeros(3)
     to_ijk = np.linalg.inv(np.asarray(scan.affine, float))
     bounds = np.asarray(data.shape) - 1
+    enough = inside.sum() >= 20
 
     def score(t):
+        if not enough:
+            return -np.inf
         ijk = (points + t) @ to_ijk[:3, :3].T + to_ijk[:3, 3]
         r = np.rint(ijk).astype(np.int64)
         ok = np.all((r >= 0) & (r <= bounds), axis=1)
@@ -539,12 +626,24 @@ def search_organ(mesh, scan: Volume, body: NDArray[np.bool_], params: RefinePara
         values = ndimage.map_coordinates(data, ijk[ok].T, order=1)
         return _nmi(np.searchsorted(edges, values), inside[ok], len(edges) + 1, 2)
 
+    return score
+
+
+def _search(score, reach: float, start=None,
+            levels=((15.0, None), (5.0, 10.0), (2.0, 4.0))) -> NDArray[np.float64]:
+    """The translation (within ``reach`` mm of ``start``, relative to it) that ``score``
+    prefers: candidates on a lattice ``levels[0]`` (spacing, half-width; ``None``: the
+    reach), then on each finer lattice around the best (by default every 15 mm, then every 5
+    and 2 mm)."""
+    start = np.zeros(3) if start is None else np.asarray(start, float)
     best = np.zeros(3)
-    for spacing_mm, half in ((15.0, reach), (5.0, 10.0), (2.0, 4.0)):
-        axis = np.arange(-half, half + 1e-6, spacing_mm)
+    for spacing_mm, half in levels:
+        half = reach if half is None else half
+        axis = np.arange(0.0, half + 1e-6, spacing_mm)
+        axis = np.concatenate([-axis[:0:-1], axis])          # symmetric about the best
         cands = best + np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
         cands = cands[np.linalg.norm(cands, axis=1) <= reach + 1e-6]
-        scores = np.array([score(t) for t in cands])
+        scores = np.array([score(start + t) for t in cands])
         if not np.isfinite(scores).any():
             break
         best = cands[int(np.argmax(scores))]

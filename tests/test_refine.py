@@ -179,6 +179,34 @@ def test_organs_far_off_are_found_by_the_search_where_the_registration_alone_ref
         search_organ(truth.structure("liver").mesh, subject.image, body, RefineParams())
 
 
+def test_organs_beyond_the_search_are_found_from_their_neighbours_moves(case):
+    """The liver and the spleen 38 mm off (within the search), the kidneys 61 mm off along the
+    same line (beyond it, as on three of the CHAOS scans): each kidney starts again from a
+    neighbour's move and is found; without the neighbours it is not. Measured: kidneys
+    54/69 mm -> 3/6 mm."""
+    subject, truth, _ = case
+    far = np.array([22.0, -18.0, 25.0])
+    structures = tuple(type(s)(s.name, s.tissue_class, s.mesh.with_points(
+        s.mesh.points_ras_mm + far * (1.6 if s.name.startswith("kidney") else 1.0)),
+        side=s.side, mirror=s.mirror, axial=s.axial, label=s.label) for s in truth.structures)
+    moved = type(truth)(truth.name, truth.skin, structures, truth.sagittal_plane)
+    body = subject.labels.data > 0
+    kidneys = ("kidney_left", "kidney_right")
+    alone, record = refine_anatomy(moved, subject.image, body, "t1", RefineParams(
+        method="organs", search_mm=45.0, neighbours=False))
+    assert not record.taken_from
+    errors = _centroid_errors(alone, truth)
+    assert all(np.linalg.norm(errors[k]) > 20.0 for k in kidneys), errors
+    refined, record = refine_anatomy(moved, subject.image, body, "t1", RefineParams(
+        method="organs", search_mm=45.0))
+    errors = _centroid_errors(refined, truth)
+    for name in kidneys:
+        assert name in record.taken_from and record.taken_from[name] != name
+        assert np.linalg.norm(errors[name]) < 8.0, (name, errors[name])
+    assert np.linalg.norm(errors["liver"]) < 5.0
+    assert record.to_dict()["taken_from"] == record.taken_from
+
+
 @pytest.mark.parametrize("bad", [dict(method="demons"), dict(mesh_mm=0), dict(samples=1.5),
                                  dict(search_mm=-1.0), dict(search_mm="far"),
                                  dict(intensities="guess"), dict(min_jacobian=1.0),
