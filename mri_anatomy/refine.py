@@ -57,6 +57,19 @@ CHAOS 0.436 -> 0.407 scored the same way): CHAOS 0.407 -> 0.554 (liver 0.66 -> 0
 well, it moved some off (mean surface distance 9.2 mm against < 8). Hence ``search_mm: auto``
 searches for fat-suppressed T2 only (:data:`SEARCH`).
 
+Each organ's search is its own, and a kidney the transfer left 60 mm off (the placement of
+case_01, 02 and 08 lands 44-67 mm low) is out of its reach: the search put it 80-94 mm off.
+The organs share most of what moved them (the subject's proportions, the breath), so after
+the first registrations each organ also starts from its neighbours' moves (``neighbours``, the
+default; the other organs' centroid translations and the partner's mirrored, each refined by
+a search around it; :func:`_neighbours_starts`), kept where the search's score prefers it to
+its own. On the same transferred anatomies of the ten CHAOS scans: 0.533 -> 0.612 (case_01
+0.53 -> 0.67, case_02 0.37 -> 0.70, case_08 0.28 -> 0.61; case_03 0.48 -> 0.46 and case_20
+0.56 -> 0.55 the only losses); kidneys 0.44/0.56 -> 0.61/0.64, spleen 0.40 -> 0.45, liver
+0.74 either way; median centroid distances 13/10/5/15 mm; a few seconds more per scan (the
+organ masks kept as the organs move, each score built once). CT, without a search, is not
+concerned.
+
 hence ``method="auto"``: ``organs`` for fat-suppressed T2 and CT (:data:`AUTO`), ``none`` for
 the contrasts where it did not measure better or was not measured on real scans.
 """
