@@ -125,8 +125,9 @@ class RefineParams:
     neighbours : bool
         ``organs``, with a search: after every organ's search and registration, each also
         tries the moves its neighbours took (the other organs' centroid translations, and
-        the mirror image of its partner's), refined by a search within 10 mm, and is
-        registered again from the one the search's score prefers to its own (two rounds).
+        the mirror image of its partner's), refined by a search around it (up to 7 mm a
+        side), and is registered again from the one the search's score prefers to its own
+        (two rounds).
     max_shift_mm : float
         ``organs``: a registration that moves the organ further than this from where it
         starts (the search's place) is refused.
