@@ -130,16 +130,20 @@ def _speed():
               f"ratio {image / max(skin, 1e-9):.2f}", flush=True)
 
 
-def _place_both(reference, image, scan, contrast):
+def _place_both(reference, image, contrast):
+    """The image placement and the skin-only search of ``image`` (for Dixon the pair), each
+    as :func:`mri_anatomy.run` makes it: segmented in ``contrast``, placed on
+    :func:`~mri_anatomy.placement.placement_scan`."""
     from mri_anatomy.mesh_ops import mask_surface
-    from mri_anatomy.placement import place_reference
+    from mri_anatomy.placement import place_reference, placement_scan
     from mri_anatomy.register import RegisterParams, initial_alignment
     from mri_anatomy.segment import SegmentParams, segment
     from mri_anatomy.tissue_classes import INNER_BODY
 
     labels = segment(image, params=SegmentParams(contrast=contrast))
+    scan, placed_as = placement_scan(image, contrast)
     t0 = time.perf_counter()
-    placement = place_reference(reference, scan, contrast, body=labels.data > 0,
+    placement = place_reference(reference, scan, placed_as, body=labels.data > 0,
                                 inner=labels.data == INNER_BODY)
     seconds = time.perf_counter() - t0
     skin = mask_surface(labels.data > 0, labels.affine)
@@ -184,9 +188,7 @@ def main(argv=None):
                                                 noise=0.02, bias=0.2 if contrast != "ct"
                                                 else 0.0, seed=n))
         image = subject.images if contrast == "dixon" else subject.image
-        scan = subject.images["fat"] if contrast == "dixon" else subject.image
-        placement, search, seconds = _place_both(reference, image, scan,
-                                                 "fat" if contrast == "dixon" else contrast)
+        placement, search, seconds = _place_both(reference, image, contrast)
         z = subject.labels.ijk_to_ras(np.argwhere(subject.labels.data > 0))[:, 2]
         z = (float(z.min()), float(z.max()))
         marks = subject.body.landmarks()
@@ -216,7 +218,7 @@ def main(argv=None):
                 scan = ma.load_volume(scan_path)
                 labels = ma.load_labels(labels_path, names=names)
                 contrast = recognise_contrast(scan)[0]
-                placement, search, seconds = _place_both(bp3d, scan, scan, contrast)
+                placement, search, seconds = _place_both(bp3d, scan, contrast)
                 rows.append(_row(f"{case} ({contrast})", bp3d, labels, placement, search,
                                  seconds, pairs))
     for key in ("image_mm", "search_mm", "skin_mm"):

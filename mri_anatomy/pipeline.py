@@ -37,7 +37,7 @@ from .fatmap import FatMap, bake_fatmap
 from .io import total_memory_bytes
 from .mesh_ops import mask_surface, skin_surface
 from .params import PipelineParams
-from .placement import place_reference
+from .placement import place_reference, placement_scan
 from .progress import Stages
 from .reference import get_reference
 from .refine import refine_anatomy
@@ -493,10 +493,7 @@ def _placement(image, labels, skin: Surface, reference: ReferenceAnatomy,
         height = np.ptp(reference.skin.points_ras_mm[:, 2])
         if np.ptp(skin.points_ras_mm[:, 2]) >= place.partial * height:
             return None
-    contrast = params.segment.contrast
-    scan = image
-    if isinstance(image, Mapping):          # Dixon: the fat image
-        scan, contrast = image["fat"], "fat"
+    scan, contrast = placement_scan(image, params.segment.contrast)
     return place_reference(reference, scan, contrast, body=labels.data > 0,
                            inner=labels.data == INNER_BODY, params=place)
 

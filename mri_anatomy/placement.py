@@ -24,6 +24,7 @@ mm), the registration's initial alignment (:mod:`.register`).
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,7 +36,7 @@ from .anatomy import ReferenceAnatomy
 from .volume import Volume
 
 __all__ = ["CLASSES", "INTENSITY_MODELS", "PlaceParams", "Placement", "place_reference",
-           "placed_classes", "reference_classes", "render_reference"]
+           "placed_classes", "placement_scan", "reference_classes", "render_reference"]
 
 #: the reference's tissue classes as drawn (index = class id)
 CLASSES = ("air", "skin", "fat", "soft", "muscle", "bone", "lung", "liver", "spleen", "kidney",
@@ -446,6 +447,21 @@ def _similarity(scale_xy: float, scale_z: float, angle: float, centre_ref, centr
     return m
 
 
+def placement_scan(image, contrast: str) -> tuple[Volume, str]:
+    """The image a scan is placed on, and its contrast: a Dixon pair's (``{"fat": Volume,
+    "water": Volume}``) fat image, ``"fat"``; any other scan itself.
+
+    Measured on the twelve Dixon bands of ``benchmarks/bench_placement.py`` (4 x 4 x 4-7 mm
+    voxels, segmented as Dixon), within 10 mm along the body: the fat image 7 (median error
+    1.3 mm), the fat fraction 7 (2.3 mm), the water image 6 (12.6 mm). Each fails the thigh
+    bands; the water image alone placed the obese pelvis of 62 mm within 25 mm (the fat image
+    104 mm off).
+    """
+    if isinstance(image, Mapping):
+        return image["fat"], "fat"
+    return image, contrast
+
+
 def place_reference(reference: ReferenceAnatomy, scan: Volume, contrast: str, *,
                     body: NDArray[np.bool_] | None = None,
                     inner: NDArray[np.bool_] | None = None, params: PlaceParams | None = None
@@ -456,7 +472,8 @@ def place_reference(reference: ReferenceAnatomy, scan: Volume, contrast: str, *,
     ----------
     reference : ReferenceAnatomy
     scan : Volume
-        The scan (for Dixon: its fat image with ``contrast="fat"``, or the fat fraction).
+        The scan (for Dixon: its fat image with ``contrast="fat"``, as :func:`mri_anatomy.run`
+        places it, :func:`placement_scan`; or the fat fraction).
     contrast : str
         For the record (the score does not assume an intensity model).
     body : bool array on the scan's grid, optional

@@ -13,7 +13,7 @@ import mri_anatomy as ma
 from mri_anatomy.affines import apply_affine
 from mri_anatomy.phantom import PhantomParams, ScanParams, make_subject
 from mri_anatomy.placement import (CLASS_ID, INTENSITY_MODELS, PlaceParams, place_reference,
-                                   reference_classes, render_reference)
+                                   placement_scan, reference_classes, render_reference)
 from mri_anatomy.reference import phantom_reference
 from mri_anatomy.segment import SegmentParams, recognise_contrast, segment
 from mri_anatomy.tissue_classes import INNER_BODY
@@ -95,8 +95,8 @@ def test_a_phantom_band_is_placed_at_its_height(reference, preset, region, contr
                                             bias=0.2 if contrast != "ct" else 0.0, seed=4))
     image = subject.images if contrast == "dixon" else subject.image
     labels = segment(image, params=SegmentParams(contrast=contrast))
-    scan = subject.images["fat"] if contrast == "dixon" else subject.image
-    placement = place_reference(reference, scan, contrast, body=labels.data > 0,
+    scan, placed_as = placement_scan(image, contrast)      # as mri_anatomy.run places it
+    placement = place_reference(reference, scan, placed_as, body=labels.data > 0,
                                 inner=labels.data == INNER_BODY)
     errors = _axial_errors(reference, subject, placement.transform)
     assert len(errors) >= 3, errors
