@@ -358,7 +358,9 @@ class _Drawing:
         # least 0.4 of the largest (a thigh is as large as the other, an arm or a hand a
         # sixth of the trunk or less)
         trunk = np.zeros_like(body)
+        self.pieces = np.zeros(shape[2], np.int64)          # the thick pieces per height
         for z in np.flatnonzero(body.any((0, 1))):
+            self.pieces[z] = _thick_pieces(body[..., z])
             pieces, count = ndimage.label(body[..., z])
             if count > 1:
                 sizes = np.bincount(pieces.ravel())[1:]
@@ -403,6 +405,34 @@ class _Drawing:
         out = np.zeros(len(points), np.int64)
         out[ok] = self.classes[ijk[ok, 0], ijk[ok, 1], ijk[ok, 2]]
         return out
+
+
+def _thick_pieces(section: NDArray[np.bool_], sampling=None) -> int:
+    """How many thick pieces a cross-section of the body has: the pieces of its core (where
+    it is at least 0.6 as deep, from its outline, as at its deepest) that are at least 0.4
+    of the largest. 1 for the trunk (an arm is too thin to have a core), 2 for the legs,
+    touching or not (the core of two thighs that touch parts where they meet)."""
+    if not section.any():
+        return 0
+    depth = ndimage.distance_transform_edt(np.pad(section, 1), sampling=sampling)[1:-1, 1:-1]
+    pieces, count = ndimage.label(depth >= 0.6 * depth.max())
+    if count < 2:
+        return int(count)
+    sizes = np.bincount(pieces.ravel())[1:]
+    return int(np.sum(sizes >= 0.4 * sizes.max()))
+
+
+def _legs(body: NDArray[np.bool_], affine: NDArray) -> bool:
+    """Whether most axial cross-sections of ``body`` (along the voxel axis nearest the
+    superior one) have two thick pieces: a band of the legs alone."""
+    m = np.asarray(affine, float)[:3, :3]
+    spacing = np.linalg.norm(m, axis=0)
+    axis = int(np.argmax(np.abs(m[2]) / spacing))
+    sections = np.moveaxis(np.asarray(body, bool), axis, -1)
+    sampling = np.delete(spacing, axis)
+    counts = [_thick_pieces(sections[..., k], sampling) for k in range(sections.shape[-1])
+              if sections[..., k].sum() >= 20]
+    return bool(counts) and float(np.mean(np.asarray(counts) >= 2)) > 0.5
 
 
 def _intensity_bins(values: NDArray, n: int = 24) -> NDArray:
@@ -503,7 +533,8 @@ def place_reference(reference: ReferenceAnatomy, scan: Volume, contrast: str, *,
     pts = apply_affine(scan.affine, ijk)
     # the samples: the inner body (the outline of a band is nearly a tube anywhere, and the
     # subcutaneous fat and the superficial muscles are much the same at every height)
-    near = (body if inner is None else inner & body)[sl].ravel()
+    legs = _legs(body, scan.affine)
+    near = (body if inner is None or legs else inner & body)[sl].ravel()
     keep = np.flatnonzero(near)
     rng = np.random.default_rng(0)
     if len(keep) > params.samples:
@@ -550,6 +581,13 @@ def place_reference(reference: ReferenceAnatomy, scan: Volume, contrast: str, *,
     lo_h = heights[valid].min() + 0.3 * band
     hi_h = heights[valid].max() - 0.3 * band
     coarse_h = np.arange(lo_h, hi_h + 1e-6, params.height_step_mm)
+    if legs:
+        in_legs = drawing.pieces >= 2
+        share = np.array([in_legs[valid & (np.abs(heights - h) <= 0.5 * band)].mean()
+                          if np.any(valid & (np.abs(heights - h) <= 0.5 * band)) else 0.0
+                          for h in coarse_h])
+        if np.any(share > 0.5):
+            coarse_h = coarse_h[share > 0.5]
     table = np.full((len(coarse_h), len(params.scales)), -np.inf)
     for i, h in enumerate(coarse_h):
         for j, sz in enumerate(params.scales):

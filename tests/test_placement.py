@@ -105,6 +105,38 @@ def test_a_phantom_band_is_placed_at_its_height(reference, preset, region, contr
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("preset, contrast", [("gynoid", "ct"), ("obese", "t1")])
+def test_a_band_of_the_thighs_is_placed_on_the_legs(reference, preset, contrast):
+    """A band of the thighs alone (two thick pieces in each cross-section, touching or not)
+    is looked for where the reference's legs are, and scored over its whole body: its inner
+    body says little of its height, and scored alone it matched the trunk (here 450-730 mm
+    off). The hips and knees of the placed reference are each within 200 mm of the
+    subject's (85-180 mm here: a mid-thigh band's height is weakly determined, 1-150 mm on
+    the benchmark's ten), and a trunk band is not taken for legs."""
+    from mri_anatomy.phantom import PhantomBody
+    from mri_anatomy.placement import _legs
+
+    body = dataclasses.replace(PhantomParams.preset(preset, arms=False),
+                               rotation_deg=(3.0, -2.0, 4.0), shift_mm=(-10.0, 6.0, 15.0))
+    subject = make_subject(body, ScanParams(contrast=contrast, shape=(110, 80, 30),
+                                            spacing_mm=(4.0, 4.0, 5.0), region="thighs",
+                                            noise=0.02, bias=0.0 if contrast == "ct" else 0.2,
+                                            seed=11))
+    labels = segment(subject.image, params=SegmentParams(contrast=contrast))
+    assert _legs(labels.data > 0, labels.affine)
+    placed = place_reference(reference, subject.image, contrast, body=labels.data > 0,
+                             inner=labels.data == INNER_BODY)
+    ref_marks, marks = PhantomBody(PhantomParams()).landmarks(), subject.body.landmarks()
+    names = ("hip_left", "hip_right", "knee_left", "knee_right")
+    moved = apply_affine(placed.transform, np.array([ref_marks[n] for n in names]))
+    errors = moved[:, 2] - np.array([marks[n][2] for n in names])
+    assert np.all(np.abs(errors) <= 200.0), dict(zip(names, errors.round(1)))
+    trunk = make_subject(body, ScanParams(contrast=contrast, shape=(110, 80, 30),
+                                          spacing_mm=(4.0, 4.0, 5.0), region="pelvis", seed=11))
+    assert not _legs(trunk.labels.data > 0, trunk.labels.affine)
+
+
+@pytest.mark.slow
 def test_the_affine_refinement_is_recorded_and_refused_beyond_its_limit(reference):
     """``refine: auto`` leaves an MR placement to the search; asked for, the search's
     similarity and the refined affine are both kept; a refinement that moves
