@@ -582,10 +582,9 @@ def place_reference(reference: ReferenceAnatomy, scan: Volume, contrast: str, *,
     hi_h = heights[valid].max() - 0.3 * band
     coarse_h = np.arange(lo_h, hi_h + 1e-6, params.height_step_mm)
     if legs:
-        in_legs = drawing.pieces >= 2
-        share = np.array([in_legs[valid & (np.abs(heights - h) <= 0.5 * band)].mean()
-                          if np.any(valid & (np.abs(heights - h) <= 0.5 * band)) else 0.0
-                          for h in coarse_h])
+        # the share of the heights each candidate's band covers that hold two thick pieces
+        covers = valid & (np.abs(heights[None, :] - coarse_h[:, None]) <= 0.5 * band)
+        share = (covers & (drawing.pieces >= 2)).sum(1) / np.maximum(covers.sum(1), 1)
         if np.any(share > 0.5):
             coarse_h = coarse_h[share > 0.5]
     table = np.full((len(coarse_h), len(params.scales)), -np.inf)
