@@ -422,9 +422,17 @@ def _thick_pieces(section: NDArray[np.bool_], sampling=None) -> int:
     return int(np.sum(sizes >= 0.4 * sizes.max()))
 
 
-def _legs(body: NDArray[np.bool_], affine: NDArray) -> bool:
-    """Whether most axial cross-sections of ``body`` (along the voxel axis nearest the
-    superior one) have two thick pieces: a band of the legs alone."""
+#: How far the share of a candidate band's heights that hold two thick pieces (the legs) may
+#: differ from the scan's own. The thigh bands' whole body scores best where the thighs
+#: touch, at their top: looked for wherever more than half the band was legs, 8 of the 10
+#: phantom thigh bands of ``bench_placement.py --bands 40`` were matched 17-147 mm too near
+#: the reference's hips; with 0.1, 6 of them, 35-63 mm; with 0.03, 8 of them, 21-49 mm.
+_LEGS_SHARE_TOLERANCE = 0.1
+
+
+def _legs_share(body: NDArray[np.bool_], affine: NDArray) -> float:
+    """The share of the axial cross-sections of ``body`` (along the voxel axis nearest the
+    superior one) that have two thick pieces (the legs)."""
     m = np.asarray(affine, float)[:3, :3]
     spacing = np.linalg.norm(m, axis=0)
     axis = int(np.argmax(np.abs(m[2]) / spacing))
@@ -432,7 +440,13 @@ def _legs(body: NDArray[np.bool_], affine: NDArray) -> bool:
     sampling = np.delete(spacing, axis)
     counts = [_thick_pieces(sections[..., k], sampling) for k in range(sections.shape[-1])
               if sections[..., k].sum() >= 20]
-    return bool(counts) and float(np.mean(np.asarray(counts) >= 2)) > 0.5
+    return float(np.mean(np.asarray(counts) >= 2)) if counts else 0.0
+
+
+def _legs(body: NDArray[np.bool_], affine: NDArray) -> bool:
+    """Whether most axial cross-sections of ``body`` have two thick pieces: a band of the
+    legs alone."""
+    return _legs_share(body, affine) > 0.5
 
 
 def _intensity_bins(values: NDArray, n: int = 24) -> NDArray:
@@ -533,7 +547,8 @@ def place_reference(reference: ReferenceAnatomy, scan: Volume, contrast: str, *,
     pts = apply_affine(scan.affine, ijk)
     # the samples: the inner body (the outline of a band is nearly a tube anywhere, and the
     # subcutaneous fat and the superficial muscles are much the same at every height)
-    legs = _legs(body, scan.affine)
+    legs_share = _legs_share(body, scan.affine)
+    legs = legs_share > 0.5
     near = (body if inner is None or legs else inner & body)[sl].ravel()
     keep = np.flatnonzero(near)
     rng = np.random.default_rng(0)
@@ -582,11 +597,16 @@ def place_reference(reference: ReferenceAnatomy, scan: Volume, contrast: str, *,
     hi_h = heights[valid].max() - 0.3 * band
     coarse_h = np.arange(lo_h, hi_h + 1e-6, params.height_step_mm)
     if legs:
-        # the share of the heights each candidate's band covers that hold two thick pieces
+        # the share of the heights each candidate's band covers that hold two thick pieces,
+        # as near the scan's own share as the tolerance allows (a band that is all thigh is
+        # not looked for where its top would reach the hips)
         covers = valid & (np.abs(heights[None, :] - coarse_h[:, None]) <= 0.5 * band)
         share = (covers & (drawing.pieces >= 2)).sum(1) / np.maximum(covers.sum(1), 1)
-        if np.any(share > 0.5):
-            coarse_h = coarse_h[share > 0.5]
+        ok = np.abs(share - legs_share) <= _LEGS_SHARE_TOLERANCE
+        if not np.any(ok):
+            ok = share > 0.5
+        if np.any(ok):
+            coarse_h = coarse_h[ok]
     table = np.full((len(coarse_h), len(params.scales)), -np.inf)
     for i, h in enumerate(coarse_h):
         for j, sz in enumerate(params.scales):
