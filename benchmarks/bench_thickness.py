@@ -4,9 +4,19 @@ on an explicitly built 26-neighbour graph).
 
     python benchmarks/bench_thickness.py                    # 256x256x200
     python benchmarks/bench_thickness.py --sizes 256,256,200 512,512,400 --baseline-max 4e6
+    python benchmarks/bench_thickness.py --accuracy         # every voxel size and contrast
+    python benchmarks/bench_thickness.py --accuracy --voxels 3,3,3 --contrasts t1 ct
 
 Prints figures; asserts nothing (the targets are in the issue tracker: the forest on 256x256x200
 in <= 3 s, on 512x512x400 in <= 30 s within 6 GB, on a 2-core machine).
+
+``--accuracy``: the layered trunk of :mod:`mri_anatomy.phantom.layers` (skin 1.2-3.5 mm, fat
+6-29 mm whose truth is the distance from the skin's inner surface to the fascia surface,
+partial volume, point spread, bias field, noise; an oblique, flipped grid), segmented and
+measured as ``fatmap`` does, for each voxel size and contrast: the subcutaneous fat's Dice
+against the voxel-centre truth, and per skin voxel the error of each thickness estimator
+(median and 90th percentile of its absolute value, its median: the bias), and the share of skin
+voxels given 0 mm over more than 2 mm of true fat.
 """
 
 from __future__ import annotations
@@ -62,6 +72,57 @@ def csgraph_forest(skin, fat, affine):
     return dijkstra(graph, indices=roots, min_only=True, return_predecessors=True)
 
 
+VOXELS = ("1,1,1", "2,2,2", "3,3,3", "4,4,4", "1,1,5", "0.8,0.8,6")
+#: the forest's own lengths (``thickness_from``, ``interfaces: labels``), and ``image``: the
+#: interfaces read on the image (``interfaces: image``; the skin as ``skin_from: auto``)
+ESTIMATORS = ("fascia", "path", "euclidean", "image")
+
+
+def accuracy(voxels=VOXELS, contrasts=("t1", "dixon", "ct", "t2fs"), estimators=ESTIMATORS,
+             length_mm: float = 60.0) -> list[dict]:
+    """The accuracy table (see the module notes): one row per voxel size, contrast and
+    estimator."""
+    from mri_anatomy.phantom.layers import LayeredTrunk
+    from mri_anatomy.segment import SegmentParams, segment
+    from mri_anatomy.subvoxel import subvoxel_forest
+    from mri_anatomy.thickness import ForestParams, thickness_forest
+
+    body = LayeredTrunk()
+    truth = body.truth()
+    rows = []
+    print(f"{'voxels mm':>11} {'contrast':>8} {'SAT Dice':>8} {'estimator':>9} | "
+          f"{'median':>6} {'p90':>6} {'bias':>6} {'0 mm':>6}")
+    for text in voxels:
+        spacing = tuple(float(v) for v in text.split(","))
+        scan = body.scan(spacing_mm=spacing, rotation_deg=(4.0, -3.0, 10.0), flip=(1,),
+                         length_mm=length_mm, supersample=3 if min(spacing) >= 2 else 2,
+                         truth=truth)
+        true_sat = scan.labels.mask("subcutaneous_fat")
+        for contrast in contrasts:
+            image = scan.image(contrast)
+            labels = segment(image, params=SegmentParams(contrast=contrast))
+            sat = labels.mask("subcutaneous_fat")
+            dice = 2.0 * (sat & true_sat).sum() / max(sat.sum() + true_sat.sum(), 1)
+            for name in estimators:
+                if name == "image":
+                    forest = thickness_forest(labels, params=ForestParams(interfaces="image"))
+                    forest, _ = subvoxel_forest(forest, labels, image, contrast)
+                else:
+                    forest = thickness_forest(labels, params=ForestParams(thickness_from=name))
+                true = truth.at(forest.skin_points_ras())
+                err = forest.thickness_mm - true
+                row = {"voxels_mm": spacing, "contrast": contrast, "sat_dice": float(dice),
+                       "estimator": name, "median_abs_mm": float(np.median(np.abs(err))),
+                       "p90_abs_mm": float(np.percentile(np.abs(err), 90)),
+                       "bias_mm": float(np.median(err)),
+                       "zero_share": float(np.mean((forest.thickness_mm == 0) & (true > 2.0)))}
+                rows.append(row)
+                print(f"{'x'.join(f'{v:g}' for v in spacing):>11} {contrast:>8} {dice:8.3f} "
+                      f"{name:>9} | {row['median_abs_mm']:6.2f} {row['p90_abs_mm']:6.2f} "
+                      f"{row['bias_mm']:+6.2f} {row['zero_share']:6.3f}", flush=True)
+    return rows
+
+
 def main(argv=None):
     from mri_anatomy.phantom import PhantomParams, ScanParams, make_subject
     from mri_anatomy.segment import SegmentParams, segment
@@ -74,7 +135,15 @@ def main(argv=None):
     parser.add_argument("--region", default="abdomen")
     parser.add_argument("--baseline-max", type=float, default=4e6,
                         help="run the baseline only up to this many fat voxels")
+    parser.add_argument("--accuracy", action="store_true",
+                        help="the accuracy table on the layered trunk instead of the timing")
+    parser.add_argument("--voxels", nargs="+", default=list(VOXELS))
+    parser.add_argument("--contrasts", nargs="+", default=["t1", "dixon", "ct", "t2fs"])
+    parser.add_argument("--estimators", nargs="+", default=list(ESTIMATORS))
     args = parser.parse_args(argv)
+    if args.accuracy:
+        accuracy(args.voxels, args.contrasts, args.estimators)
+        return
     print(f"{'grid':>14} {'voxels':>10} {'fat vox':>10} {'skin vox':>9} | "
           f"{'segment s':>9} {'MB':>7} | {'forest s':>8} {'MB':>7} | {'baseline s':>10} "
           f"{'MB':>7} {'ratio':>6}")

@@ -45,6 +45,7 @@ from .register import CONTROL_SPACING_MM, correspondence, register_skin
 from .result import FatEditResult, PipelineResult, SkinVoxels
 from .sanity import check_body, check_dixon_order, check_signal, fat_notes
 from .segment import segment
+from .subvoxel import subvoxel_forest
 from .surface import Surface
 from .thickness import thickness_forest, thickness_summary
 from .tissue_classes import INNER_BODY
@@ -408,6 +409,8 @@ def _fatmap(image, params: PipelineParams, reference: ReferenceAnatomy | None,
     t1 = time.perf_counter()
     with stages.stage("forest", "measuring the fat (forest of shortest paths)"):
         forest = thickness_forest(labels, params=params.forest)
+        forest, read = subvoxel_forest(forest, labels, image, params.segment.contrast,
+                                       skin_mm=params.segment.skin_mm)
     t2 = time.perf_counter()
     timings.update(segment_s=round(t1 - t0, 3), forest_s=round(t2 - t1, 3))
     summary = thickness_summary(forest, labels)
@@ -416,7 +419,7 @@ def _fatmap(image, params: PipelineParams, reference: ReferenceAnatomy | None,
     parts = {"tissue_labels": labels, "thickness": forest.thickness_volume(),
              "skin_voxels": voxels, "summary": summary, "forest": forest}
     notes = fat_notes(summary)
-    diagnostics = {"checks": checks, **({"notes": notes} if notes else {})}
+    diagnostics = {"checks": checks, "thickness": read, **({"notes": notes} if notes else {})}
     if reference is None:
         return parts, diagnostics
     with stages.stage("place", "placing the reference from the image"):

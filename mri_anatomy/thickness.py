@@ -51,13 +51,38 @@ class ForestParams:
     inherit_mm : float or None
         How far into the skin layer a skin voxel without a tree looks for one that has a tree
         (default: 2.5 x the largest voxel spacing).
+    interfaces : {"auto", "image", "labels"}
+        Where the lengths come from, once the forest has said which fat is whose: ``labels``,
+        the forest's own (``thickness_from``: voxel lengths of the label map); ``image``, the
+        skin/fat and fat/muscle interfaces read on the image along the normal, within the
+        voxel (:func:`mri_anatomy.subvoxel.profile_thickness`); ``auto``: ``image`` for
+        ``t1``, ``ct`` and ``dixon``, ``labels`` for ``t2fs`` and a fat-only image. Measured
+        on the layered trunk (``benchmarks/bench_thickness.py --accuracy``; skin 1.2-3.5 mm)
+        at 3 mm voxels, median and 90th percentile of the absolute error: T1 2.30/3.49 mm
+        with the labels, 0.51/1.10 with the image; CT 1.03/2.79 and 0.71/1.76; Dixon
+        0.89/2.22 and 0.17/0.42. On T2-FS the image's profile misplaces the fascia.
+    skin_from : {"auto", "image", "constant"}
+        With ``interfaces: image``, the skin's thickness (taken off the edge-to-fascia
+        length): ``image``, what the layer lacks of the fat's signal, the skin read as the
+        tissue under the fat; ``constant``, the segmentation's ``skin_mm``; ``auto``:
+        ``image`` for ``dixon`` (3 mm voxels: 0.17/0.42 mm, against 0.53/1.40 with 2 mm),
+        ``constant`` for the others (T1: 0.93/1.36 against 0.51/1.10; CT 2.17/3.26 against
+        0.71/1.76: the skin reads brighter than muscle, and CT's edge with air outweighs it).
     """
 
     thickness_from: str = "fascia"
     max_depth_mm: float | None = None
     inherit_mm: float | None = None
+    interfaces: str = "auto"
+    skin_from: str = "auto"
 
     def __post_init__(self):
+        if self.interfaces not in ("auto", "image", "labels"):
+            raise ValueError(f"interfaces must be 'auto', 'image' or 'labels', got "
+                             f"{self.interfaces!r}")
+        if self.skin_from not in ("auto", "image", "constant"):
+            raise ValueError(f"skin_from must be 'auto', 'image' or 'constant', got "
+                             f"{self.skin_from!r}")
         if self.thickness_from not in ("euclidean", "path", "fascia"):
             raise ValueError(f"thickness_from must be 'euclidean', 'path' or 'fascia', got "
                              f"{self.thickness_from!r}")

@@ -1,0 +1,285 @@
+"""Fat thickness from the image's intensities: the interfaces located within the voxel.
+
+The forest (:mod:`mri_anatomy.thickness`) decides which fat belongs to which skin point and how
+deep it reaches, to the voxel. Its lengths are voxel-centre lengths of a label map, so the
+thickness depends on the voxel size: a voxel half fat and half muscle is one or the other. Here
+each skin point's layer is read again along the body's inward normal, on the image itself
+(trilinear), and its two interfaces are placed where the intensity crosses halfway between the
+tissues on either side (for a layer thicker than the point spread, the crossing of a blurred
+step is the step):
+
+- the body's edge ``o``: halfway between air and the darker of fat and the tissue under it
+  (for T1, CT, the fat fraction and a fat-suppressed T2 alike, what borders air is brighter);
+- the fascia ``p``: halfway between the fat and the tissue under it, the first crossing beyond
+  the skin on the way in (the levels are local: smooth maps of the segmented fat and of the
+  tissue just under it, so a bias field moves them with it).
+
+The fat thickness is ``p - o`` less the skin's thickness. Roots whose profile shows no fat (a
+layer thinner than the voxel, where the image cannot tell the two interfaces apart) keep the
+forest's value.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+
+from .volume import LabelVolume, Volume
+
+__all__ = ["profile_thickness", "read_on_image", "scan_signal", "subvoxel_forest"]
+
+#: the contrasts whose interfaces are read on the image by default, and those whose skin is
+_IMAGE_CONTRASTS = ("t1", "ct", "dixon")
+_SKIN_CONTRASTS = ("dixon",)
+
+#: the thickest skin looked for (and measured)
+_SKIN_MAX_MM = 5.0
+
+
+def read_on_image(params, contrast: str) -> tuple[bool, bool]:
+    """Whether ``params`` (:class:`~mri_anatomy.thickness.ForestParams`) read the interfaces
+    on the image for ``contrast``, and the skin's thickness with them."""
+    image = params.interfaces == "image" or (params.interfaces == "auto"
+                                             and contrast in _IMAGE_CONTRASTS)
+    skin = params.skin_from == "image" or (params.skin_from == "auto"
+                                           and contrast in _SKIN_CONTRASTS)
+    return image, image and skin
+
+
+def subvoxel_forest(forest, labels: LabelVolume, image, contrast: str, *, skin_mm: float = 2.0
+                    ) -> tuple[object, dict]:
+    """``forest`` with its thickness read on the image where its params say so
+    (:func:`read_on_image`), and a record of what was: ``{"interfaces": ..., "skin": ...,
+    "read_share": ...}``."""
+    import dataclasses
+
+    on_image, skin = read_on_image(forest.params, contrast)
+    if not on_image or min(forest.shape) < 3:
+        return forest, {"interfaces": "labels"}
+    thickness, measured = profile_thickness(forest, labels, image, contrast, skin_mm=skin_mm,
+                                            measure_skin=skin)
+    record = {"interfaces": "image", "skin": "image" if skin else f"constant {skin_mm:g} mm",
+              "read_share": round(float(measured.mean()), 4) if measured.size else 0.0}
+    return dataclasses.replace(forest, thickness_mm=thickness), record
+
+
+def scan_signal(image: Volume | Mapping[str, Volume], contrast: str) -> tuple[NDArray, NDArray]:
+    """The signal the interfaces are read on, and the one the body's edge is read on: the
+    image itself; for Dixon the fat fraction (the bias field cancels in it) and the sum of
+    the pair."""
+    if contrast == "dixon":
+        f = np.asarray(image["fat"].data, np.float32)
+        w = np.asarray(image["water"].data, np.float32)
+        total = f + w
+        return f / np.maximum(total, 1e-6 * max(float(total.max()), 1e-12)), total
+    vol = image[contrast] if isinstance(image, Mapping) else image
+    data = np.asarray(vol.data, np.float32)
+    if data.ndim > 3:
+        data = data[..., 0]
+    return data, data
+
+
+def _local_level(signal: NDArray, mask: NDArray[np.bool_], sigma_vox) -> NDArray[np.float32]:
+    """The mean of ``signal`` over ``mask`` near every voxel (Gaussian weights); the global
+    median where the mask is far."""
+    m = mask.astype(np.float32)
+    num = ndimage.gaussian_filter(np.where(mask, signal, 0).astype(np.float32), sigma_vox)
+    den = ndimage.gaussian_filter(m, sigma_vox)
+    fallback = float(np.median(signal[mask])) if mask.any() else 0.0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.where(den > 1e-3, num / np.maximum(den, 1e-12), fallback)
+    return out.astype(np.float32)
+
+
+def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, Volume],
+                      contrast: str, *, skin_mm: float = 2.0, level_sigma_mm: float = 20.0,
+                      step_voxels: float = 0.2, measure_skin: bool = False
+                      ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """The fat thickness under each skin voxel of ``forest`` (its ``skin_index`` order), read
+    on the image (see the module notes); and which were (the others keep the forest's).
+
+    Parameters
+    ----------
+    forest : ThicknessForest
+        Of ``labels``.
+    labels : LabelVolume
+        The segmentation (:func:`mri_anatomy.segment`) the forest was made from.
+    image : Volume, or the Dixon pair
+    contrast : str
+        The segmentation's (``t1``, ``dixon``, ``ct``, ``t2fs``, ``fat``).
+    skin_mm : float
+        The skin's thickness, taken off the distance from the body's edge to the fascia.
+    level_sigma_mm : float
+        Reach of the local tissue levels.
+    step_voxels : float
+        The profile's sampling step, in voxels (of the smallest spacing).
+    """
+    signal, edge_signal = scan_signal(image, contrast)
+    affine = np.asarray(labels.affine, float)
+    m = affine[:3, :3]
+    spacing = np.linalg.norm(m, axis=0)
+    sigma_vox = level_sigma_mm / spacing
+    sat = labels.mask("subcutaneous_fat")
+    skin = labels.mask("skin")
+    body = labels.data > 0
+    thickness = np.asarray(forest.thickness_mm, float).copy()
+    measured = np.zeros(len(thickness), bool)
+    if not sat.any() or not forest.n_skin:
+        return thickness, measured
+    # the tissue just under the fat: 2-3 voxels past it, inside the body, not skin
+    grown1 = ndimage.binary_dilation(sat, iterations=1)
+    grown3 = ndimage.binary_dilation(sat, iterations=3)
+    under = grown3 & ~grown1 & body & ~skin & ~sat
+    fat_level = _local_level(signal, ndimage.binary_erosion(sat) if
+                             ndimage.binary_erosion(sat).sum() > 100 else sat, sigma_vox)
+    under_level = _local_level(signal, under if under.sum() > 100 else body & ~sat & ~skin,
+                               sigma_vox)
+    outside = ndimage.binary_dilation(body, iterations=3) & ~ndimage.binary_dilation(body)
+    air = float(np.median(edge_signal[outside])) if outside.any() else 0.0
+    edge_fat = _local_level(edge_signal, sat, sigma_vox)
+    edge_under = _local_level(edge_signal, under if under.sum() > 100 else body & ~sat,
+                              sigma_vox)
+
+    # the body's inward normal: the gradient of the smoothed body mask (in mm)
+    smooth = ndimage.gaussian_filter(body.astype(np.float32), 1.5 * spacing.min() / spacing)
+    grad_vox = np.stack(np.gradient(smooth), axis=-1)           # d/d(ijk)
+    inv_t = np.linalg.inv(m).T                                  # d/dx = M^-T d/d(ijk)
+
+    roots = np.flatnonzero(forest.rooted)
+    ijk = np.column_stack(np.unravel_index(forest.skin_index[roots], forest.shape))
+    g = grad_vox[ijk[:, 0], ijk[:, 1], ijk[:, 2]] @ inv_t.T
+    norm = np.linalg.norm(g, axis=1)
+    ok = norm > 1e-6
+    roots, ijk, g, norm = roots[ok], ijk[ok], g[ok], norm[ok]
+    inward = g / norm[:, None]                                   # up the mask: into the body
+    step_mm = step_voxels * float(spacing.min())
+    # a voxel's extent along each normal
+    voxel = np.max(np.abs(inward @ (m / spacing)) * spacing, axis=1)
+    depth = np.zeros(forest.n_skin)
+    if forest.n_fat:
+        pos = np.searchsorted(forest.skin_index, forest.root)
+        np.maximum.at(depth, pos, forest.straight_mm)
+    lo = -2.0 * float(spacing.max())
+    # the layer's floor may lie deeper than the root's own tree reaches (a neighbour's tree
+    # may hold the fat under it): read as deep as the deepest tree
+    reach = np.full(len(roots), depth.max() + 3.0 * float(spacing.max()))
+    n_steps = int(np.ceil((reach.max() - lo) / step_mm)) + 1
+    s = lo + step_mm * np.arange(n_steps)
+    inv = np.linalg.inv(affine)
+    lv = {k: v[ijk[:, 0], ijk[:, 1], ijk[:, 2]] for k, v in
+          (("fat", fat_level), ("under", under_level), ("edge_fat", edge_fat),
+           ("edge_under", edge_under))}
+    out = np.full(len(roots), np.nan)
+    centre = affine[:3, :3] @ ijk.T.astype(float) + affine[:3, 3:4]
+    for sl in (slice(i, i + 4096) for i in range(0, len(roots), 4096)):
+        pts = centre.T[sl, None, :] + s[None, :, None] * inward[sl, None, :]   # (n, S, 3)
+        vox = pts @ inv[:3, :3].T + inv[:3, 3]
+        coords = vox.reshape(-1, 3).T
+        prof = ndimage.map_coordinates(signal, coords, order=1, mode="nearest").reshape(
+            pts.shape[:2])
+        eprof = ndimage.map_coordinates(edge_signal, coords, order=1,
+                                        mode="nearest").reshape(pts.shape[:2])
+        out[sl] = _interfaces(s, prof, eprof, lv["fat"][sl], lv["under"][sl],
+                              lv["edge_fat"][sl], lv["edge_under"][sl], air, reach[sl],
+                              skin_mm, voxel[sl], measure_skin)
+    good = np.isfinite(out)
+    thickness[roots[good]] = out[good]
+    measured[roots[good]] = True
+    # a skin voxel not read so (no tree of its own, or its profile showed no fat where the
+    # forest found some) takes the nearest one's that was, within the skin layer
+    rest = np.flatnonzero(~measured & (thickness > 0))
+    if len(rest) and measured.any():
+        from scipy.spatial import cKDTree
+
+        xyz = forest.skin_points_ras()
+        dist, near = cKDTree(xyz[measured]).query(xyz[rest], workers=-1)
+        close = dist <= 2.5 * float(spacing.max())
+        thickness[rest[close]] = thickness[np.flatnonzero(measured)[near[close]]]
+    return thickness, measured
+
+
+def _crossing(s: NDArray, above: NDArray[np.bool_], values: NDArray, level: NDArray,
+              start: NDArray[np.int64]) -> NDArray[np.float64]:
+    """Per row, the first position at or after ``start`` where ``above`` turns False, with
+    the crossing of ``level`` placed linearly between the samples; NaN where it does not."""
+    n, k = above.shape
+    idx = np.arange(k)[None, :]
+    turn = (~above) & (idx > start[:, None])
+    has = turn.any(1)
+    j = np.where(has, np.argmax(turn, 1), 1)
+    rows = np.arange(n)
+    v0, v1 = values[rows, j - 1], values[rows, j]
+    frac = np.clip((v0 - level) / np.where(np.abs(v0 - v1) > 1e-12, v0 - v1, 1.0), 0.0, 1.0)
+    out = s[j - 1] + frac * (s[j] - s[j - 1])
+    return np.where(has, out, np.nan)
+
+
+def _longest_run(mask: NDArray[np.bool_], window: NDArray[np.bool_]):
+    """Per row, the start of the longest run of ``mask`` that starts inside ``window``, and
+    whether there is one."""
+    n, k = mask.shape
+    starts = mask & ~np.concatenate([np.zeros((n, 1), bool), mask[:, :-1]], 1)
+    run = np.cumsum(starts, 1) * mask                 # 1, 2, ... per run of the row; 0 off
+    ids = (np.arange(n)[:, None] * (k + 1) + run)[mask]
+    length = np.bincount(ids, minlength=n * (k + 1)).reshape(n, k + 1)
+    length[:, 0] = 0
+    rows, cols = np.nonzero(starts)
+    first = np.full((n, k + 1), -1)
+    first[rows, run[rows, cols]] = cols
+    ok = np.zeros((n, k + 1), bool)
+    ok[rows, run[rows, cols]] = window[rows, cols]
+    length = np.where(ok, length, 0)
+    best = np.argmax(length, 1)
+    found = length[np.arange(n), best] > 0
+    return np.where(found, first[np.arange(n), best], 0), found
+
+
+def _interfaces(s, prof, eprof, fat, under, edge_fat, edge_under, air, reach, skin_mm, voxel,
+                measure_skin=False):
+    """Fat thickness along each row's profile: the fascia's crossing less the body edge's
+    and the skin's (see the module notes); NaN where the profile shows no fat."""
+    n = len(prof)
+    # the body's edge: going in, the first crossing of halfway from air to the tissue that
+    # reads nearest air
+    tissue = np.where(np.abs(edge_fat - air) < np.abs(edge_under - air), edge_fat, edge_under)
+    sign = np.sign(tissue - air)[:, None]
+    rows = np.arange(n)
+    for _ in range(2):
+        # then halfway from air to what the profile reads a voxel inside that crossing
+        edge_level = 0.5 * (air + tissue)
+        outside = sign * (eprof - edge_level[:, None]) < 0
+        o = _crossing(s, outside, sign * eprof, sign[:, 0] * edge_level, np.zeros(n, np.int64))
+        inside = np.searchsorted(s, np.nan_to_num(o, nan=s[0]) + voxel)
+        tissue = np.where(np.isfinite(o), eprof[rows, np.minimum(inside, len(s) - 1)], tissue)
+    # the fat: nearer the fat level than the tissue under it
+    fat_sign = np.sign(fat - under)[:, None]
+    half = 0.5 * (fat + under)
+    is_fat = (fat_sign * (prof - half[:, None]) > 0) & ~outside
+    # the fat layer: the longest run of fat samples that begins under the skin (from the
+    # edge to the thickest skin and a voxel more; a run that begins deeper is fat among the
+    # organs, and a short one at the edge is the blur of air and a bright skin, as in CT)
+    idx = np.arange(len(s))
+    o_safe = np.nan_to_num(o, nan=np.inf)
+    window = (s[None, :] >= o_safe[:, None]) & \
+        (s[None, :] <= (o_safe + _SKIN_MAX_MM + 1.5 * voxel)[:, None])
+    first, seen = _longest_run(is_fat, window)
+    p = _crossing(s, is_fat | (idx[None, :] < first[:, None]), fat_sign * prof,
+                  fat_sign[:, 0] * half, first)
+    if measure_skin:
+        # the skin: what the layer from the edge to the fascia lacks of the fat's signal,
+        # J = I_skin s + I_fat (p - o - s), with the skin read as the tissue under the fat
+        cum = np.concatenate([np.zeros((n, 1)), np.cumsum(0.5 * (prof[:, 1:] + prof[:, :-1])
+                                                          * np.diff(s)[None, :], 1)], 1)
+        at = lambda x: np.array([np.interp(x[i], s, cum[i]) for i in range(n)])  # noqa: E731
+        po = np.nan_to_num(p - o)
+        integral = at(np.nan_to_num(p)) - at(np.nan_to_num(o))
+        skin = (fat * po - integral) / np.where(np.abs(fat - under) > 0, fat - under, 1.0)
+        skin = np.clip(skin, 0.5, _SKIN_MAX_MM)
+    else:
+        skin = skin_mm
+    t = p - o - skin
+    bad = ~seen | ~np.isfinite(t) | (p > reach) | (np.abs(fat - under) <= 0)
+    return np.where(bad, np.nan, np.maximum(t, 0.0))

@@ -1,0 +1,96 @@
+"""Fat thickness read on the image, within the voxel (mri_anatomy.subvoxel), on the layered trunk
+(mri_anatomy.phantom.layers): a body whose skin varies from 1.2 to 3.5 mm and whose true fat
+thickness is the distance between two surfaces that are not offsets of each other, rendered with
+partial volume, point spread, bias field and noise on an oblique, flipped grid."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mri_anatomy.phantom.layers import LayeredTrunk
+from mri_anatomy.segment import SegmentParams, segment
+from mri_anatomy.subvoxel import read_on_image, subvoxel_forest
+from mri_anatomy.thickness import ForestParams, thickness_forest
+
+
+@pytest.fixture(scope="module")
+def trunk():
+    body = LayeredTrunk()
+    return body, body.truth(step_mm=1.0)
+
+
+def _errors(scan, contrast, params=ForestParams()):
+    image = scan.image(contrast)
+    labels = segment(image, params=SegmentParams(contrast=contrast))
+    forest = thickness_forest(labels, params=params)
+    read, record = subvoxel_forest(forest, labels, image, contrast)
+    true = scan.truth.at(forest.skin_points_ras())
+    return forest.thickness_mm - true, read.thickness_mm - true, record, true
+
+
+def test_the_truth_is_not_the_radial_offset(trunk):
+    """The fat's truth is the nearest-point distance between the skin's inner surface and the
+    fascia: never more than their radial distance, and less where the two are not parallel;
+    the skin spans the range the issue asks for."""
+    body, truth = trunk
+    phi, z = np.meshgrid(truth.phi, truth.z, indexing="ij")
+    r = body.radii(phi, z)
+    radial = r["skin"] - r["fascia"]
+    assert np.all(truth.fat_mm <= radial + 0.05)
+    assert np.percentile(radial - truth.fat_mm, 90) > 0.3
+    assert truth.fat_mm.min() > 5.0 and truth.fat_mm.max() > 25.0
+    assert truth.skin_mm.min() < 1.3 and truth.skin_mm.max() > 3.3
+
+
+def test_the_grid_is_oblique_and_flipped_and_the_labels_agree(trunk):
+    body, truth = trunk
+    scan = body.scan(spacing_mm=(3.0, 3.0, 3.0), rotation_deg=(4, -3, 10), flip=(1,),
+                     length_mm=40, truth=truth)
+    m = scan.affine[:3, :3]
+    assert np.linalg.det(m) < 0                               # a flipped axis
+    assert np.abs(m / np.linalg.norm(m, axis=0)).max() < 0.999  # no axis along the world's
+    shares = scan.fractions.sum(-1)
+    np.testing.assert_allclose(shares, 1.0, atol=1e-5)
+    # partial volume: voxels at the interfaces are mixtures
+    fat = scan.fractions[..., 2]
+    assert np.mean((fat > 0.05) & (fat < 0.95)) > 0.005
+    assert scan.labels.mask("subcutaneous_fat").sum() > 1000
+
+
+@pytest.mark.parametrize("contrast, median, p90", [("dixon", 0.5, 1.0), ("t1", 0.6, 1.3),
+                                                   ("ct", 0.9, 2.0)])
+def test_3mm_voxels_read_on_the_image(trunk, contrast, median, p90):
+    """At 3 mm voxels the labels' lengths are 1-2.3 mm short (the interfaces fall inside
+    voxels); read on the image the error is within the limits (Dixon meets the issue's 0.5 and
+    1.0 mm; T1 and CT take a constant 2 mm skin where the true one is 1.2-3.5 mm)."""
+    body, truth = trunk
+    scan = body.scan(spacing_mm=(3.0, 3.0, 3.0), rotation_deg=(4, -3, 10), flip=(1,),
+                     length_mm=40, truth=truth, seed=3)
+    before, after, record, true = _errors(scan, contrast)
+    assert record["interfaces"] == "image" and record["read_share"] > 0.6
+    assert np.median(np.abs(after)) <= median
+    assert np.percentile(np.abs(after), 90) <= p90
+    assert np.median(np.abs(after)) < 0.75 * np.median(np.abs(before))
+    # no skin voxel over more than 2 mm of fat reads 0
+    assert not np.any((true > 2.0) & (after + true == 0))
+
+
+def test_dixon_at_2mm_meets_the_fine_voxel_target(trunk):
+    body, truth = trunk
+    scan = body.scan(spacing_mm=(2.0, 2.0, 2.0), rotation_deg=(-5, 4, 25), flip=(0, 2),
+                     length_mm=30, truth=truth, seed=5)
+    _, after, record, _ = _errors(scan, "dixon")
+    assert record["skin"] == "image"
+    assert np.median(np.abs(after)) <= 0.3
+    assert np.percentile(np.abs(after), 90) <= 0.6
+
+
+def test_labels_only_keeps_the_forest():
+    params = ForestParams(interfaces="labels")
+    assert read_on_image(params, "t1") == (False, False)
+    assert read_on_image(ForestParams(), "t2fs") == (False, False)
+    assert read_on_image(ForestParams(), "dixon") == (True, True)
+    assert read_on_image(ForestParams(skin_from="constant"), "dixon") == (True, False)
+    with pytest.raises(ValueError, match="interfaces"):
+        ForestParams(interfaces="sub-voxel")
