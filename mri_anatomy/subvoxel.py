@@ -26,14 +26,15 @@ from collections.abc import Mapping
 import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from .volume import LabelVolume, Volume
 
 __all__ = ["profile_thickness", "read_on_image", "scan_signal", "subvoxel_forest"]
 
 #: the contrasts whose interfaces are read on the image by default, and those whose skin is
-_IMAGE_CONTRASTS = ("t1", "ct", "dixon")
-_SKIN_CONTRASTS = ("dixon",)
+_IMAGE_CONTRASTS = ("t1", "dixon")
+_SKIN_CONTRASTS = ("t1", "dixon")
 
 #: the thickest skin looked for (and measured)
 _SKIN_MAX_MM = 5.0
@@ -82,16 +83,31 @@ def scan_signal(image: Volume | Mapping[str, Volume], contrast: str) -> tuple[ND
     return data, data
 
 
-def _local_level(signal: NDArray, mask: NDArray[np.bool_], sigma_vox) -> NDArray[np.float32]:
-    """The mean of ``signal`` over ``mask`` near every voxel (Gaussian weights); the global
-    median where the mask is far."""
+def _level_at(signal: NDArray, mask: NDArray[np.bool_], sigma_vox, ijk: NDArray
+              ) -> NDArray[np.float64]:
+    """The mean of ``signal`` over ``mask`` near each voxel ``ijk`` (Gaussian weights of
+    ``sigma_vox``; the global median where the mask is far), computed on blocks of about a
+    third of sigma: the level varies slowly, and the full grid's filters took 12 s of 18 on
+    256x256x200."""
+    block = np.maximum(1, np.floor(np.asarray(sigma_vox, float) / 3.0)).astype(int)
+    pad = [(0, (-n) % b) for n, b in zip(mask.shape, block)]
+    shape = []
+    for n, b in zip(np.add(mask.shape, [p[1] for p in pad]), block):
+        shape += [n // b, b]
+
+    def blocks(a):
+        return np.pad(a, pad).reshape(shape).sum(axis=(1, 3, 5))
+
     m = mask.astype(np.float32)
-    num = ndimage.gaussian_filter(np.where(mask, signal, 0).astype(np.float32), sigma_vox)
-    den = ndimage.gaussian_filter(m, sigma_vox)
+    num = ndimage.gaussian_filter(blocks(np.where(mask, signal, 0).astype(np.float32)),
+                                  np.asarray(sigma_vox) / block)
+    den = ndimage.gaussian_filter(blocks(m), np.asarray(sigma_vox) / block)
     fallback = float(np.median(signal[mask])) if mask.any() else 0.0
-    with np.errstate(invalid="ignore", divide="ignore"):
-        out = np.where(den > 1e-3, num / np.maximum(den, 1e-12), fallback)
-    return out.astype(np.float32)
+    coords = ((ijk + 0.5) / block - 0.5).T
+    n_at = ndimage.map_coordinates(num, coords, order=1, mode="nearest")
+    d_at = ndimage.map_coordinates(den, coords, order=1, mode="nearest")
+    small = d_at <= 1e-3 * float(np.prod(block))
+    return np.where(small, fallback, n_at / np.where(small, 1.0, d_at))
 
 
 def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, Volume],
@@ -133,24 +149,25 @@ def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, 
     grown1 = ndimage.binary_dilation(sat, iterations=1)
     grown3 = ndimage.binary_dilation(sat, iterations=3)
     under = grown3 & ~grown1 & body & ~skin & ~sat
-    fat_level = _local_level(signal, ndimage.binary_erosion(sat) if
-                             ndimage.binary_erosion(sat).sum() > 100 else sat, sigma_vox)
-    under_level = _local_level(signal, under if under.sum() > 100 else body & ~sat & ~skin,
-                               sigma_vox)
+    core = ndimage.binary_erosion(sat)
+    core = core if core.sum() > 100 else sat
+    under = under if under.sum() > 100 else body & ~sat & ~skin
     outside = ndimage.binary_dilation(body, iterations=3) & ~ndimage.binary_dilation(body)
     air = float(np.median(edge_signal[outside])) if outside.any() else 0.0
-    edge_fat = _local_level(edge_signal, sat, sigma_vox)
-    edge_under = _local_level(edge_signal, under if under.sum() > 100 else body & ~sat,
-                              sigma_vox)
 
-    # the body's inward normal: the gradient of the smoothed body mask (in mm)
-    smooth = ndimage.gaussian_filter(body.astype(np.float32), 1.5 * spacing.min() / spacing)
-    grad_vox = np.stack(np.gradient(smooth), axis=-1)           # d/d(ijk)
-    inv_t = np.linalg.inv(m).T                                  # d/dx = M^-T d/d(ijk)
-
+    # the body's inward normal: the gradient of the smoothed body mask (in mm), on blocks of
+    # two voxels (the full grid's filter and gradient took a second on 256x256x200)
     roots = np.flatnonzero(forest.rooted)
     ijk = np.column_stack(np.unravel_index(forest.skin_index[roots], forest.shape))
-    g = grad_vox[ijk[:, 0], ijk[:, 1], ijk[:, 2]] @ inv_t.T
+    coarse = ndimage.zoom(body.astype(np.float32), 0.5, order=1, grid_mode=True,
+                          mode="grid-constant")
+    factor = np.asarray(body.shape) / np.asarray(coarse.shape)
+    smooth = ndimage.gaussian_filter(coarse, 1.5 * spacing.min() / (spacing * factor))
+    at = ((ijk + 0.5) / factor - 0.5).T
+    grad_vox = np.column_stack([ndimage.map_coordinates(np.gradient(smooth, axis=a), at,
+                                                        order=1, mode="nearest") / factor[a]
+                                for a in range(3)])
+    g = grad_vox @ np.linalg.inv(m)                           # d/dx = M^-T d/d(ijk)
     norm = np.linalg.norm(g, axis=1)
     ok = norm > 1e-6
     roots, ijk, g, norm = roots[ok], ijk[ok], g[ok], norm[ok]
@@ -162,38 +179,49 @@ def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, 
     if forest.n_fat:
         pos = np.searchsorted(forest.skin_index, forest.root)
         np.maximum.at(depth, pos, forest.straight_mm)
-    lo = -2.0 * float(spacing.max())
-    # the layer's floor may lie deeper than the root's own tree reaches (a neighbour's tree
-    # may hold the fat under it): read as deep as the deepest tree
-    reach = np.full(len(roots), depth.max() + 3.0 * float(spacing.max()))
-    n_steps = int(np.ceil((reach.max() - lo) / step_mm)) + 1
-    s = lo + step_mm * np.arange(n_steps)
+    # past the body's edge by the margin the skin's integral takes there (one image only)
+    single = signal is edge_signal
+    margin = 3.0 if single else 0.0
+    air_prof = air if single else 0.0
+    lo = -(2.0 + margin) * float(spacing.max())
     inv = np.linalg.inv(affine)
-    lv = {k: v[ijk[:, 0], ijk[:, 1], ijk[:, 2]] for k, v in
-          (("fat", fat_level), ("under", under_level), ("edge_fat", edge_fat),
-           ("edge_under", edge_under))}
+    centre = (affine[:3, :3] @ ijk.T.astype(float) + affine[:3, 3:4]).T
+    # the layer's floor may lie deeper than the root's own tree reaches (a neighbour's tree
+    # may hold the fat under it): read as deep as the deepest of the 48 trees nearest
+    k = min(48, len(roots))
+    _, near = cKDTree(centre).query(centre, k=k, workers=-1)
+    reach = depth[roots][near.reshape(len(roots), k)].max(1) + 3.0 * float(spacing.max())
+    lv = {"fat": _level_at(signal, core, sigma_vox, ijk),
+          "under": _level_at(signal, under, sigma_vox, ijk),
+          "edge_fat": _level_at(edge_signal, sat, sigma_vox, ijk) if not single else None,
+          "edge_under": _level_at(edge_signal, under, sigma_vox, ijk) if not single else None}
+    if single:
+        lv["edge_fat"] = _level_at(signal, sat, sigma_vox, ijk)
+        lv["edge_under"] = lv["under"]
     out = np.full(len(roots), np.nan)
-    centre = affine[:3, :3] @ ijk.T.astype(float) + affine[:3, 3:4]
-    for sl in (slice(i, i + 4096) for i in range(0, len(roots), 4096)):
-        pts = centre.T[sl, None, :] + s[None, :, None] * inward[sl, None, :]   # (n, S, 3)
-        vox = pts @ inv[:3, :3].T + inv[:3, 3]
-        coords = vox.reshape(-1, 3).T
+    # chunks of roots of about the same reach, each read as deep as it needs
+    order = np.argsort(reach, kind="stable")
+    for start in range(0, len(roots), 4096):
+        sl = order[start:start + 4096]
+        n_steps = int(np.ceil((reach[sl].max() - lo) / step_mm)) + 1
+        s = lo + step_mm * np.arange(n_steps)
+        pts = centre[sl, None, :] + s[None, :, None] * inward[sl, None, :]   # (n, S, 3)
+        coords = (pts @ inv[:3, :3].T + inv[:3, 3]).reshape(-1, 3).T
         prof = ndimage.map_coordinates(signal, coords, order=1, mode="nearest").reshape(
             pts.shape[:2])
-        eprof = ndimage.map_coordinates(edge_signal, coords, order=1,
-                                        mode="nearest").reshape(pts.shape[:2])
+        eprof = prof if single else ndimage.map_coordinates(
+            edge_signal, coords, order=1, mode="nearest").reshape(pts.shape[:2])
         out[sl] = _interfaces(s, prof, eprof, lv["fat"][sl], lv["under"][sl],
                               lv["edge_fat"][sl], lv["edge_under"][sl], air, reach[sl],
-                              skin_mm, voxel[sl], measure_skin)
+                              skin_mm, voxel[sl], measure_skin, margin, air_prof)
     good = np.isfinite(out)
     thickness[roots[good]] = out[good]
     measured[roots[good]] = True
-    # a skin voxel not read so (no tree of its own, or its profile showed no fat where the
-    # forest found some) takes the nearest one's that was, within the skin layer
-    rest = np.flatnonzero(~measured & (thickness > 0))
+    # a skin voxel not read so takes the nearest one's that was, within the skin layer: one
+    # with no tree of its own (the forest leaves some of them 0 over fat, where no rooted
+    # neighbour lay near enough), or one whose profile showed no fat where the forest found some
+    rest = np.flatnonzero(~measured & (~np.asarray(forest.rooted) | (thickness > 0)))
     if len(rest) and measured.any():
-        from scipy.spatial import cKDTree
-
         xyz = forest.skin_points_ras()
         dist, near = cKDTree(xyz[measured]).query(xyz[rest], workers=-1)
         close = dist <= 2.5 * float(spacing.max())
@@ -237,8 +265,22 @@ def _longest_run(mask: NDArray[np.bool_], window: NDArray[np.bool_]):
     return np.where(found, first[np.arange(n), best], 0), found
 
 
+def _integral(s: NDArray, prof: NDArray, ends: NDArray) -> NDArray[np.float64]:
+    """Per row, the trapezoid integral of ``prof`` over ``s`` from ``s[0]`` to each of the
+    row's ``ends`` (n, m)."""
+    cum = np.concatenate([np.zeros((len(prof), 1)),
+                          np.cumsum(0.5 * (prof[:, 1:] + prof[:, :-1]) * np.diff(s), 1)], 1)
+    x = np.clip(ends, s[0], s[-1])
+    j = np.clip(np.searchsorted(s, x) - 1, 0, len(s) - 2)
+    rows = np.arange(len(prof))[:, None]
+    frac = (x - s[j]) / (s[j + 1] - s[j])
+    v0 = prof[rows, j]
+    v1 = prof[rows, j + 1]
+    return cum[rows, j] + (s[j + 1] - s[j]) * (v0 * frac + 0.5 * (v1 - v0) * frac ** 2)
+
+
 def _interfaces(s, prof, eprof, fat, under, edge_fat, edge_under, air, reach, skin_mm, voxel,
-                measure_skin=False):
+                measure_skin=False, margin=0.0, air_prof=0.0):
     """Fat thickness along each row's profile: the fascia's crossing less the body edge's
     and the skin's (see the module notes); NaN where the profile shows no fat."""
     n = len(prof)
@@ -270,13 +312,17 @@ def _interfaces(s, prof, eprof, fat, under, edge_fat, edge_under, air, reach, sk
                   fat_sign[:, 0] * half, first)
     if measure_skin:
         # the skin: what the layer from the edge to the fascia lacks of the fat's signal,
-        # J = I_skin s + I_fat (p - o - s), with the skin read as the tissue under the fat
-        cum = np.concatenate([np.zeros((n, 1)), np.cumsum(0.5 * (prof[:, 1:] + prof[:, :-1])
-                                                          * np.diff(s)[None, :], 1)], 1)
-        at = lambda x: np.array([np.interp(x[i], s, cum[i]) for i in range(n)])  # noqa: E731
+        # J = I_skin s + I_fat (p - o - s), with the skin read as the tissue under the fat.
+        # On one image the integral runs ``margin`` past both edges, where the point spread
+        # carries the layer's signal (without, at 3 mm voxels the skin read 0.9 mm thick too
+        # many), and the air and the tissue under the fat are counted there at their levels;
+        # a fat fraction is no mixture of its neighbours at an edge: there it stops at them.
         po = np.nan_to_num(p - o)
-        integral = at(np.nan_to_num(p)) - at(np.nan_to_num(o))
-        skin = (fat * po - integral) / np.where(np.abs(fat - under) > 0, fat - under, 1.0)
+        w = margin * voxel
+        ends = np.column_stack([np.nan_to_num(o) - w, np.nan_to_num(p) + w])
+        integral = np.diff(_integral(s, prof, ends), axis=1)[:, 0]
+        skin = (fat * po + (air_prof + under) * w - integral) / \
+            np.where(np.abs(fat - under) > 0, fat - under, 1.0)
         skin = np.clip(skin, 0.5, _SKIN_MAX_MM)
     else:
         skin = skin_mm

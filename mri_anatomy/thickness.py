@@ -56,18 +56,20 @@ class ForestParams:
         the forest's own (``thickness_from``: voxel lengths of the label map); ``image``, the
         skin/fat and fat/muscle interfaces read on the image along the normal, within the
         voxel (:func:`mri_anatomy.subvoxel.profile_thickness`); ``auto``: ``image`` for
-        ``t1``, ``ct`` and ``dixon``, ``labels`` for ``t2fs`` and a fat-only image. Measured
-        on the layered trunk (``benchmarks/bench_thickness.py --accuracy``; skin 1.2-3.5 mm)
-        at 3 mm voxels, median and 90th percentile of the absolute error: T1 2.30/3.49 mm
-        with the labels, 0.51/1.10 with the image; CT 1.03/2.79 and 0.71/1.76; Dixon
-        0.89/2.22 and 0.17/0.42. On T2-FS the image's profile misplaces the fascia.
+        ``t1`` and ``dixon``, ``labels`` for CT, ``t2fs`` and a fat-only image. Measured on
+        the layered trunk (``benchmarks/bench_thickness.py --accuracy``; skin 1.2-3.5 mm) at
+        3 mm voxels, median and 90th percentile of the absolute error: T1 2.30/3.49 mm with
+        the labels, 0.40/0.87 with the image; Dixon 0.89/2.22 and 0.17/0.42; CT 1.03/2.79
+        and 0.71/1.76, but on the real CT torso (3 mm) the BodyParts3D transfer's mean Dice
+        over 21 structures was 0.502 with the image against 0.512 with the labels, hence
+        ``labels`` there. On T2-FS the image's profile misplaces the fascia.
     skin_from : {"auto", "image", "constant"}
         With ``interfaces: image``, the skin's thickness (taken off the edge-to-fascia
         length): ``image``, what the layer lacks of the fat's signal, the skin read as the
         tissue under the fat; ``constant``, the segmentation's ``skin_mm``; ``auto``:
-        ``image`` for ``dixon`` (3 mm voxels: 0.17/0.42 mm, against 0.53/1.40 with 2 mm),
-        ``constant`` for the others (T1: 0.93/1.36 against 0.51/1.10; CT 2.17/3.26 against
-        0.71/1.76: the skin reads brighter than muscle, and CT's edge with air outweighs it).
+        ``image`` for ``t1`` and ``dixon``, ``constant`` for CT, where an error in the edge
+        with air outweighs the skin. At 3 mm voxels: T1 0.40/0.87 mm with the skin read,
+        0.51/1.10 with 2 mm; Dixon 0.17/0.42 and 0.53/1.40; CT 2.34/3.38 and 0.71/1.76.
     """
 
     thickness_from: str = "fascia"

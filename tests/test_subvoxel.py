@@ -58,16 +58,17 @@ def test_the_grid_is_oblique_and_flipped_and_the_labels_agree(trunk):
     assert scan.labels.mask("subcutaneous_fat").sum() > 1000
 
 
-@pytest.mark.parametrize("contrast, median, p90", [("dixon", 0.5, 1.0), ("t1", 0.6, 1.3),
+@pytest.mark.parametrize("contrast, median, p90", [("dixon", 0.5, 1.0), ("t1", 0.5, 1.0),
                                                    ("ct", 0.9, 2.0)])
 def test_3mm_voxels_read_on_the_image(trunk, contrast, median, p90):
     """At 3 mm voxels the labels' lengths are 1-2.3 mm short (the interfaces fall inside
-    voxels); read on the image the error is within the limits (Dixon meets the issue's 0.5 and
-    1.0 mm; T1 and CT take a constant 2 mm skin where the true one is 1.2-3.5 mm)."""
+    voxels); read on the image the error is within the limits (Dixon and T1 meet the issue's
+    0.5 and 1.0 mm; CT, read so when asked, takes a constant 2 mm skin where the true one is
+    1.2-3.5 mm)."""
     body, truth = trunk
     scan = body.scan(spacing_mm=(3.0, 3.0, 3.0), rotation_deg=(4, -3, 10), flip=(1,),
                      length_mm=40, truth=truth, seed=3)
-    before, after, record, true = _errors(scan, contrast)
+    before, after, record, true = _errors(scan, contrast, ForestParams(interfaces="image"))
     assert record["interfaces"] == "image" and record["read_share"] > 0.6
     assert np.median(np.abs(after)) <= median
     assert np.percentile(np.abs(after), 90) <= p90
@@ -91,6 +92,29 @@ def test_labels_only_keeps_the_forest():
     assert read_on_image(params, "t1") == (False, False)
     assert read_on_image(ForestParams(), "t2fs") == (False, False)
     assert read_on_image(ForestParams(), "dixon") == (True, True)
+    assert read_on_image(ForestParams(), "ct") == (False, False)
+    assert read_on_image(ForestParams(interfaces="image"), "ct") == (True, False)
     assert read_on_image(ForestParams(skin_from="constant"), "dixon") == (True, False)
     with pytest.raises(ValueError, match="interfaces"):
         ForestParams(interfaces="sub-voxel")
+
+
+def test_the_chain_reads_t1_on_the_image_and_records_it(trunk):
+    """``mri_anatomy.run`` (the fat map alone) reads a T1 scan's interfaces on the image and
+    says so in its diagnostics; its skin voxels' thickness is the image's reading."""
+    import mri_anatomy as ma
+
+    body, truth = trunk
+    scan = body.scan(spacing_mm=(3.0, 3.0, 3.0), rotation_deg=(0, 5, -20), length_mm=30,
+                     truth=truth, seed=7)
+    result = ma.run(scan.image("t1"), contrast="t1", progress=False)
+    record = result.diagnostics["thickness"]
+    assert record["interfaces"] == "image" and record["skin"] == "image"
+    voxels = result.skin_voxels
+    err = voxels.thickness_mm - truth.at(voxels.points_ras_mm)
+    assert np.median(np.abs(err)) <= 0.5
+    plain = ma.run(scan.image("t1"), contrast="t1", progress=False,
+                   params=ma.PipelineParams().updated({"forest": {"interfaces": "labels"}}))
+    assert plain.diagnostics["thickness"] == {"interfaces": "labels"}
+    err_plain = plain.skin_voxels.thickness_mm - truth.at(plain.skin_voxels.points_ras_mm)
+    assert np.median(np.abs(err)) < 0.5 * np.median(np.abs(err_plain))
