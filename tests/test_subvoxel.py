@@ -81,40 +81,43 @@ def test_dixon_at_2mm_meets_the_fine_voxel_target(trunk):
     body, truth = trunk
     scan = body.scan(spacing_mm=(2.0, 2.0, 2.0), rotation_deg=(-5, 4, 25), flip=(0, 2),
                      length_mm=30, truth=truth, seed=5)
-    _, after, record, _ = _errors(scan, "dixon")
+    _, after, record, _ = _errors(scan, "dixon", ForestParams(interfaces="auto"))
     assert record["skin"] == "image"
     assert np.median(np.abs(after)) <= 0.3
     assert np.percentile(np.abs(after), 90) <= 0.6
 
 
 def test_labels_only_keeps_the_forest():
-    params = ForestParams(interfaces="labels")
-    assert read_on_image(params, "t1") == (False, False)
-    assert read_on_image(ForestParams(), "t2fs") == (False, False)
-    assert read_on_image(ForestParams(), "dixon") == (True, True)
-    assert read_on_image(ForestParams(), "ct") == (False, False)
+    assert read_on_image(ForestParams(), "t1") == (False, False)      # the default: labels
+    auto = ForestParams(interfaces="auto")
+    assert read_on_image(auto, "t2fs") == (False, False)
+    assert read_on_image(auto, "dixon") == (True, True)
+    assert read_on_image(auto, "t1") == (True, True)
+    assert read_on_image(ForestParams(interfaces="auto", skin_from="constant"), "dixon") == \
+        (True, False)
+    assert read_on_image(auto, "ct") == (False, False)
     assert read_on_image(ForestParams(interfaces="image"), "ct") == (True, False)
-    assert read_on_image(ForestParams(skin_from="constant"), "dixon") == (True, False)
     with pytest.raises(ValueError, match="interfaces"):
         ForestParams(interfaces="sub-voxel")
 
 
 def test_the_chain_reads_t1_on_the_image_and_records_it(trunk):
-    """``mri_anatomy.run`` (the fat map alone) reads a T1 scan's interfaces on the image and
-    says so in its diagnostics; its skin voxels' thickness is the image's reading."""
+    """``mri_anatomy.run`` (the fat map alone), asked to (``forest: interfaces: auto``),
+    reads a T1 scan's interfaces on the image and says so in its diagnostics; its skin voxels'
+    thickness is the image's reading. By default it keeps the forest's lengths."""
     import mri_anatomy as ma
 
     body, truth = trunk
     scan = body.scan(spacing_mm=(3.0, 3.0, 3.0), rotation_deg=(0, 5, -20), length_mm=30,
                      truth=truth, seed=7)
-    result = ma.run(scan.image("t1"), contrast="t1", progress=False)
+    result = ma.run(scan.image("t1"), contrast="t1", progress=False,
+                    params=ma.PipelineParams().updated({"forest": {"interfaces": "auto"}}))
     record = result.diagnostics["thickness"]
     assert record["interfaces"] == "image" and record["skin"] == "image"
     voxels = result.skin_voxels
     err = voxels.thickness_mm - truth.at(voxels.points_ras_mm)
     assert np.median(np.abs(err)) <= 0.5
-    plain = ma.run(scan.image("t1"), contrast="t1", progress=False,
-                   params=ma.PipelineParams().updated({"forest": {"interfaces": "labels"}}))
+    plain = ma.run(scan.image("t1"), contrast="t1", progress=False)
     assert plain.diagnostics["thickness"] == {"interfaces": "labels"}
     err_plain = plain.skin_voxels.thickness_mm - truth.at(plain.skin_voxels.points_ras_mm)
     assert np.median(np.abs(err)) < 0.5 * np.median(np.abs(err_plain))
