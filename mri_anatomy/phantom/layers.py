@@ -180,15 +180,20 @@ class LayeredTrunk:
         fractions = np.zeros(shape + (len(LAYERS),), np.float32)
         centre = np.zeros(shape, np.uint8)
         i, j = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
+        # an odd n has the centre among its points: it is not evaluated twice
+        middle = int(np.flatnonzero(np.all(offsets == 0, axis=1))[0]) if n % 2 else -1
         for k in range(shape[2]):
             ijk = np.column_stack([i.ravel(), j.ravel(), np.full(i.size, k)]).astype(float)
-            centre[..., k] = self.tissue(ijk @ affine[:3, :3].T + affine[:3, 3]).reshape(
-                shape[:2])
+            if middle < 0:
+                centre[..., k] = self.tissue(ijk @ affine[:3, :3].T + affine[:3, 3]).reshape(
+                    shape[:2])
             counts = np.zeros((i.size, len(LAYERS)), np.float32)
-            for off in offsets:
+            for n_off, off in enumerate(offsets):
                 pts = (ijk + off) @ affine[:3, :3].T + affine[:3, 3]
                 code = self.tissue(pts)
                 counts[np.arange(len(code)), code] += 1.0
+                if n_off == middle:
+                    centre[..., k] = code.reshape(shape[:2])
             fractions[:, :, k] = (counts / len(offsets)).reshape(shape[:2] + (len(LAYERS),))
         return fractions, centre
 
