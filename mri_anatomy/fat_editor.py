@@ -413,9 +413,10 @@ def edit_fatmap(fatmap: FatMap, weights: FatWeights, scale: Mapping[str, float] 
         raise ValueError(f"the fat map is {fatmap.shape} texels, the weights "
                          f"{weights.coverage.shape}: bake both at one texture size")
     factor = np.tensordot(s.astype(np.float32), weights.basis_mm, axes=1)
+    record = {**fatmap.provenance,
+              "fat_editor": {"scale": dict(zip(weights.names, map(float, s)))}}
     return FatMap(fatmap.texture_mm * factor, fatmap.coverage, reference=fatmap.reference,
-                  provenance={**fatmap.provenance,
-                              "fat_editor": {"scale": dict(zip(weights.names, map(float, s)))}})
+                  provenance=record, skin_mm=fatmap.skin_mm)
 
 
 @dataclass(frozen=True)

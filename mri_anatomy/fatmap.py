@@ -52,6 +52,9 @@ class FatMap:
 
     ``texture_mm`` (H, W) holds a value everywhere (measured or filled); ``coverage`` (H, W)
     is the splat weight each texel received (0 where the value was filled in, not measured).
+    ``skin_mm`` (H, W), where the skin's own thickness was read on the image
+    (:mod:`mri_anatomy.subvoxel`), holds it the same way (None where the skin was taken as a
+    constant): the transfer then erodes the registered skin by the fat and this skin.
     """
 
     texture_mm: NDArray[np.float32]
@@ -59,6 +62,7 @@ class FatMap:
     reference: str = ""
     uv_convention: str = UV_CONVENTION
     provenance: Mapping = field(default_factory=dict)
+    skin_mm: NDArray[np.float32] | None = None
 
     def __post_init__(self):
         tex = np.asarray(self.texture_mm, dtype=np.float32)
@@ -68,10 +72,18 @@ class FatMap:
                              f"and {cov.shape}")
         if not np.isfinite(tex).all():
             raise ValueError("the texture holds NaN or infinite values")
-        for a in (tex, cov):
-            a.setflags(write=False)
+        skin = None
+        if self.skin_mm is not None:
+            skin = np.asarray(self.skin_mm, dtype=np.float32)
+            if skin.shape != tex.shape or not np.isfinite(skin).all():
+                raise ValueError(f"the skin texture must be finite and of the texture's shape "
+                                 f"{tex.shape}, got {skin.shape}")
+        for a in (tex, cov, skin):
+            if a is not None:
+                a.setflags(write=False)
         object.__setattr__(self, "texture_mm", tex)
         object.__setattr__(self, "coverage", cov)
+        object.__setattr__(self, "skin_mm", skin)
         object.__setattr__(self, "provenance", dict(self.provenance))
 
     @property
@@ -84,20 +96,23 @@ class FatMap:
 
     def sample(self, uv: NDArray) -> NDArray[np.float64]:
         """Thickness (mm) at (u,v) points (N, 2), bilinear; outside [0,1] clamps."""
-        uv = np.asarray(uv, dtype=float).reshape(-1, 2)
-        h, w = self.shape
-        rows = np.clip(uv[:, 1], 0, 1) * h - 0.5
-        cols = np.clip(uv[:, 0], 0, 1) * w - 0.5
-        return ndimage.map_coordinates(self.texture_mm.astype(np.float64), [rows, cols],
-                                       order=1, mode="nearest")
+        return _sample(self.texture_mm, uv)
+
+    def sample_skin(self, uv: NDArray) -> NDArray[np.float64] | None:
+        """The skin's thickness (mm) at (u,v) points, as :meth:`sample`; None where the map
+        has no skin texture."""
+        return None if self.skin_mm is None else _sample(self.skin_mm, uv)
 
     def stats(self) -> dict:
         m = self.measured
         t = self.texture_mm[m]
-        return {"shape": list(self.shape), "measured_share": float(m.mean()),
-                "measured_mean_mm": float(t.mean()) if t.size else None,
-                "measured_median_mm": float(np.median(t)) if t.size else None,
-                "measured_max_mm": float(t.max()) if t.size else None}
+        out = {"shape": list(self.shape), "measured_share": float(m.mean()),
+               "measured_mean_mm": float(t.mean()) if t.size else None,
+               "measured_median_mm": float(np.median(t)) if t.size else None,
+               "measured_max_mm": float(t.max()) if t.size else None}
+        if self.skin_mm is not None and t.size:
+            out["skin_median_mm"] = float(np.median(self.skin_mm[m]))
+        return out
 
     def __repr__(self) -> str:
         s = self.stats()
@@ -112,6 +127,15 @@ class FatMap:
         reference into a skin with none, as the fat editor needs for its bones."""
         return cls(np.zeros((size, size), np.float32), np.ones((size, size), np.float32),
                    reference=reference, provenance={"constant_mm": 0.0})
+
+
+def _sample(texture: NDArray, uv: NDArray) -> NDArray[np.float64]:
+    uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+    h, w = texture.shape
+    rows = np.clip(uv[:, 1], 0, 1) * h - 0.5
+    cols = np.clip(uv[:, 0], 0, 1) * w - 0.5
+    return ndimage.map_coordinates(texture.astype(np.float64), [rows, cols], order=1,
+                                   mode="nearest")
 
 
 def _harmonic_fill(values: NDArray, known: NDArray, tol_mm: float = 0.01) -> NDArray:
@@ -131,7 +155,7 @@ def _harmonic_fill(values: NDArray, known: NDArray, tol_mm: float = 0.01) -> NDA
 
 def bake_fatmap(uv: NDArray, thickness_mm: NDArray, *, size: int | tuple[int, int] = 512,
                 reference: str = "", min_weight: float = 0.05,
-                provenance: Mapping | None = None) -> FatMap:
+                provenance: Mapping | None = None, skin_mm: NDArray | None = None) -> FatMap:
     """Bake thickness values at reference (u,v) points into a texture.
 
     Parameters
@@ -142,14 +166,40 @@ def bake_fatmap(uv: NDArray, thickness_mm: NDArray, *, size: int | tuple[int, in
     size : int or (height, width)
     min_weight : float
         Texels with less splat weight are filled in rather than measured.
+    skin_mm : (N,), optional
+        The skin's thickness at the same points (NaN where it was not read), baked into the
+        map's skin texture the same way.
     """
     uv = np.asarray(uv, dtype=float).reshape(-1, 2)
     values = np.asarray(thickness_mm, dtype=float).ravel()
     if len(uv) != len(values):
         raise ValueError(f"{len(uv)} uv points but {len(values)} thickness values")
     ok = np.isfinite(uv).all(1) & np.isfinite(values)
-    uv, values = uv[ok], values[ok]
     h, w = (size, size) if np.isscalar(size) else size
+    acc, wsum = _splat(uv[ok], values[ok], h, w)
+    known = wsum >= min_weight
+    mean = np.divide(acc, wsum, out=np.zeros_like(acc), where=known)
+    texture = _harmonic_fill(mean, known)
+    skin = None
+    if skin_mm is not None:
+        skin_values = np.asarray(skin_mm, dtype=float).ravel()
+        if len(skin_values) != len(values):
+            raise ValueError(f"{len(values)} thickness values but {len(skin_values)} skin ones")
+        read = ok & np.isfinite(skin_values)
+        if read.any():
+            s_acc, s_sum = _splat(uv[read], skin_values[read], h, w)
+            s_known = s_sum >= min_weight
+            skin = _harmonic_fill(np.divide(s_acc, s_sum, out=np.zeros_like(s_acc),
+                                            where=s_known), s_known).astype(np.float32)
+    record = dict(provenance or {})
+    record.setdefault("points", int(ok.sum()))
+    return FatMap(texture.astype(np.float32), np.where(known, wsum, 0).astype(np.float32),
+                  reference=reference, provenance=record, skin_mm=skin)
+
+
+def _splat(uv: NDArray, values: NDArray, h: int, w: int) -> tuple[NDArray, NDArray]:
+    """Bilinear splats of ``values`` at ``uv`` on an (h, w) texture: the weighted sums and
+    the weights."""
     x = np.clip(uv[:, 0], 0, 1) * w - 0.5
     y = np.clip(uv[:, 1], 0, 1) * h - 0.5
     x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
@@ -162,14 +212,7 @@ def bake_fatmap(uv: NDArray, thickness_mm: NDArray, *, size: int | tuple[int, in
         flat = r * w + c
         acc += np.bincount(flat, wt * values, minlength=h * w)
         wsum += np.bincount(flat, wt, minlength=h * w)
-    acc, wsum = acc.reshape(h, w), wsum.reshape(h, w)
-    known = wsum >= min_weight
-    mean = np.divide(acc, wsum, out=np.zeros_like(acc), where=known)
-    texture = _harmonic_fill(mean, known)
-    record = dict(provenance or {})
-    record.setdefault("points", int(len(values)))
-    return FatMap(texture.astype(np.float32), np.where(known, wsum, 0).astype(np.float32),
-                  reference=reference, provenance=record)
+    return acc.reshape(h, w), wsum.reshape(h, w)
 
 
 def average_fatmaps(maps: Sequence[FatMap], *, weights: Sequence[float] | None = None
@@ -192,8 +235,13 @@ def average_fatmaps(maps: Sequence[FatMap], *, weights: Sequence[float] | None =
     known = cov > 0
     mean = np.divide(acc, cov, out=np.zeros(shape), where=known)
     texture = _harmonic_fill(mean, known)
+    skin = None
+    if all(m.skin_mm is not None for m in maps):
+        s_acc = sum(wt * m.coverage * m.skin_mm.astype(np.float64) for wt, m in zip(wts, maps))
+        skin = _harmonic_fill(np.divide(s_acc, cov, out=np.zeros(shape), where=known),
+                              known).astype(np.float32)
     record = {"average_of": len(maps), "weights": wts.tolist(),
               "atlas": maps[0].provenance.get("atlas"),
               "inputs": [m.provenance.get("subject") for m in maps]}
     return FatMap(texture.astype(np.float32), cov.astype(np.float32), reference=ref,
-                  provenance=record)
+                  provenance=record, skin_mm=skin)

@@ -415,7 +415,7 @@ def _fatmap(image, params: PipelineParams, reference: ReferenceAnatomy | None,
     timings.update(segment_s=round(t1 - t0, 3), forest_s=round(t2 - t1, 3))
     summary = thickness_summary(forest, labels)
     voxels = SkinVoxels(forest.skin_ijk(), forest.skin_points_ras(), forest.thickness_mm,
-                        forest.rooted)
+                        forest.rooted, skin_mm=forest.skin_mm)
     parts = {"tissue_labels": labels, "thickness": forest.thickness_volume(),
              "skin_voxels": voxels, "summary": summary, "forest": forest}
     notes = fat_notes(summary)
@@ -456,7 +456,8 @@ def _register_and_bake(reference: ReferenceAnatomy, skin: Surface, forest, voxel
     corr = correspondence(registration, forest.skin_points_ras())
     if given is None:
         atlas = "segment" if "atlas_chart" in reference.skin.point_data else "own"
-        given = bake_fatmap(corr.uv, forest.thickness_mm, size=params.fatmap.texture_size,
+        given = bake_fatmap(corr.uv, forest.thickness_mm, skin_mm=forest.skin_mm,
+                            size=params.fatmap.texture_size,
                             min_weight=params.fatmap.min_weight, reference=reference.name,
                             provenance={"atlas": atlas, "reference": reference.name,
                                         "reference_provenance": dict(reference.provenance)})

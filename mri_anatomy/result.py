@@ -54,6 +54,9 @@ class SkinVoxels:
         neighbour's: a skin voxel whose fat all went to its neighbours).
     uv : (N, 2) array or None
         Each voxel's (u,v) on the reference skin, when one was registered.
+    skin_mm : (N,) array or None
+        The skin's own thickness under each voxel where the image was read for it (NaN where
+        it was not); None where the skin was taken as a constant.
     """
 
     ijk: NDArray[np.int64]
@@ -61,6 +64,7 @@ class SkinVoxels:
     thickness_mm: NDArray[np.float64]
     own_tree: NDArray[np.bool_]
     uv: NDArray[np.float64] | None = None
+    skin_mm: NDArray[np.float64] | None = None
 
     def __len__(self) -> int:
         return len(self.thickness_mm)

@@ -60,11 +60,16 @@ def subvoxel_forest(forest, labels: LabelVolume, image, contrast: str, *, skin_m
     on_image, skin = read_on_image(forest.params, contrast)
     if not on_image or min(forest.shape) < 3:
         return forest, {"interfaces": "labels"}
+    skin_read = np.full(forest.n_skin, np.nan) if skin else None
     thickness, measured = profile_thickness(forest, labels, image, contrast, skin_mm=skin_mm,
-                                            measure_skin=skin)
+                                            measure_skin=skin, skin_out=skin_read)
     record = {"interfaces": "image", "skin": "image" if skin else f"constant {skin_mm:g} mm",
               "read_share": round(float(measured.mean()), 4) if measured.size else 0.0}
-    return dataclasses.replace(forest, thickness_mm=thickness), record
+    if skin and np.isfinite(skin_read).any():
+        p10, p50, p90 = np.nanpercentile(skin_read, [10, 50, 90])
+        record["skin_mm"] = {"median": round(float(p50), 3), "p10": round(float(p10), 3),
+                             "p90": round(float(p90), 3)}
+    return dataclasses.replace(forest, thickness_mm=thickness, skin_mm=skin_read), record
 
 
 def scan_signal(image: Volume | Mapping[str, Volume], contrast: str) -> tuple[NDArray, NDArray]:
@@ -110,9 +115,31 @@ def _level_at(signal: NDArray, mask: NDArray[np.bool_], sigma_vox, ijk: NDArray
     return np.where(small, fallback, n_at / np.where(small, 1.0, d_at))
 
 
+def _pure_fat(signal: NDArray, sat: NDArray[np.bool_], under: NDArray[np.bool_],
+              inside: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """Where the fat's own level is read: voxels a voxel deep in fat, subcutaneous or not.
+
+    The segmented fat's mean is no fat level where the layer is a voxel or two thick: its
+    voxels share their signal with the skin and the muscle (on a lean trunk at 3.5 mm, a mean
+    of 0.69 of the fat's), and a half level between it and the tissue under it lies too low,
+    so the fascia reads a millimetre or more too deep. The core of the subcutaneous fat is
+    pure; where it is too thin to have one, the core of all the fat the image shows inside
+    the body (visceral, intermuscular, marrow of fat signal) is, and the local level takes
+    both.
+    """
+    core = ndimage.binary_erosion(sat)
+    if core.sum() > 100:
+        return core
+    fat, tissue = (float(np.median(signal[m])) for m in (sat, under))
+    bright = inside & (np.sign(fat - tissue) * (signal - fat) > 0)
+    core |= ndimage.binary_erosion(bright)
+    return core if core.sum() > 100 else sat
+
+
 def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, Volume],
                       contrast: str, *, skin_mm: float = 2.0, level_sigma_mm: float = 20.0,
-                      step_voxels: float = 0.2, measure_skin: bool = False
+                      step_voxels: float = 0.2, measure_skin: bool = False,
+                      skin_out: NDArray[np.float64] | None = None
                       ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     """The fat thickness under each skin voxel of ``forest`` (its ``skin_index`` order), read
     on the image (see the module notes); and which were (the others keep the forest's).
@@ -132,6 +159,11 @@ def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, 
         Reach of the local tissue levels.
     step_voxels : float
         The profile's sampling step, in voxels (of the smallest spacing).
+    measure_skin : bool
+        Read the skin's thickness too (else ``skin_mm`` everywhere).
+    skin_out : (K,) float array, optional
+        Filled with the skin's thickness where it was read (and where a skin voxel took a
+        neighbour's reading); left as it is elsewhere.
     """
     signal, edge_signal = scan_signal(image, contrast)
     affine = np.asarray(labels.affine, float)
@@ -149,9 +181,8 @@ def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, 
     grown1 = ndimage.binary_dilation(sat, iterations=1)
     grown3 = ndimage.binary_dilation(sat, iterations=3)
     under = grown3 & ~grown1 & body & ~skin & ~sat
-    core = ndimage.binary_erosion(sat)
-    core = core if core.sum() > 100 else sat
     under = under if under.sum() > 100 else body & ~sat & ~skin
+    core = _pure_fat(signal, sat, under, body & ~skin)
     outside = ndimage.binary_dilation(body, iterations=3) & ~ndimage.binary_dilation(body)
     air = float(np.median(edge_signal[outside])) if outside.any() else 0.0
 
@@ -199,6 +230,7 @@ def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, 
         lv["edge_fat"] = _level_at(signal, sat, sigma_vox, ijk)
         lv["edge_under"] = lv["under"]
     out = np.full(len(roots), np.nan)
+    skin_read = np.full(len(roots), np.nan)
     # chunks of roots of about the same reach, each read as deep as it needs
     order = np.argsort(reach, kind="stable")
     for start in range(0, len(roots), 4096):
@@ -211,12 +243,14 @@ def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, 
             pts.shape[:2])
         eprof = prof if single else ndimage.map_coordinates(
             edge_signal, coords, order=1, mode="nearest").reshape(pts.shape[:2])
-        out[sl] = _interfaces(s, prof, eprof, lv["fat"][sl], lv["under"][sl],
+        out[sl], skin_read[sl] = _interfaces(s, prof, eprof, lv["fat"][sl], lv["under"][sl],
                               lv["edge_fat"][sl], lv["edge_under"][sl], air, reach[sl],
                               skin_mm, voxel[sl], measure_skin, margin, air_prof)
     good = np.isfinite(out)
     thickness[roots[good]] = out[good]
     measured[roots[good]] = True
+    if skin_out is not None and measure_skin:
+        skin_out[roots[good]] = skin_read[good]
     # a skin voxel not read so takes the nearest one's that was, within the skin layer: one
     # with no tree of its own (the forest leaves some of them 0 over fat, where no rooted
     # neighbour lay near enough), or one whose profile showed no fat where the forest found some
@@ -226,6 +260,8 @@ def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, 
         dist, near = cKDTree(xyz[measured]).query(xyz[rest], workers=-1)
         close = dist <= 2.5 * float(spacing.max())
         thickness[rest[close]] = thickness[np.flatnonzero(measured)[near[close]]]
+        if skin_out is not None and measure_skin:
+            skin_out[rest[close]] = skin_out[np.flatnonzero(measured)[near[close]]]
     return thickness, measured
 
 
@@ -282,7 +318,8 @@ def _integral(s: NDArray, prof: NDArray, ends: NDArray) -> NDArray[np.float64]:
 def _interfaces(s, prof, eprof, fat, under, edge_fat, edge_under, air, reach, skin_mm, voxel,
                 measure_skin=False, margin=0.0, air_prof=0.0):
     """Fat thickness along each row's profile: the fascia's crossing less the body edge's
-    and the skin's (see the module notes); NaN where the profile shows no fat."""
+    and the skin's (see the module notes), and the skin's thickness; NaN where the profile
+    shows no fat."""
     n = len(prof)
     # the body's edge: going in, the first crossing of halfway from air to the tissue that
     # reads nearest air
@@ -328,4 +365,5 @@ def _interfaces(s, prof, eprof, fat, under, edge_fat, edge_under, air, reach, sk
         skin = skin_mm
     t = p - o - skin
     bad = ~seen | ~np.isfinite(t) | (p > reach) | (np.abs(fat - under) <= 0)
-    return np.where(bad, np.nan, np.maximum(t, 0.0))
+    return (np.where(bad, np.nan, np.maximum(t, 0.0)),
+            np.where(bad, np.nan, np.broadcast_to(skin, t.shape)))

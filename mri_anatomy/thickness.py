@@ -51,20 +51,22 @@ class ForestParams:
     inherit_mm : float or None
         How far into the skin layer a skin voxel without a tree looks for one that has a tree
         (default: 2.5 x the largest voxel spacing).
-    interfaces : {"labels", "image", "auto"}
-        Where the lengths come from, once the forest has said which fat is whose: ``labels``
-        (the default), the forest's own (``thickness_from``: voxel lengths of the label map);
-        ``image``, the skin/fat and fat/muscle interfaces read on the image along the normal,
-        within the voxel (:func:`mri_anatomy.subvoxel.profile_thickness`); ``auto``: ``image``
-        for ``t1`` and ``dixon``, ``labels`` for the others. Measured on the layered trunk
-        (``benchmarks/bench_thickness.py --accuracy``; skin 1.2-3.5 mm, fat 6.7-29 mm) at
-        3 mm voxels, median and 90th percentile of the absolute error: T1 2.30/3.49 mm with
-        the labels, 0.40/0.87 with the image; Dixon 0.89/2.22 and 0.17/0.42; CT 1.03/2.79
-        and 0.71/1.76, but on the real CT torso (3 mm) the BodyParts3D transfer's mean Dice
-        over 21 structures was 0.502 with the image against 0.512 with the labels. Not the
-        default: a layer thinner than the voxel reads too thick (the lean phantom's 2.9 mm
-        of fat at 3.5 x 3.5 x 6 mm voxels: 4.3 mm with a 2 mm skin, 5.7 with the skin read,
-        3.5 with the labels). On T2-FS the image's profile misplaces the fascia.
+    interfaces : {"auto", "labels", "image"}
+        Where the lengths come from, once the forest has said which fat is whose: ``labels``,
+        the forest's own (``thickness_from``: voxel lengths of the label map); ``image``, the
+        skin/fat and fat/muscle interfaces read on the image along the normal, within the
+        voxel (:func:`mri_anatomy.subvoxel.profile_thickness`); ``auto`` (the default):
+        ``image`` for ``t1`` and ``dixon``, ``labels`` for the others. Measured on the
+        layered trunk (``benchmarks/bench_thickness.py --accuracy``; skin 1.2-3.5 mm, fat
+        6.7-29 mm) at 3 mm voxels, median and 90th percentile of the absolute error: T1
+        2.30/3.49 mm with the labels, 0.40/0.87 with the image; Dixon 0.89/2.22 and
+        0.17/0.42; CT 1.03/2.79 and 0.71/1.76, but on the real CT torso (3 mm) the
+        BodyParts3D transfer's mean Dice over 21 structures was 0.502 with the image against
+        0.512 with the labels, so CT keeps the labels. On the phantom of
+        :mod:`mri_anatomy.phantom` (a constant 2 mm skin), T1: lean at 3.5 x 3.5 x 6 mm
+        (2.9 mm of fat) 0.88/2.34 with the labels, 0.82/2.67 with the image; obese at 3 mm
+        2.21/11.3 and 0.91/2.11; android at 3.5 x 3.5 x 6 mm 2.59/4.60 and 0.87/2.36. On T2-FS
+        the image's profile misplaces the fascia.
     skin_from : {"auto", "image", "constant"}
         With ``interfaces: image``, the skin's thickness (taken off the edge-to-fascia
         length): ``image``, what the layer lacks of the fat's signal, the skin read as the
@@ -77,7 +79,7 @@ class ForestParams:
     thickness_from: str = "fascia"
     max_depth_mm: float | None = None
     inherit_mm: float | None = None
-    interfaces: str = "labels"
+    interfaces: str = "auto"
     skin_from: str = "auto"
 
     def __post_init__(self):
@@ -116,6 +118,8 @@ class ThicknessForest:
     thickness_mm : (K,) float64, fat thickness under each skin voxel (0 where there is none)
     rooted : (K,) bool, whether the skin voxel roots a tree of its own
     params : ForestParams
+    skin_mm : (K,) float64 or None, the skin's own thickness under each skin voxel where the
+        image was read for it (:mod:`mri_anatomy.subvoxel`; NaN where it was not), else None
     """
 
     shape: tuple[int, int, int]
@@ -129,10 +133,13 @@ class ThicknessForest:
     thickness_mm: NDArray[np.float64]
     rooted: NDArray[np.bool_]
     params: ForestParams = field(default_factory=ForestParams)
+    skin_mm: NDArray[np.float64] | None = None
 
     def __post_init__(self):
         for name in ("fat_index", "root", "predecessor", "path_mm", "straight_mm", "skin_index",
-                     "thickness_mm", "rooted"):
+                     "thickness_mm", "rooted", "skin_mm"):
+            if getattr(self, name) is None:
+                continue
             arr = np.asarray(getattr(self, name)).view()
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)

@@ -26,6 +26,7 @@ import dataclasses
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -48,8 +49,12 @@ from .mesh_ops import closest_points, surface_samples, voxelize
 from .surface import Surface
 from .volume import LabelVolume, Volume
 
+if TYPE_CHECKING:
+    from .fatmap import FatMap
+
 __all__ = ["BoneFit", "FinalField", "Grid", "SkinField", "TransferParams", "TransferResult",
-           "anatomy_labels", "erode_along_forest", "erode_skin", "final_field", "fit_bones",
+           "anatomy_labels", "erode_along_forest", "erode_skin", "erosion_depth", "final_field",
+           "fit_bones",
            "skin_field", "transfer", "transfer_checks", "warp_anatomy"]
 
 
@@ -65,7 +70,9 @@ class TransferParams:
         voxel size where that is coarser (the fields are smooth: a coarse scan gains nothing
         from a finer grid, and the cost grows as the cube of the ratio).
     skin_mm : float or None
-        Skin thickness of the target (added to the fat depth when eroding). ``None``: 2 mm
+        Skin thickness of the target (added to the fat depth when eroding), where the fat map
+        has no skin texture of its own (one whose skin was read on the image,
+        :class:`~mri_anatomy.fatmap.FatMap`, is eroded by it). ``None``: 2 mm
         (:data:`SKIN_MM`); :func:`mri_anatomy.pipeline.run` takes the segmentation's
         ``skin_mm``, so that the skin the fat was measured under is the skin eroded.
     reference_skin_mm : float
@@ -170,6 +177,14 @@ def smoothed_normals(surface: Surface, passes: int, *, adjacency=None) -> NDArra
     return n
 
 
+def erosion_depth(fatmap: FatMap, uv: NDArray, skin_mm: float) -> NDArray[np.float64]:
+    """How deep (mm) the registered skin is eroded at reference (u,v) points: the fat map's
+    fat and its skin texture where it has one (the skin read on the image with the fat), else
+    ``skin_mm``."""
+    skin = fatmap.sample_skin(uv)
+    return np.maximum(fatmap.sample(uv), 0.0) + (skin_mm if skin is None else skin)
+
+
 def _depths(skin: Surface, depth_mm) -> NDArray:
     depth = np.asarray(depth_mm, dtype=float).reshape(-1)
     if depth.shape != (skin.n_points,):
@@ -228,8 +243,8 @@ def erode_along_forest(skin: Surface, depth_mm: NDArray, forest, *, normal_smoot
                        ) -> tuple[Surface, dict]:
     """Move each vertex of ``skin`` inward by ``depth_mm`` following the forest of shortest
     paths (paper, section 5): from the nearest skin voxel that roots a tree, along that tree's
-    branch to its deepest voxel (:meth:`~.thickness.ThicknessForest.branches`) for that arc length, and
-    on along the smoothed inward normal for what is left of the depth beyond the branch's end.
+    branch to its deepest voxel (:meth:`~.thickness.ThicknessForest.branches`) for that arc
+    length, and on along the smoothed inward normal for what is left of the depth beyond the branch's end.
     Vertices farther than two voxels from every skin voxel with a tree (no fat there) move
     along the normal. The offsets are then averaged ``normal_smoothing`` times
     over each vertex's ring, as the normals are: a branch is a chain of voxel steps.
@@ -818,7 +833,7 @@ def transfer(reference: ReferenceAnatomy, registration, fatmap, params: Transfer
     t = {}
     t0 = time.perf_counter()
     uv = np.asarray(reference.skin.point_data["uv"])
-    depth = np.maximum(fatmap.sample(uv), 0.0) + params.skin_mm
+    depth = erosion_depth(fatmap, uv, params.skin_mm)
     overlap = registration.overlap
     if params.erosion == "forest":
         eroded, erosion = erode_along_forest(registration.deformed, depth, forest,

@@ -88,8 +88,9 @@ def test_dixon_at_2mm_meets_the_fine_voxel_target(trunk):
 
 
 def test_labels_only_keeps_the_forest():
-    assert read_on_image(ForestParams(), "t1") == (False, False)      # the default: labels
-    auto = ForestParams(interfaces="auto")
+    assert read_on_image(ForestParams(interfaces="labels"), "t1") == (False, False)
+    auto = ForestParams()                                              # the default: auto
+    assert auto.interfaces == "auto"
     assert read_on_image(auto, "t2fs") == (False, False)
     assert read_on_image(auto, "dixon") == (True, True)
     assert read_on_image(auto, "t1") == (True, True)
@@ -101,23 +102,69 @@ def test_labels_only_keeps_the_forest():
         ForestParams(interfaces="sub-voxel")
 
 
-def test_the_chain_reads_t1_on_the_image_and_records_it(trunk):
-    """``mri_anatomy.run`` (the fat map alone), asked to (``forest: interfaces: auto``),
-    reads a T1 scan's interfaces on the image and says so in its diagnostics; its skin voxels'
-    thickness is the image's reading. By default it keeps the forest's lengths."""
+def test_the_chain_reads_t1_on_the_image_and_records_it(trunk, tmp_path):
+    """``mri_anatomy.run`` (the fat map alone) reads a T1 scan's interfaces on the image by
+    default and says so in its diagnostics; its skin voxels' thickness is the image's
+    reading, and each carries the skin's own thickness, written to the table and baked
+    nowhere without a reference. ``forest: interfaces: labels`` keeps the forest's lengths."""
     import mri_anatomy as ma
 
     body, truth = trunk
     scan = body.scan(spacing_mm=(3.0, 3.0, 3.0), rotation_deg=(0, 5, -20), length_mm=30,
                      truth=truth, seed=7)
-    result = ma.run(scan.image("t1"), contrast="t1", progress=False,
-                    params=ma.PipelineParams().updated({"forest": {"interfaces": "auto"}}))
+    result = ma.run(scan.image("t1"), contrast="t1", progress=False)
     record = result.diagnostics["thickness"]
     assert record["interfaces"] == "image" and record["skin"] == "image"
     voxels = result.skin_voxels
     err = voxels.thickness_mm - truth.at(voxels.points_ras_mm)
     assert np.median(np.abs(err)) <= 0.5
-    plain = ma.run(scan.image("t1"), contrast="t1", progress=False)
+    # the skin: read where the fat was, within the range the body has
+    read = np.isfinite(voxels.skin_mm)
+    assert read.mean() > 0.6
+    true_skin = truth.at(voxels.points_ras_mm[read], "skin")
+    assert np.median(np.abs(voxels.skin_mm[read] - true_skin)) < 0.8
+    assert 1.2 <= record["skin_mm"]["median"] <= 3.5
+    ma.save_result(result, tmp_path / "out")
+    back = ma.load_result(tmp_path / "out")
+    np.testing.assert_allclose(back.skin_voxels.skin_mm, voxels.skin_mm, atol=1e-3)
+    plain = ma.run(scan.image("t1"), contrast="t1", progress=False,
+                   params=ma.PipelineParams().updated({"forest": {"interfaces": "labels"}}))
     assert plain.diagnostics["thickness"] == {"interfaces": "labels"}
+    assert plain.skin_voxels.skin_mm is None
     err_plain = plain.skin_voxels.thickness_mm - truth.at(plain.skin_voxels.points_ras_mm)
     assert np.median(np.abs(err)) < 0.5 * np.median(np.abs(err_plain))
+
+
+def test_a_fat_map_carries_the_skin_it_was_read_with():
+    """Baked with the skin's readings, a fat map holds a skin texture the same way as the
+    fat's (NaN readings left out), keeps it through saving and averaging, and the transfer
+    erodes by fat and skin (its ``skin_mm`` only where the map has none)."""
+    from mri_anatomy.fatmap import average_fatmaps, bake_fatmap
+    from mri_anatomy.io import load_fatmap, save_fatmap
+
+    rng = np.random.default_rng(0)
+    uv = rng.random((4000, 2))
+    fat = 5.0 + 3.0 * uv[:, 0]
+    skin = np.where(rng.random(4000) < 0.7, 1.0 + 2.0 * uv[:, 1], np.nan)
+    fatmap = bake_fatmap(uv, fat, size=24, skin_mm=skin)
+    probe = np.array([[0.25, 0.2], [0.7, 0.8]])
+    np.testing.assert_allclose(fatmap.sample_skin(probe), 1.0 + 2.0 * probe[:, 1], atol=0.15)
+    np.testing.assert_allclose(fatmap.sample(probe), 5.0 + 3.0 * probe[:, 0], atol=0.15)
+    assert bake_fatmap(uv, fat, size=24).sample_skin(probe) is None
+    assert 1.9 < fatmap.stats()["skin_median_mm"] < 2.1
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as folder:
+        back = load_fatmap(save_fatmap(fatmap, Path(folder) / "map.npz"))
+    np.testing.assert_array_equal(back.skin_mm, fatmap.skin_mm)
+    mean = average_fatmaps([fatmap, back])
+    np.testing.assert_allclose(mean.skin_mm, fatmap.skin_mm, atol=1e-5)
+    with pytest.raises(ValueError, match="skin"):
+        bake_fatmap(uv, fat, size=24, skin_mm=skin[:10])
+    from mri_anatomy.transfer import erosion_depth
+
+    np.testing.assert_allclose(erosion_depth(fatmap, probe, 2.0),
+                               fatmap.sample(probe) + fatmap.sample_skin(probe))
+    plain = bake_fatmap(uv, fat, size=24)
+    np.testing.assert_allclose(erosion_depth(plain, probe, 2.0), plain.sample(probe) + 2.0)

@@ -20,16 +20,17 @@ __all__ = ["load_fatmap", "save_fatmap"]
 
 def save_fatmap(fatmap: FatMap, path: str | os.PathLike) -> Path:
     """Write ``fatmap`` as ``.npz`` (atomically): texture (mm), coverage, UV convention,
-    reference, provenance (JSON)."""
+    reference, provenance (JSON), and the skin texture (mm) where it has one."""
     path = Path(path)
     if path.suffix != ".npz":
         raise ValueError(f"{path}: a fat map is saved as .npz")
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
+            skin = {} if fatmap.skin_mm is None else {"skin_mm": fatmap.skin_mm}
             np.savez_compressed(fh, texture_mm=fatmap.texture_mm, coverage=fatmap.coverage,
                                 format=FORMAT, uv_convention=fatmap.uv_convention,
                                 reference=fatmap.reference,
-                                provenance=json.dumps(to_plain(fatmap.provenance)))
+                                provenance=json.dumps(to_plain(fatmap.provenance)), **skin)
     return path
 
 
@@ -51,7 +52,8 @@ def load_fatmap(path: str | os.PathLike) -> FatMap:
                                        f"read at the wrong places")
             return FatMap(z["texture_mm"], z["coverage"], reference=str(z["reference"]),
                           uv_convention=convention,
-                          provenance=json.loads(str(z["provenance"])))
+                          provenance=json.loads(str(z["provenance"])),
+                          skin_mm=z["skin_mm"] if "skin_mm" in z.files else None)
     except (zipfile.BadZipFile, OSError, ValueError, KeyError) as exc:
         if isinstance(exc, InputError):
             raise

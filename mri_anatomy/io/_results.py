@@ -16,7 +16,8 @@ file                            contents
                                 4 muscle (+ ``.labels.json``)
 ``thickness_mm.nii.gz``         fat thickness (mm) under each skin voxel and along its tree
 ``skin_thickness.csv``          one row per skin voxel: i, j, k, x_mm, y_mm, z_mm,
-                                thickness_mm, own_tree (and u, v with a reference)
+                                thickness_mm, own_tree (skin_mm where the skin was
+                                read on the image; u, v with a reference)
 ``subject_skin.vtp``            the subject's skin surface
 ``registered_skin.vtp``         the reference skin registered onto it (point data ``uv``)
 ``fatmap.npz``                  the thickness (mm per texel) in the reference's (u,v) space
@@ -273,12 +274,16 @@ def _fmt(v) -> str:
 def _table(voxels: SkinVoxels) -> str:
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(list(TABLE_COLUMNS) + (["u", "v"] if voxels.uv is not None else []))
+    skins = voxels.skin_mm is not None
+    writer.writerow(list(TABLE_COLUMNS) + (["skin_mm"] if skins else [])
+                    + (["u", "v"] if voxels.uv is not None else []))
     uvs = voxels.uv if voxels.uv is not None else [()] * len(voxels)
-    for (i, j, k), (x, y, z), t, own, c in zip(voxels.ijk, voxels.points_ras_mm,
-                                              voxels.thickness_mm, voxels.own_tree, uvs):
+    skin = voxels.skin_mm if skins else [None] * len(voxels)
+    for (i, j, k), (x, y, z), t, own, sk, c in zip(voxels.ijk, voxels.points_ras_mm,
+                                                   voxels.thickness_mm, voxels.own_tree, skin,
+                                                   uvs):
         writer.writerow([i, j, k, f"{x:.2f}", f"{y:.2f}", f"{z:.2f}", f"{t:.3f}", int(own)]
-                        + [f"{v:.5f}" for v in c])
+                        + ([] if sk is None else [f"{sk:.3f}"]) + [f"{v:.5f}" for v in c])
     return buf.getvalue()
 
 
@@ -293,8 +298,11 @@ def _read_table(path: Path) -> SkinVoxels:
         raise InputError(path, f"not a skin thickness table (columns {header})")
     if data.size == 0:
         data = np.zeros((0, len(header)))
+    column = {name: i for i, name in enumerate(header)}
+    skin = data[:, column["skin_mm"]] if "skin_mm" in column else None
+    uv = data[:, [column["u"], column["v"]]] if {"u", "v"} <= set(column) else None
     return SkinVoxels(data[:, :3].astype(np.int64), data[:, 3:6], data[:, 6],
-                      data[:, 7].astype(bool), data[:, 8:10] if len(header) >= 10 else None)
+                      data[:, 7].astype(bool), uv, skin)
 
 
 def colour_tables(labels: LabelVolume, classes: Mapping[str, str]) -> tuple[str, str]:
