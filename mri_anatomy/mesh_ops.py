@@ -6,6 +6,8 @@ Everything is in RAS mm and works on :class:`~mri_anatomy.surface.Surface`.
 
 from __future__ import annotations
 
+import threading
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -312,6 +314,14 @@ def surface_samples(surface: Surface, step_mm: float) -> tuple[NDArray, NDArray,
     return np.vstack(pts), np.concatenate(faces), np.vstack(barys)
 
 
+#: voxelisations already made, per surface (weakly: an entry goes with its surface), per grid
+#: and options: the bounding box's bits. A surface is frozen, so its voxels on a grid do not
+#: change; the transfer's labels and its overlap report voxelize the same structures on the
+#: same grid (on a CT at 0.8 mm, 38 s of winding numbers each)
+_VOXELIZED: "weakref.WeakKeyDictionary[Surface, dict]" = weakref.WeakKeyDictionary()
+_VOXELIZED_LOCK = threading.Lock()
+
+
 def voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int], *,
              centres: bool = False, by: str = "winding") -> NDArray[np.bool_]:
     """Voxels of a grid inside a surface (or touched by it).
@@ -329,10 +339,49 @@ def voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int], *,
     With ``centres`` a voxel the surface touches is kept only when its centre lies inside
     (on the inner side of the closest point's normal, interpolated from the vertex normals):
     the voxelisation a label map or an overlap measure wants, with the mesh's volume; without
-    it the result is conservative (every touched voxel), as a solver's domain wants."""
+    it the result is conservative (every touched voxel), as a solver's domain wants.
+
+    A surface voxelized again on the same grid with the same options gets a copy of the first
+    result."""
+    affine = np.asarray(affine, float)
+    shape = tuple(int(n) for n in shape)
+    if by not in ("fill", "winding"):
+        raise ValueError(f"by must be fill or winding, got {by!r}")
+    key = (affine.tobytes(), shape, bool(centres), by)
+    with _VOXELIZED_LOCK:
+        hit = _VOXELIZED.get(surface, {}).get(key)
+    if hit is not None:
+        return _unpack(hit, shape)
+    out = _voxelize(surface, affine, shape, centres, by)
+    with _VOXELIZED_LOCK:
+        _VOXELIZED.setdefault(surface, {})[key] = _pack(out)
+    return out
+
+
+def _pack(mask: NDArray[np.bool_]):
+    """A mask as its bounding box and the box's bits."""
+    nz = [np.flatnonzero(mask.any(axis=tuple(a for a in range(mask.ndim) if a != ax)))
+          for ax in range(mask.ndim)]
+    if not all(len(n) for n in nz):
+        return ((), None, ())
+    box = tuple(slice(int(n[0]), int(n[-1]) + 1) for n in nz)
+    part = mask[box]
+    return box, np.packbits(part, axis=None), part.shape
+
+
+def _unpack(packed, shape) -> NDArray[np.bool_]:
+    box, bits, part_shape = packed
+    out = np.zeros(shape, dtype=bool)
+    if bits is not None:
+        n = int(np.prod(part_shape))
+        out[box] = np.unpackbits(bits, count=n).astype(bool).reshape(part_shape)
+    return out
+
+
+def _voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int], centres: bool,
+              by: str) -> NDArray[np.bool_]:
     from scipy import ndimage
 
-    affine = np.asarray(affine, float)
     spacing = np.linalg.norm(affine[:3, :3], axis=0)
     pts, _, _ = surface_samples(surface, 0.5 * float(spacing.min()))
     ijk = np.rint((pts - affine[:3, 3]) @ np.linalg.inv(affine[:3, :3]).T).astype(np.int64)
@@ -345,11 +394,9 @@ def voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int], *,
     # whole, then cropped
     lo = ijk.min(0) - 2
     hi = ijk.max(0) + 3
-    if by not in ("fill", "winding"):
-        raise ValueError(f"by must be fill or winding, got {by!r}")
     if by == "winding" and (not is_closed(surface) or vertex_components(surface).max() > 0):
         return _soup_inside(surface, affine, shape, ijk[ok], lo, hi, centres)
-    box = tuple(int(h - l) for l, h in zip(lo, hi))
+    box = tuple(int(b - a) for a, b in zip(lo, hi))
     shell = np.zeros(box, dtype=bool)
     shell[tuple((ijk - lo).T)] = True
     shell = ndimage.binary_closing(shell, iterations=1) | shell
@@ -364,7 +411,7 @@ def voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int], *,
     # the part of the box on the grid
     g_lo = np.maximum(lo, 0)
     g_hi = np.minimum(hi, shape)
-    inner = tuple(slice(int(a - l), int(b - l)) for a, b, l in zip(g_lo, g_hi, lo))
+    inner = tuple(slice(int(a - o), int(b - o)) for a, b, o in zip(g_lo, g_hi, lo))
     filled, shell = filled[inner], shell[inner]
     if centres:
         filled &= ~_outside_centres(surface, shell, g_lo, affine)
@@ -412,7 +459,7 @@ def winding_inside(surface: Surface, affine: NDArray, lo, hi, *,
     lo, hi = np.asarray(lo, int), np.asarray(hi, int)
     box = tuple(int(v) for v in hi - lo)
     spacing = np.linalg.norm(affine[:3, :3], axis=0)
-    stride = np.clip(np.floor(3.0 / spacing), 1, 4).astype(int)
+    stride = np.clip(np.floor(3.0 / spacing), 2, 4).astype(int)
     nodes = [np.unique(np.r_[np.arange(0, n, s), n - 1]) for n, s in zip(box, stride)]
 
     def inside(ijk):

@@ -142,6 +142,33 @@ def test_closed_parts_that_overlap_are_voxelised_as_their_union(spacing):
     assert _dice(inside, truth) > 0.98
 
 
+@pytest.mark.parametrize("spacing", [(3.0, 3.0, 3.0), (4.0, 4.0, 6.0)])
+def test_a_soup_on_a_coarse_grid_and_again_from_the_cache(spacing):
+    """On grids of 3-6 mm the winding number is taken on a lattice of every other voxel and
+    exactly where its cells disagree or the surface passes (every voxel was evaluated before:
+    the whole body's skin on the 4 mm transfer grid took 19 s, 5 s now); the union still holds.
+    Asked again, the same surface on the same grid gives the same voxels, as a new array."""
+    rng = np.random.default_rng(4)
+    affine = oblique_affine(spacing=spacing)
+    shape = tuple(int(120 / h) for h in spacing)
+    balls = [((0.0, 5.0, 8.0), 30.0), ((24.0, 5.0, 12.0), 20.0)]
+    pieces = []
+    for centre, radius in balls:
+        s = sphere(centre, radius)
+        keep = rng.random(len(s.faces)) > 0.05
+        pieces.append(s.points_ras_mm[s.faces[keep]].reshape(-1, 3))
+    points = np.vstack(pieces)
+    soup = Surface(points, np.arange(len(points)).reshape(-1, 3))
+    truth = _balls_mask(affine, shape, balls)
+    inside = voxelize(soup, affine, shape, centres=True)
+    assert _dice(inside, truth) > 0.95
+    again = voxelize(soup, affine, shape, centres=True)
+    assert again is not inside and np.array_equal(again, inside)
+    again[:] = False                                     # the caller's to change
+    np.testing.assert_array_equal(voxelize(soup, affine, shape, centres=True), inside)
+    assert voxelize(soup, affine, shape).sum() > inside.sum()   # other options, another entry
+
+
 def test_per_slice_metrics_find_the_drifting_slices():
     affine = np.diag([1.0, 1.0, 2.0, 1.0])
     a = np.zeros((30, 30, 20), bool)
