@@ -14,9 +14,9 @@ step is the step):
   the skin on the way in (the levels are local: smooth maps of the segmented fat and of the
   tissue just under it, so a bias field moves them with it).
 
-The fat thickness is ``p - o`` less the skin's thickness. Roots whose profile shows no fat (a
-layer thinner than the voxel, where the image cannot tell the two interfaces apart) keep the
-forest's value.
+The fat thickness is ``p - o`` less the skin's thickness. It is read under every skin voxel,
+as deep as the trees near it reach; those whose profile shows no fat (a layer thinner than the
+voxel, where the image cannot tell the two interfaces apart) keep the forest's value.
 """
 
 from __future__ import annotations
@@ -188,7 +188,11 @@ def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, 
 
     # the body's inward normal: the gradient of the smoothed body mask (in mm), on blocks of
     # two voxels (the full grid's filter and gradient took a second on 256x256x200)
-    roots = np.flatnonzero(forest.rooted)
+    # every skin voxel, not only those that root a tree: a fat layer thinner than the voxel
+    # is often not segmented at all, or held by a neighbour's tree, and the image still shows
+    # it (the layered trunk with 2-5 mm of fat at 3 mm voxels: 33 % of the skin voxels over
+    # more than 2 mm of fat read 0 mm from the roots alone on T1, 12 % so; Dixon 5.4 and 1.3)
+    roots = np.arange(forest.n_skin)
     ijk = np.column_stack(np.unravel_index(forest.skin_index[roots], forest.shape))
     coarse = ndimage.zoom(body.astype(np.float32), 0.5, order=1, grid_mode=True,
                           mode="grid-constant")

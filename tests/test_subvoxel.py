@@ -87,6 +87,26 @@ def test_dixon_at_2mm_meets_the_fine_voxel_target(trunk):
     assert np.percentile(np.abs(after), 90) <= 0.6
 
 
+@pytest.mark.parametrize("contrast, median", [("t1", 0.8), ("dixon", 0.4)])
+def test_a_layer_thinner_than_two_voxels_is_read_where_the_labels_miss_it(contrast, median):
+    """A lean trunk (2-5 mm of fat) at 3 mm voxels: the segmentation misses much of the fat
+    (T1: 33 % of the skin voxels over more than 2 mm of it have none; Dixon 6 %), the image
+    shows it. Read under every skin voxel, at most 1 % of those read 0, and the median error
+    is within the limit (measured: T1 0.55 mm against 1.98 with the labels, Dixon 0.23 against
+    0.85)."""
+    body = LayeredTrunk(fat_mm=(2.0, 5.0))
+    truth = body.truth(step_mm=1.0)
+    scan = body.scan(spacing_mm=(3.0, 3.0, 3.0), rotation_deg=(4, -3, 10), flip=(1,),
+                     length_mm=40, truth=truth, seed=3)
+    before, after, record, true = _errors(scan, contrast)
+    assert record["interfaces"] == "image"
+    over = true > 2.0
+    assert np.mean(over & (before + true == 0)) > 0.05           # what the labels miss
+    assert np.mean(over & (after + true == 0)) <= 0.01
+    assert np.median(np.abs(after)) <= median
+    assert np.median(np.abs(after)) < 0.5 * np.median(np.abs(before))
+
+
 def test_labels_only_keeps_the_forest():
     assert read_on_image(ForestParams(interfaces="labels"), "t1") == (False, False)
     auto = ForestParams()                                              # the default: auto
