@@ -422,12 +422,13 @@ def _voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int], ce
 def is_closed(surface: Surface) -> bool:
     """Whether every edge of ``surface`` borders exactly two triangles (a closed manifold,
     or several)."""
-    f = surface.faces
+    f = np.asarray(surface.faces, np.int64)
     if len(f) < 4:
         return False
     edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    _, counts = np.unique(edges, axis=0, return_counts=True)
-    return bool((counts == 2).all())
+    key = np.sort(edges[:, 0] * (int(f.max()) + 1) + edges[:, 1])    # one integer an edge
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1], True])
+    return bool((np.diff(starts) == 2).all())
 
 
 def winding_numbers(surface: Surface, points: NDArray) -> NDArray[np.float64]:
