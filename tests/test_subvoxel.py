@@ -188,3 +188,13 @@ def test_a_fat_map_carries_the_skin_it_was_read_with():
                                fatmap.sample(probe) + fatmap.sample_skin(probe))
     plain = bake_fatmap(uv, fat, size=24)
     np.testing.assert_allclose(erosion_depth(plain, probe, 2.0), plain.sample(probe) + 2.0)
+    # its picture (skinmap.png beside fatmap.png in a result folder)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from mri_anatomy.viz.fatmaps import plot_fatmap
+
+    fig = plot_fatmap(fatmap, layer="skin")
+    assert "skin thickness" in fig.axes[-1].get_ylabel()
+    with pytest.raises(ValueError, match="no skin texture"):
+        plot_fatmap(plain, layer="skin")

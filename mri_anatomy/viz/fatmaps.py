@@ -12,12 +12,17 @@ __all__ = ["plot_fatmap"]
 
 
 def plot_fatmap(fatmap: FatMap, *, title: str | None = None, vmax: float | None = None,
-                ax=None):
+                ax=None, layer: str = "fat"):
     """The map (v up) in millimetres, what was filled in far from any measurement dimmed, the
-    atlas charts named when the reference uses the segment atlas. Returns the figure."""
+    atlas charts named when the reference uses the segment atlas. ``layer="skin"`` draws the
+    map's skin texture instead (where the skin was read on the image). Returns the figure."""
     import matplotlib.pyplot as plt
 
-    tex = fatmap.texture_mm
+    if layer not in ("fat", "skin"):
+        raise ValueError(f"layer must be 'fat' or 'skin', got {layer!r}")
+    if layer == "skin" and fatmap.skin_mm is None:
+        raise ValueError("this fat map has no skin texture (its skin was not read)")
+    tex = fatmap.texture_mm if layer == "fat" else fatmap.skin_mm
     if vmax is not None:
         top = float(vmax)
     elif fatmap.measured.any():
@@ -28,7 +33,8 @@ def plot_fatmap(fatmap: FatMap, *, title: str | None = None, vmax: float | None 
         fig, ax = plt.subplots(figsize=(7.5, 6.4), constrained_layout=True)
     else:
         fig = ax.figure
-    image = ax.imshow(tex, origin="lower", extent=(0, 1, 0, 1), cmap="plasma", vmin=0,
+    image = ax.imshow(tex, origin="lower", extent=(0, 1, 0, 1),
+                      cmap="plasma" if layer == "fat" else "viridis", vmin=0,
                       vmax=max(top, 1e-3), interpolation="nearest")
     # dim what was filled in far from any measurement (not the thin gaps between the rows a
     # sliced scan leaves)
@@ -45,7 +51,7 @@ def plot_fatmap(fatmap: FatMap, *, title: str | None = None, vmax: float | None 
                     fontsize=7)
     ax.set_xlabel("u")
     ax.set_ylabel("v")
-    ax.set_title(title or f"fat thickness on {fatmap.reference or 'the reference'}'s (u,v) "
-                          f"(dimmed: filled in, not measured)", fontsize=9, pad=22)
-    fig.colorbar(image, ax=ax, shrink=0.85, label="fat thickness (mm)")
+    ax.set_title(title or f"{layer} thickness on {fatmap.reference or 'the reference'}'s "
+                          f"(u,v) (dimmed: filled in, not measured)", fontsize=9, pad=22)
+    fig.colorbar(image, ax=ax, shrink=0.85, label=f"{layer} thickness (mm)")
     return fig

@@ -41,7 +41,8 @@ def figure_png(fig, *, dpi: int = 90) -> bytes:
 
 def result_figures(result: PipelineResult, *, title: str | None = None) -> dict[str, bytes]:
     """The pictures of a result: ``fatmap_slices.png`` (the scan with its fat coloured by
-    thickness), ``fatmap.png`` (the (u,v) map), ``placement.png`` (the placed reference's
+    thickness), ``fatmap.png`` (the (u,v) map; ``skinmap.png``, its skin, where the skin was
+    read on the image), ``placement.png`` (the placed reference's
     classes on the scan, the reference drawn in its contrast, the score along the height)
     and ``transfer_slices.png`` (the transferred
     structures, the registered and the eroded skin on the scan), those the result has;
@@ -56,6 +57,10 @@ def result_figures(result: PipelineResult, *, title: str | None = None) -> dict[
         out["fatmap.png"] = figure_png(plot_fatmap(
             result.fatmap, title=f"fat thickness{of} on {result.reference}'s (u,v) (dimmed: "
                                  f"filled in, not measured)"), dpi=100)
+        if result.fatmap.skin_mm is not None:
+            out["skinmap.png"] = figure_png(plot_fatmap(
+                result.fatmap, layer="skin", title=f"skin thickness{of} read on the image, on "
+                f"{result.reference}'s (u,v) (dimmed: filled in, not measured)"), dpi=100)
     if scan is not None and result.placement is not None and \
             result.placement.reference is not None:
         from .placement import plot_placement
