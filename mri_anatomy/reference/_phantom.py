@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
 from collections.abc import Iterable
 
 import numpy as np
@@ -14,10 +16,21 @@ from ..uv_atlas import CHARTS, segment_atlas
 __all__ = ["phantom_reference"]
 
 
+#: the references built in this process, newest last: a reference is immutable, and building
+#: one takes 5-60 s (the skin alone 7 s), which every run, notebook and test naming
+#: ``"phantom"`` paid again
+_BUILT: "OrderedDict[tuple, ReferenceAnatomy]" = OrderedDict()
+_KEEP = 4
+_LOCK = threading.Lock()
+
+
 def phantom_reference(params=None, *, structures: bool | Iterable[str] = True,
                       tissue_classes: Iterable[str] | None = None,
                       step_mm: float = 2.0) -> ReferenceAnatomy:
     """The built-in reference: the lean phantom (or the phantom of ``params``).
+
+    The same arguments give the same (immutable) reference again, from the last few built in
+    this process.
 
     Parameters
     ----------
@@ -31,6 +44,21 @@ def phantom_reference(params=None, *, structures: bool | Iterable[str] = True,
     step_mm : float
         Grid step of the structure meshes.
     """
+    key = (params, structures if isinstance(structures, bool) else tuple(structures),
+           None if tissue_classes is None else tuple(tissue_classes), float(step_mm))
+    with _LOCK:
+        if key in _BUILT:
+            _BUILT.move_to_end(key)
+            return _BUILT[key]
+    built = _build(params, structures=key[1], tissue_classes=key[2], step_mm=key[3])
+    with _LOCK:
+        _BUILT[key] = built
+        while len(_BUILT) > _KEEP:
+            _BUILT.popitem(last=False)
+    return built
+
+
+def _build(params, *, structures, tissue_classes, step_mm) -> ReferenceAnatomy:
     body = PhantomBody(params or PhantomParams())
     skins = skin_meshes(body)
     skin = skins.pop("skin")
