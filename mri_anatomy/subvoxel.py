@@ -233,8 +233,7 @@ def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, 
     if single:
         lv["edge_fat"] = _level_at(signal, sat, sigma_vox, ijk)
         lv["edge_under"] = lv["under"]
-    out = np.full(len(roots), np.nan)
-    skin_read = np.full(len(roots), np.nan)
+    po, deficit, share = (np.full(len(roots), np.nan) for _ in range(3))
     # chunks of roots of about the same reach, each read as deep as it needs
     order = np.argsort(reach, kind="stable")
     for start in range(0, len(roots), 4096):
@@ -247,9 +246,11 @@ def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, 
             pts.shape[:2])
         eprof = prof if single else ndimage.map_coordinates(
             edge_signal, coords, order=1, mode="nearest").reshape(pts.shape[:2])
-        out[sl], skin_read[sl] = _interfaces(s, prof, eprof, lv["fat"][sl], lv["under"][sl],
-                              lv["edge_fat"][sl], lv["edge_under"][sl], air, reach[sl],
-                              skin_mm, voxel[sl], measure_skin, margin, air_prof)
+        po[sl], deficit[sl], share[sl] = _interfaces(
+            s, prof, eprof, lv["fat"][sl], lv["under"][sl], lv["edge_fat"][sl],
+            lv["edge_under"][sl], air, reach[sl], voxel[sl], margin, air_prof)
+    out, skin_read = _lengths(po, deficit, share, lv["fat"], lv["under"], skin_mm,
+                              measure_skin and single, measure_skin)
     good = np.isfinite(out)
     thickness[roots[good]] = out[good]
     measured[roots[good]] = True
@@ -319,11 +320,37 @@ def _integral(s: NDArray, prof: NDArray, ends: NDArray) -> NDArray[np.float64]:
     return cum[rows, j] + (s[j + 1] - s[j]) * (v0 * frac + 0.5 * (v1 - v0) * frac ** 2)
 
 
-def _interfaces(s, prof, eprof, fat, under, edge_fat, edge_under, air, reach, skin_mm, voxel,
-                measure_skin=False, margin=0.0, air_prof=0.0):
-    """Fat thickness along each row's profile: the fascia's crossing less the body edge's
-    and the skin's (see the module notes), and the skin's thickness; NaN where the profile
-    shows no fat."""
+def _lengths(po, deficit, share, fat, under, skin_mm, skin_level_from_image, measure_skin):
+    """The fat's and the skin's thickness per row from the edge-to-fascia length ``po``, the
+    signal the layer lacks of the fat's (``deficit``, mm times the fat's level) and the skin's
+    share of the fat's level where the image resolves the skin (``share``; NaN elsewhere).
+
+    The skin is ``deficit / (fat - skin level)``. Its level is the median share times the
+    row's fat level where 5 % of the rows (and 50) resolve the skin and the image is one
+    image (on the layered trunk: 12-17 % at 0.8-2 mm voxels, 1.5 % at 3 mm, all blur; T1:
+    the dermis reads brighter than the muscle; taken as lean, the skin read 0.45 mm thin at
+    1-3 mm voxels), else the tissue under the fat (a fat fraction's skin is about as lean as
+    the muscle, and its air is noise).
+    """
+    if not measure_skin:
+        skin = np.full(len(po), float(skin_mm))
+    else:
+        level = under
+        if skin_level_from_image and np.isfinite(share).sum() >= max(50, 0.05 * len(share)):
+            level = float(np.nanmedian(share)) * fat
+        skin = np.clip(deficit / np.where(np.abs(fat - level) > 0, fat - level, 1.0), 0.5,
+                       _SKIN_MAX_MM)
+    t = po - skin
+    ok = np.isfinite(t)
+    return np.where(ok, np.maximum(t, 0.0), np.nan), np.where(ok, skin, np.nan)
+
+
+def _interfaces(s, prof, eprof, fat, under, edge_fat, edge_under, air, reach, voxel,
+                margin=0.0, air_prof=0.0):
+    """Along each row's profile: the length from the body's edge to the fascia (see the
+    module notes), the signal the layer lacks of the fat's (:func:`_lengths`), and the skin's
+    share of the fat's level where the profile resolves the skin; NaN where the profile shows
+    no fat (the share: where it does not resolve the skin)."""
     n = len(prof)
     # the body's edge: going in, the first crossing of halfway from air to the tissue that
     # reads nearest air
@@ -351,23 +378,27 @@ def _interfaces(s, prof, eprof, fat, under, edge_fat, edge_under, air, reach, sk
     first, seen = _longest_run(is_fat, window)
     p = _crossing(s, is_fat | (idx[None, :] < first[:, None]), fat_sign * prof,
                   fat_sign[:, 0] * half, first)
-    if measure_skin:
-        # the skin: what the layer from the edge to the fascia lacks of the fat's signal,
-        # J = I_skin s + I_fat (p - o - s), with the skin read as the tissue under the fat.
-        # On one image the integral runs ``margin`` past both edges, where the point spread
-        # carries the layer's signal (without, at 3 mm voxels the skin read 0.9 mm thick too
-        # many), and the air and the tissue under the fat are counted there at their levels;
-        # a fat fraction is no mixture of its neighbours at an edge: there it stops at them.
-        po = np.nan_to_num(p - o)
-        w = margin * voxel
-        ends = np.column_stack([np.nan_to_num(o) - w, np.nan_to_num(p) + w])
-        integral = np.diff(_integral(s, prof, ends), axis=1)[:, 0]
-        skin = (fat * po + (air_prof + under) * w - integral) / \
-            np.where(np.abs(fat - under) > 0, fat - under, 1.0)
-        skin = np.clip(skin, 0.5, _SKIN_MAX_MM)
-    else:
-        skin = skin_mm
-    t = p - o - skin
-    bad = ~seen | ~np.isfinite(t) | (p > reach) | (np.abs(fat - under) <= 0)
-    return (np.where(bad, np.nan, np.maximum(t, 0.0)),
-            np.where(bad, np.nan, np.broadcast_to(skin, t.shape)))
+    # the skin: what the layer from the edge to the fascia lacks of the fat's signal,
+    # J = I_skin s + I_fat (p - o - s). On one image the integral runs ``margin`` past both
+    # edges, where the point spread carries the layer's signal (without, at 3 mm voxels the
+    # skin read 0.9 mm thick too many), and the air and the tissue under the fat are counted
+    # there at their levels; a fat fraction is no mixture of its neighbours at an edge:
+    # there it stops at them.
+    po = p - o
+    w = margin * voxel
+    ends = np.column_stack([np.nan_to_num(o) - w, np.nan_to_num(p) + w])
+    integral = np.diff(_integral(s, prof, ends), axis=1)[:, 0]
+    deficit = fat * np.nan_to_num(po) + (air_prof + under) * w - integral
+    # the skin's level, where the edge lies 1.5 voxels and 3 mm or more before the fat
+    # begins (and no more than the thickest skin): the profile halfway between them (the
+    # blur of the air on one side and of the fat on the other about cancel there), as a
+    # share of the fat's. On coarser voxels the skin is never that wide: what is, is blur
+    # (at 3 mm the share read so made the skin 0.2 mm too thick)
+    start = s[np.minimum(first, len(s) - 1)]
+    apparent = start - o
+    wide = seen & np.isfinite(o) & (apparent >= np.maximum(1.5 * voxel, 3.0)) & \
+        (apparent <= _SKIN_MAX_MM)
+    j = np.clip(np.searchsorted(s, 0.5 * (np.nan_to_num(o) + start)), 0, len(s) - 1)
+    share = np.where(wide, prof[rows, j] / np.where(fat != 0, fat, 1.0), np.nan)
+    bad = ~seen | ~np.isfinite(po) | (p > reach) | (np.abs(fat - under) <= 0)
+    return np.where(bad, np.nan, po), np.where(bad, np.nan, deficit), share

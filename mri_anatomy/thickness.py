@@ -69,8 +69,9 @@ class ForestParams:
         the image's profile misplaces the fascia.
     skin_from : {"auto", "image", "constant"}
         With ``interfaces: image``, the skin's thickness (taken off the edge-to-fascia
-        length): ``image``, what the layer lacks of the fat's signal, the skin read as the
-        tissue under the fat; ``constant``, the segmentation's ``skin_mm``; ``auto``:
+        length): ``image``, what the layer lacks of the fat's signal, the skin's level read
+        where the image resolves the skin (T1 at about 2 mm and finer), else taken as the
+        tissue under the fat's; ``constant``, the segmentation's ``skin_mm``; ``auto``:
         ``image`` for ``t1`` and ``dixon``, ``constant`` for CT, where an error in the edge
         with air outweighs the skin. At 3 mm voxels: T1 0.40/0.87 mm with the skin read,
         0.51/1.10 with 2 mm; Dixon 0.17/0.42 and 0.53/1.40; CT 2.34/3.38 and 0.71/1.76.

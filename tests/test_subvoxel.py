@@ -77,11 +77,15 @@ def test_3mm_voxels_read_on_the_image(trunk, contrast, median, p90):
     assert not np.any((true > 2.0) & (after + true == 0))
 
 
-def test_dixon_at_2mm_meets_the_fine_voxel_target(trunk):
+@pytest.mark.parametrize("contrast", ["dixon", "t1"])
+def test_2mm_voxels_meet_the_fine_voxel_target(trunk, contrast):
+    """At 2 mm the image's reading meets the issue's 0.3 and 0.6 mm. On T1 the skin is read
+    with its own level, where the image resolves it (taken as lean, it read 0.45 mm thin and
+    the fat 0.46/0.90 mm off)."""
     body, truth = trunk
     scan = body.scan(spacing_mm=(2.0, 2.0, 2.0), rotation_deg=(-5, 4, 25), flip=(0, 2),
                      length_mm=30, truth=truth, seed=5)
-    _, after, record, _ = _errors(scan, "dixon", ForestParams(interfaces="auto"))
+    _, after, record, _ = _errors(scan, contrast, ForestParams(interfaces="auto"))
     assert record["skin"] == "image"
     assert np.median(np.abs(after)) <= 0.3
     assert np.percentile(np.abs(after), 90) <= 0.6
