@@ -21,6 +21,11 @@ __all__ = ["phantom_reference"]
 #: ``"phantom"`` paid again
 _BUILT: "OrderedDict[tuple, ReferenceAnatomy]" = OrderedDict()
 _KEEP = 4
+#: the parts references share: the skin with its atlas per phantom (the body kept with it, for
+#: its fascia), and each structure's mesh per (phantom, name, step); built once per process
+_SKINS: "OrderedDict[object, tuple]" = OrderedDict()
+_MESHES: "OrderedDict[tuple, object]" = OrderedDict()
+_KEEP_MESHES = 400
 _LOCK = threading.Lock()
 
 
@@ -58,7 +63,13 @@ def phantom_reference(params=None, *, structures: bool | Iterable[str] = True,
     return built
 
 
-def _build(params, *, structures, tissue_classes, step_mm) -> ReferenceAnatomy:
+def _skin_part(params):
+    """The phantom's body, its skin surfaces and its skin with the atlas (u,v): shared by every
+    reference of the same phantom."""
+    with _LOCK:
+        if params in _SKINS:
+            _SKINS.move_to_end(params)
+            return _SKINS[params]
     body = PhantomBody(params or PhantomParams())
     skins = skin_meshes(body)
     skin = skins.pop("skin")
@@ -81,13 +92,39 @@ def _build(params, *, structures, tissue_classes, step_mm) -> ReferenceAnatomy:
     uv, _ = segment_atlas(skin.points_ras_mm, chart, anterior=anterior, right=right,
                           superior=superior)
     skin = skin.with_point_data(uv=uv, atlas_chart=chart.astype(np.int32))
+    part = body, skin, skins, plane
+    with _LOCK:
+        _SKINS[params] = part
+        while len(_SKINS) > _KEEP:
+            _SKINS.popitem(last=False)
+    return part
+
+
+def _structure_meshes(params, body, names, step_mm) -> dict:
+    """The meshes of ``names`` (those the phantom has), the ones built before in this process
+    given again."""
+    with _LOCK:
+        have = {n: _MESHES[(params, n, step_mm)] for n in names
+                if (params, n, step_mm) in _MESHES}
+    missing = [n for n in names if n not in have]
+    built = all_meshes(body, step_mm=step_mm, names=missing) if missing else {}
+    with _LOCK:
+        for n in missing:
+            _MESHES[(params, n, step_mm)] = built.get(n)     # None: not in this phantom
+        while len(_MESHES) > _KEEP_MESHES:
+            _MESHES.popitem(last=False)
+    return {n: m for n, m in {**have, **built}.items() if m is not None}
+
+
+def _build(params, *, structures, tissue_classes, step_mm) -> ReferenceAnatomy:
+    body, skin, skins, plane = _skin_part(params)
+    skins = dict(skins)
     wanted = None if structures is True else [] if structures is False else list(structures)
     if tissue_classes is not None:
         wanted = [st.name for st in body.anatomy.structures if st.tissue_class in
                   tuple(tissue_classes) and (wanted is None or st.name in wanted)]
-    meshes = all_meshes(body, step_mm=step_mm,
-                        names=[st.name for st in body.anatomy.structures]
-                        if wanted is None else wanted) if wanted != [] else {}
+    meshes = _structure_meshes(params, body, [st.name for st in body.anatomy.structures]
+                               if wanted is None else wanted, step_mm) if wanted != [] else {}
     out = []
     for st in body.anatomy.structures:
         if st.name in meshes:
