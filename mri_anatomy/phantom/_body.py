@@ -14,6 +14,8 @@ where the surface is smoother than a few mm.
 from __future__ import annotations
 
 import os
+import threading
+from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from functools import cached_property
 
@@ -54,6 +56,24 @@ class PhantomBody:
     def __init__(self, params: PhantomParams | None = None):
         self.params = params or PhantomParams()
         self.anatomy = Anatomy(self.params)
+
+    _SHARED: "OrderedDict[PhantomParams, PhantomBody]" = OrderedDict()
+    _SHARED_LOCK = threading.Lock()
+
+    @classmethod
+    def shared(cls, params: PhantomParams | None = None) -> "PhantomBody":
+        """The body of ``params``, one of the last four built this way in the process: a body
+        is not changed after it is built, and its fascia (1-4 s to build) is then built once
+        for every subject and reference of the same phantom."""
+        params = params or PhantomParams()
+        with cls._SHARED_LOCK:
+            if params in cls._SHARED:
+                cls._SHARED.move_to_end(params)
+                return cls._SHARED[params]
+            body = cls._SHARED[params] = cls(params)
+            while len(cls._SHARED) > 4:
+                cls._SHARED.popitem(last=False)
+        return body
 
     # ---- pose -------------------------------------------------------------------------------
     @cached_property

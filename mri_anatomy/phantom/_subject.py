@@ -141,7 +141,8 @@ def make_subject(params: PhantomParams | None = None, scan: ScanParams | None = 
     scan : ScanParams, optional
         The scan (default: T1-weighted, 128x128x160 over the trunk).
     body : PhantomBody, optional
-        Reuse an existing body (and its cached fascia) instead of building one from ``params``.
+        Reuse an existing body (and its cached fascia). By default the body of ``params`` is
+        :meth:`PhantomBody.shared` (built once per process for the same parameters).
 
     Examples
     --------
@@ -152,7 +153,7 @@ def make_subject(params: PhantomParams | None = None, scan: ScanParams | None = 
     (96, 80, 64)
     """
     if body is None:
-        body = PhantomBody(params or PhantomParams())
+        body = PhantomBody.shared(params)
     elif params is not None and params != body.params:
         raise ValueError("params and body.params differ; pass one of them")
     scan = scan or ScanParams()

@@ -9,7 +9,7 @@ from collections.abc import Iterable
 import numpy as np
 
 from ..anatomy import Plane, ReferenceAnatomy, Structure
-from ..phantom import PhantomBody, PhantomParams, all_meshes, sagittal_plane, skin_meshes
+from ..phantom import PhantomBody, all_meshes, sagittal_plane, skin_meshes
 from ..provenance import provenance
 from ..uv_atlas import CHARTS, segment_atlas
 
@@ -70,7 +70,7 @@ def _skin_part(params):
         if params in _SKINS:
             _SKINS.move_to_end(params)
             return _SKINS[params]
-    body = PhantomBody(params or PhantomParams())
+    body = PhantomBody.shared(params)
     skins = skin_meshes(body)
     skin = skins.pop("skin")
     # the atlas charts from the lean parts under each skin vertex
