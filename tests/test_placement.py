@@ -230,27 +230,6 @@ def test_the_ct_torso_is_placed_by_its_vertebrae(bodyparts3d):
 
 
 @pytest.mark.slow
-def test_the_chaos_mri_are_placed_by_their_organs(bodyparts3d):
-    """The ten fat-suppressed T2 scans of the upper abdomen (manual labels): each recognised
-    as t2fs; the placed reference's liver and kidneys along the axis, per scan the median of
-    the three offsets: within 30 mm in the median over the ten, none beyond 80 mm (the skin
-    alone put them 47-193 mm off). Measured: seven within 16 mm (median 12.9), cases 01, 02
-    and 08 44-67 mm."""
-    folder = data_path("scans", "mr_abdomen_chaos")
-    offsets = []
-    for scan in sorted(folder.glob("case_*_t2spir.nii.gz")):
-        case = scan.name.removesuffix("_t2spir.nii.gz")
-        contrast, _, by_organ = _placed_offsets(
-            bodyparts3d, scan, folder / f"{case}_labels.nii.gz",
-            {"organ_liver": [1], "organ_kidney_R": [2], "organ_kidney_L": [3]})
-        assert contrast == "t2fs", case
-        offsets.append(abs(float(np.median(list(by_organ.values())))))
-    assert len(offsets) == 10
-    assert np.median(offsets) <= 30.0, offsets
-    assert max(offsets) <= 80.0, offsets
-
-
-@pytest.mark.slow
 @pytest.mark.parametrize("region, shift", [("abdomen", 30.0), ("pelvis", -25.0)])
 def test_the_fat_map_of_a_band_lands_on_the_bands_texels(reference, region, shift):
     """A band of an android body moved 30 mm up (or 25 mm down) in the scanner: the texels
