@@ -34,7 +34,7 @@ __all__ = ["profile_thickness", "read_on_image", "scan_signal", "subvoxel_forest
 
 #: the contrasts whose interfaces are read on the image by default, and those whose skin is
 _IMAGE_CONTRASTS = ("t1", "dixon")
-_SKIN_CONTRASTS = ("t1", "dixon")
+_SKIN_CONTRASTS = ("t1", "dixon", "t2fs")
 
 #: the thickest skin looked for (and measured)
 _SKIN_MAX_MM = 5.0
@@ -364,10 +364,13 @@ def _interfaces(s, prof, eprof, fat, under, edge_fat, edge_under, air, reach, vo
         o = _crossing(s, outside, sign * eprof, sign[:, 0] * edge_level, np.zeros(n, np.int64))
         inside = np.searchsorted(s, np.nan_to_num(o, nan=s[0]) + voxel)
         tissue = np.where(np.isfinite(o), eprof[rows, np.minimum(inside, len(s) - 1)], tissue)
-    # the fat: nearer the fat level than the tissue under it
+    # the fat: nearer the fat level than the tissue under it, inside the body's edge (not
+    # "not below the edge's level": a fat-suppressed fat reads darker than that level, which
+    # lies halfway from the air to the bright skin)
     fat_sign = np.sign(fat - under)[:, None]
     half = 0.5 * (fat + under)
-    is_fat = (fat_sign * (prof - half[:, None]) > 0) & ~outside
+    is_fat = (fat_sign * (prof - half[:, None]) > 0) & \
+        (s[None, :] >= np.nan_to_num(o, nan=np.inf)[:, None])
     # the fat layer: the longest run of fat samples that begins under the skin (from the
     # edge to the thickest skin and a voxel more; a run that begins deeper is fat among the
     # organs, and a short one at the edge is the blur of air and a bright skin, as in CT)

@@ -65,14 +65,20 @@ class ForestParams:
         0.512 with the labels, so CT keeps the labels. On the phantom of
         :mod:`mri_anatomy.phantom` (a constant 2 mm skin), T1: lean at 3.5 x 3.5 x 6 mm
         (2.9 mm of fat) 0.88/2.34 with the labels, 0.82/2.67 with the image; obese at 3 mm
-        2.21/11.3 and 0.91/2.11; android at 3.5 x 3.5 x 6 mm 2.59/4.60 and 0.87/2.36. On T2-FS
-        the image's profile misplaces the fascia.
+        2.21/11.3 and 0.91/2.11; android at 3.5 x 3.5 x 6 mm 2.59/4.60 and 0.87/2.36. T2-FS
+        (fat darker than the edge's level, halfway from the air to the bright skin), read on
+        the image with its skin: 1.00/2.28 at 3 mm, 0.65/2.08 at 2 mm, against 0.93/5.66 and
+        0.92/23.7 with the labels (the layered trunk 30 mm long); it keeps the labels until
+        the real CHAOS scans are measured with it.
     skin_from : {"auto", "image", "constant"}
         With ``interfaces: image``, the skin's thickness (taken off the edge-to-fascia
         length): ``image``, what the layer lacks of the fat's signal, the skin's level read
         where the image resolves the skin (T1 at about 2 mm and finer), else taken as the
         tissue under the fat's; ``constant``, the segmentation's ``skin_mm``; ``auto``:
-        ``image`` for ``t1`` and ``dixon``, ``constant`` for CT, where an error in the edge
+        ``image`` for ``t1``, ``dixon`` and ``t2fs`` (3 mm: 1.00/2.28 mm with the skin read,
+        1.71/3.61 with 2 mm; on T2-FS it corrects the edge rather than measures the skin,
+        which reads about 5 mm: a fat-suppressed skin is brighter than the tissue under the
+        fat, whose level it is taken at), ``constant`` for CT, where an error in the edge
         with air outweighs the skin. At 3 mm voxels: T1 0.40/0.87 mm with the skin read,
         0.51/1.10 with 2 mm; Dixon 0.17/0.42 and 0.53/1.40; CT 2.34/3.38 and 0.71/1.76.
     """

@@ -77,6 +77,24 @@ def test_3mm_voxels_read_on_the_image(trunk, contrast, median, p90):
     assert not np.any((true > 2.0) & (after + true == 0))
 
 
+def test_fat_suppressed_t2_read_on_the_image_finds_the_fascia(trunk):
+    """T2-FS, fat darker than the edge's own level (halfway from the air to the bright skin):
+    the fat is told from the air by its place inside the edge, not by its level (taken by
+    level, the fat ended where it read below the edge's, and the thickness read 14.7 mm
+    short: 13.95 / 21.03 mm). At 3 mm read on the image with its skin: measured 0.86 / 2.08
+    mm (bias -0.48), the labels' lengths 0.89 / 4.88; the issue's 0.5 / 1.0 is not met. The
+    skin so read is no measure of the skin (median 4.9 mm, the truth 1.2-3.5): its level is
+    taken as the tissue's under the fat, and a fat-suppressed skin reads brighter."""
+    body, truth = trunk
+    scan = body.scan(spacing_mm=(3.0, 3.0, 3.0), rotation_deg=(4, -3, 10), flip=(1,),
+                     length_mm=40, truth=truth, seed=3)
+    before, after, record, _ = _errors(scan, "t2fs", ForestParams(interfaces="image"))
+    assert record["interfaces"] == "image" and record["skin"] == "image"
+    assert abs(np.median(after)) < 0.6
+    assert np.median(np.abs(after)) <= 1.2
+    assert np.percentile(np.abs(after), 90) < 0.6 * np.percentile(np.abs(before), 90)
+
+
 @pytest.mark.parametrize("contrast", ["dixon", "t1"])
 def test_2mm_voxels_meet_the_fine_voxel_target(trunk, contrast):
     """At 2 mm the image's reading meets the issue's 0.3 and 0.6 mm. On T1 the skin is read
