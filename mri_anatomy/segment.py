@@ -361,7 +361,9 @@ def skin_shell(body: np.ndarray, affine, skin_mm: float,
 
     spacing = voxel_sizes(affine)
     padded = np.pad(body if beyond is None else body | beyond, 1, mode="edge")
-    reach = skin_mm + spacing.max()
+    # the deepest voxel kept lies at most half a lattice step (at most the largest spacing)
+    # below the skin's depth
+    reach = skin_mm + 0.5 * spacing.max()
     # a voxel more than k 26-neighbour steps from the outside is more than `reach` mm deep
     steps = int(np.ceil(reach / spacing.min())) + 1
     cube = np.ones((3, 3, 3), dtype=bool)
