@@ -225,7 +225,11 @@ def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, 
     # may hold the fat under it): read as deep as the deepest of the 48 trees nearest
     k = min(48, len(roots))
     _, near = cKDTree(centre).query(centre, k=k, workers=-1)
-    reach = depth[roots][near.reshape(len(roots), k)].max(1) + 3.0 * float(spacing.max())
+    local = depth[roots][near.reshape(len(roots), k)].max(1)
+    # where none of them has a tree (a patch of fat the labels missed: 17 % of the skin voxels
+    # over fat at 0.8 x 0.8 x 6 mm), as deep as the deepest tree
+    local[local <= 0] = depth.max()
+    reach = local + 3.0 * float(spacing.max())
     lv = {"fat": _level_at(signal, core, sigma_vox, ijk),
           "under": _level_at(signal, under, sigma_vox, ijk),
           "edge_fat": _level_at(edge_signal, sat, sigma_vox, ijk) if not single else None,

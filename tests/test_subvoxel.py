@@ -77,6 +77,28 @@ def test_3mm_voxels_read_on_the_image(trunk, contrast, median, p90):
     assert not np.any((true > 2.0) & (after + true == 0))
 
 
+@pytest.mark.parametrize("spacing, median, p90", [((4.0, 4.0, 4.0), 0.6, 1.2),
+                                                   ((0.8, 0.8, 6.0), 0.5, 1.0)])
+def test_coarse_and_thick_slice_voxels_read_on_the_image(trunk, spacing, median, p90):
+    """At 4 mm and at 0.8 x 0.8 x 6 mm slices (another obliquity and flip), T1 and Dixon by
+    default: the issue's 0.5 / 1.0 mm for thick slices (no target at 4 mm), and no skin voxel
+    over more than 2 mm of fat read 0 mm. Measured, T1 and Dixon: 4 mm 0.47 / 0.99 and 0.19 /
+    0.51 (labels 3.08 / 4.53 and 1.30 / 2.90); 0.8 x 0.8 x 6 mm 0.16 / 0.58 and 0.19 / 0.76
+    (labels 1.16 / 23.2 and 0.92 / 22.5). There the labels miss the fat under 17 % of the
+    skin; profiles read only as deep as the trees nearby left 0.9 % of the skin at 0 mm
+    where no tree lay near, until they were read as deep as the deepest tree."""
+    body, truth = trunk
+    scan = body.scan(spacing_mm=spacing, rotation_deg=(-6, 5, 40), flip=(2,), length_mm=24,
+                     truth=truth, seed=7)
+    for contrast in ("t1", "dixon"):
+        before, after, record, true = _errors(scan, contrast, ForestParams())
+        assert record["interfaces"] == "image" and record["skin"] == "image", contrast
+        assert np.median(np.abs(after)) <= median, contrast
+        assert np.percentile(np.abs(after), 90) <= p90, contrast
+        assert np.median(np.abs(after)) < np.median(np.abs(before)), contrast
+        assert not np.any((true > 2.0) & (after + true == 0)), contrast
+
+
 def test_fat_suppressed_t2_read_on_the_image_finds_the_fascia(trunk):
     """T2-FS, fat darker than the edge's own level (halfway from the air to the bright skin):
     the fat is told from the air by its place inside the edge, not by its level (taken by
