@@ -68,8 +68,10 @@ class ForestParams:
         2.21/11.3 and 0.91/2.11; android at 3.5 x 3.5 x 6 mm 2.59/4.60 and 0.87/2.36. T2-FS
         (fat darker than the edge's level, halfway from the air to the bright skin), read on
         the image with its skin: 1.00/2.28 at 3 mm, 0.65/2.08 at 2 mm, against 0.93/5.66 and
-        0.92/23.7 with the labels (the layered trunk 30 mm long); it keeps the labels until
-        the real CHAOS scans are measured with it.
+        0.92/23.7 with the labels (the layered trunk 30 mm long); but on the ten CHAOS
+        scans (``benchmarks/bench_real.py``) the four organs' mean Dice was 0.553 with the
+        image against 0.612 with the labels (case 02 0.346 against 0.703), so T2-FS keeps
+        the labels.
     skin_from : {"auto", "image", "constant"}
         With ``interfaces: image``, the skin's thickness (taken off the edge-to-fascia
         length): ``image``, what the layer lacks of the fat's signal, the skin's level read
