@@ -9,7 +9,7 @@ from collections.abc import Iterable
 import numpy as np
 
 from ..anatomy import Plane, ReferenceAnatomy, Structure
-from ..phantom import PhantomBody, all_meshes, sagittal_plane, skin_meshes
+from ..phantom import PhantomBody, PhantomParams, all_meshes, sagittal_plane, skin_meshes
 from ..provenance import provenance
 from ..uv_atlas import CHARTS, segment_atlas
 
@@ -66,6 +66,7 @@ def phantom_reference(params=None, *, structures: bool | Iterable[str] = True,
 def _skin_part(params):
     """The phantom's body, its skin surfaces and its skin with the atlas (u,v): shared by every
     reference of the same phantom."""
+    params = params or PhantomParams()
     with _LOCK:
         if params in _SKINS:
             _SKINS.move_to_end(params)
@@ -103,6 +104,7 @@ def _skin_part(params):
 def _structure_meshes(params, body, names, step_mm) -> dict:
     """The meshes of ``names`` (those the phantom has), the ones built before in this process
     given again."""
+    params = params or PhantomParams()
     with _LOCK:
         have = {n: _MESHES[(params, n, step_mm)] for n in names
                 if (params, n, step_mm) in _MESHES}
