@@ -14,10 +14,8 @@ where the surface is smoother than a few mm.
 from __future__ import annotations
 
 import os
-import threading
-from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 from scipy import ndimage
@@ -57,23 +55,12 @@ class PhantomBody:
         self.params = params or PhantomParams()
         self.anatomy = Anatomy(self.params)
 
-    _SHARED: "OrderedDict[PhantomParams, PhantomBody]" = OrderedDict()
-    _SHARED_LOCK = threading.Lock()
-
     @classmethod
     def shared(cls, params: PhantomParams | None = None) -> "PhantomBody":
         """The body of ``params``, one of the last four built this way in the process: a body
         is not changed after it is built, and its fascia (1-4 s to build) is then built once
         for every subject and reference of the same phantom."""
-        params = params or PhantomParams()
-        with cls._SHARED_LOCK:
-            if params in cls._SHARED:
-                cls._SHARED.move_to_end(params)
-                return cls._SHARED[params]
-            body = cls._SHARED[params] = cls(params)
-            while len(cls._SHARED) > 4:
-                cls._SHARED.popitem(last=False)
-        return body
+        return _shared_body(params or PhantomParams())
 
     # ---- pose -------------------------------------------------------------------------------
     @cached_property
@@ -346,6 +333,11 @@ def _upsample2(a: Array) -> Array:
         out[1::2] = 0.5 * (a[:-1] + a[1:])
         a = np.moveaxis(out, 0, axis)
     return np.ascontiguousarray(a)
+
+
+@lru_cache(maxsize=4)
+def _shared_body(params: PhantomParams) -> PhantomBody:
+    return PhantomBody(params)
 
 
 def default_body() -> PhantomBody:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 from collections.abc import Iterable
+from functools import lru_cache
 
 import numpy as np
 
@@ -23,7 +24,6 @@ _BUILT: "OrderedDict[tuple, ReferenceAnatomy]" = OrderedDict()
 _KEEP = 4
 #: the parts references share: the skin with its atlas per phantom (the body kept with it, for
 #: its fascia), and each structure's mesh per (phantom, name, step); built once per process
-_SKINS: "OrderedDict[object, tuple]" = OrderedDict()
 _MESHES: "OrderedDict[tuple, object]" = OrderedDict()
 _KEEP_MESHES = 400
 _LOCK = threading.Lock()
@@ -66,11 +66,11 @@ def phantom_reference(params=None, *, structures: bool | Iterable[str] = True,
 def _skin_part(params):
     """The phantom's body, its skin surfaces and its skin with the atlas (u,v): shared by every
     reference of the same phantom."""
-    params = params or PhantomParams()
-    with _LOCK:
-        if params in _SKINS:
-            _SKINS.move_to_end(params)
-            return _SKINS[params]
+    return _skin_of(params or PhantomParams())
+
+
+@lru_cache(maxsize=_KEEP)
+def _skin_of(params: PhantomParams):
     body = PhantomBody.shared(params)
     skins = skin_meshes(body)
     skin = skins.pop("skin")
@@ -93,12 +93,7 @@ def _skin_part(params):
     uv, _ = segment_atlas(skin.points_ras_mm, chart, anterior=anterior, right=right,
                           superior=superior)
     skin = skin.with_point_data(uv=uv, atlas_chart=chart.astype(np.int32))
-    part = body, skin, skins, plane
-    with _LOCK:
-        _SKINS[params] = part
-        while len(_SKINS) > _KEEP:
-            _SKINS.popitem(last=False)
-    return part
+    return body, skin, skins, plane
 
 
 def _structure_meshes(params, body, names, step_mm) -> dict:
