@@ -7,8 +7,10 @@ read by :mod:`mri_anatomy.io`.
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -140,6 +142,31 @@ class ReferenceAnatomy:
     @property
     def names(self) -> list[str]:
         return [s.name for s in self.structures]
+
+    @cached_property
+    def digest(self) -> str:
+        """SHA-256 of what the anatomy is: its skin (points, faces, point arrays), its other
+        surfaces, every structure (name, class, side, mirror, axial, label, mesh) and its
+        sagittal plane; not its name, provenance or licence."""
+        h = hashlib.sha256()
+
+        def mesh(surface: Surface):
+            h.update(np.ascontiguousarray(surface.points_ras_mm, np.float64).tobytes())
+            h.update(np.ascontiguousarray(surface.faces, np.int64).tobytes())
+            for key in sorted(surface.point_data):
+                h.update(key.encode())
+                h.update(np.ascontiguousarray(surface.point_data[key]).tobytes())
+
+        mesh(self.skin)
+        for key in sorted(self.surfaces):
+            h.update(f"surface {key}".encode())
+            mesh(self.surfaces[key])
+        for s in self.structures:
+            h.update(repr((s.name, s.tissue_class, s.side, s.mirror, bool(s.axial),
+                           s.label)).encode())
+            mesh(s.mesh)
+        h.update(np.r_[self.sagittal_plane.point, self.sagittal_plane.normal].tobytes())
+        return h.hexdigest()
 
     def structure(self, name: str) -> Structure:
         for s in self.structures:

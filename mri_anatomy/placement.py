@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
+from ._cache import load_arrays, store_arrays
 from .affines import apply_affine
 from .anatomy import ReferenceAnatomy
 from .volume import Volume
@@ -345,7 +346,15 @@ class _Drawing:
         self.affine = np.diag([step, step, step, 1.0])
         self.affine[:3, 3] = lo
         self.inverse = np.linalg.inv(self.affine)
-        self.classes = reference_classes(reference, self.affine, shape)
+        # the drawing of a whole reference takes 5-25 s, the same in every process: kept on
+        # disk by what it is drawn from (the anatomy's geometry, the grid)
+        key = f"drawing {reference.digest} {step!r} {shape}"
+        stored = load_arrays("reference_drawing", key)
+        if stored is None or stored.get("classes", np.zeros(0)).shape != shape:
+            self.classes = reference_classes(reference, self.affine, shape)
+            store_arrays("reference_drawing", key, {"classes": self.classes})
+        else:
+            self.classes = stored["classes"]
         self.shape = shape
         self._rendered: dict = {}              # contrast -> the drawing as a SimpleITK image
         body = self.classes > 0

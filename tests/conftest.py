@@ -9,12 +9,34 @@ os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
 os.environ.setdefault("PYVISTA_OFF_SCREEN", "true")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
+import shutil  # noqa: E402
+import tempfile  # noqa: E402
+
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 #: Real scans and reference anatomies, laid beside the repository (see ../shared/data/README.md).
 DATA = Path(os.environ.get("MRI_ANATOMY_DATA", REPO.parent / "shared" / "data"))
+
+
+def pytest_configure(config):
+    """The package's disk cache (:mod:`mri_anatomy._cache`) in a folder of this test run's
+    own, shared by its workers, subprocesses and notebook kernels (they inherit the
+    environment) and removed at its end: every run starts as cold as a fresh machine, and
+    leaves nothing in the user's cache. ``MRI_ANATOMY_CACHE`` set beforehand is kept."""
+    if hasattr(config, "workerinput") or os.environ.get("MRI_ANATOMY_CACHE"):
+        return
+    folder = tempfile.mkdtemp(prefix="mri_anatomy-test-cache-")
+    config._mri_anatomy_cache = folder
+    os.environ["MRI_ANATOMY_CACHE"] = folder
+
+
+def pytest_unconfigure(config):
+    folder = getattr(config, "_mri_anatomy_cache", None)
+    if folder is not None:
+        shutil.rmtree(folder, ignore_errors=True)
+        os.environ.pop("MRI_ANATOMY_CACHE", None)
 
 
 def data_path(*parts: str) -> Path:

@@ -9,9 +9,11 @@ from functools import lru_cache
 
 import numpy as np
 
+from .._cache import load_arrays, store_arrays
 from ..anatomy import Plane, ReferenceAnatomy, Structure
 from ..phantom import PhantomBody, PhantomParams, all_meshes, sagittal_plane, skin_meshes
 from ..provenance import provenance
+from ..surface import Surface
 from ..uv_atlas import CHARTS, segment_atlas
 
 __all__ = ["phantom_reference"]
@@ -19,7 +21,8 @@ __all__ = ["phantom_reference"]
 
 #: the references built in this process, newest last: a reference is immutable, and building
 #: one takes 5-60 s (the skin alone 7 s), which every run, notebook and test naming
-#: ``"phantom"`` paid again
+#: ``"phantom"`` paid again. Its skin and meshes are also kept on disk (:mod:`.._cache`), for
+#: the next process
 _BUILT: "OrderedDict[tuple, ReferenceAnatomy]" = OrderedDict()
 _KEEP = 4
 #: the parts references share: the skin with its atlas per phantom (the body kept with it, for
@@ -72,6 +75,22 @@ def _skin_part(params):
 @lru_cache(maxsize=_KEEP)
 def _skin_of(params: PhantomParams):
     body = PhantomBody.shared(params)
+    key = f"skin {params!r}"
+    stored = load_arrays("phantom_reference", key)
+    if stored is not None:
+        skins = _from_arrays(stored)
+        return body, skins.pop("skin"), skins, Plane(stored["plane.point"],
+                                                     stored["plane.normal"])
+    skin, skins, plane = _build_skin(body)
+    store_arrays("phantom_reference", key, {**_to_arrays({"skin": skin, **skins}),
+                                            "plane.point": plane.point,
+                                            "plane.normal": plane.normal})
+    return body, skin, skins, plane
+
+
+def _build_skin(body: PhantomBody):
+    """The skin with its atlas (u,v) and charts, the other skin surfaces, the sagittal
+    plane."""
     skins = skin_meshes(body)
     skin = skins.pop("skin")
     # the atlas charts from the lean parts under each skin vertex
@@ -93,24 +112,62 @@ def _skin_of(params: PhantomParams):
     uv, _ = segment_atlas(skin.points_ras_mm, chart, anterior=anterior, right=right,
                           superior=superior)
     skin = skin.with_point_data(uv=uv, atlas_chart=chart.astype(np.int32))
-    return body, skin, skins, plane
+    return skin, skins, plane
 
 
 def _structure_meshes(params, body, names, step_mm) -> dict:
     """The meshes of ``names`` (those the phantom has), the ones built before in this process
-    given again."""
+    or kept on disk given again."""
     params = params or PhantomParams()
     with _LOCK:
         have = {n: _MESHES[(params, n, step_mm)] for n in names
                 if (params, n, step_mm) in _MESHES}
     missing = [n for n in names if n not in have]
-    built = all_meshes(body, step_mm=step_mm, names=missing) if missing else {}
-    with _LOCK:
+    built = {}
+    for n in missing:
+        stored = load_arrays("phantom_reference", f"mesh {params!r} {n} {step_mm!r}")
+        if stored is not None:
+            built[n] = _from_arrays(stored).get(n)
+    missing = [n for n in missing if n not in built]
+    if missing:
+        made = all_meshes(body, step_mm=step_mm, names=missing)
         for n in missing:
-            _MESHES[(params, n, step_mm)] = built.get(n)     # None: not in this phantom
+            built[n] = made.get(n)                          # None: not in this phantom
+            store_arrays("phantom_reference", f"mesh {params!r} {n} {step_mm!r}",
+                         _to_arrays({n: built[n]}))
+    with _LOCK:
+        for n, mesh in built.items():
+            _MESHES[(params, n, step_mm)] = mesh
         while len(_MESHES) > _KEEP_MESHES:
             _MESHES.popitem(last=False)
     return {n: m for n, m in {**have, **built}.items() if m is not None}
+
+
+def _to_arrays(surfaces: dict) -> dict:
+    """Surfaces (None for one that is absent) as plain named arrays, for the disk cache."""
+    out = {}
+    for name, surf in surfaces.items():
+        if surf is None:
+            out[f"{name}.absent"] = np.zeros(0)
+            continue
+        out[f"{name}.points"] = surf.points_ras_mm
+        out[f"{name}.faces"] = surf.faces
+        out.update({f"{name}.data.{k}": np.asarray(v) for k, v in surf.point_data.items()})
+    return out
+
+
+def _from_arrays(arrays: dict) -> dict:
+    """What :func:`_to_arrays` stored: surface name -> Surface, or None where absent."""
+    names = {k.split(".", 1)[0] for k in arrays if k.endswith((".points", ".absent"))}
+    out = {}
+    for name in names:
+        if f"{name}.absent" in arrays:
+            out[name] = None
+            continue
+        data = {k.split(".", 2)[2]: v for k, v in arrays.items()
+                if k.startswith(f"{name}.data.")}
+        out[name] = Surface(arrays[f"{name}.points"], arrays[f"{name}.faces"], data)
+    return out
 
 
 def _build(params, *, structures, tissue_classes, step_mm) -> ReferenceAnatomy:
