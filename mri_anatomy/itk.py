@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import os
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,9 @@ from numpy.typing import NDArray
 from .affines import LPS_TO_RAS, voxel_sizes
 from .volume import Volume
 
-__all__ = ["sitk_module", "sitk_to_array", "volume_to_sitk"]
+__all__ = ["execute_registration", "sitk_module", "sitk_to_array", "volume_to_sitk"]
+
+_ONE_THREAD = threading.Lock()
 
 
 def sitk_module():
@@ -22,6 +25,27 @@ def sitk_module():
     except ImportError as exc:  # pragma: no cover - a hard dependency
         raise ImportError("reading this format needs SimpleITK: pip install SimpleITK") from exc
     return sitk
+
+
+def execute_registration(reg, fixed, moving):
+    """``reg.Execute(fixed, moving)`` (a SimpleITK ``ImageRegistrationMethod``) on one thread,
+    so that the same input registers the same way every time.
+
+    On several threads ITK sums the metric's samples in an order that changes from run to
+    run: two runs of the CT torso's chain placed the reference 4e-5 apart (its affine), which
+    the skin's registration carried to vertices 0.3 mm apart on average, and the transfer's
+    Dice to 0.501 and 0.510. The registration method's own thread count does not reach its
+    metric; ITK's global default does, so it is set to one for the call and restored after
+    (under a lock: two such calls at once would restore each other's)."""
+    sitk = sitk_module()
+    with _ONE_THREAD:
+        before = sitk.ProcessObject.GetGlobalDefaultNumberOfThreads()
+        sitk.ProcessObject.SetGlobalDefaultNumberOfThreads(1)
+        try:
+            reg.SetNumberOfThreads(1)
+            return reg.Execute(fixed, moving)
+        finally:
+            sitk.ProcessObject.SetGlobalDefaultNumberOfThreads(before)
 
 
 def sitk_to_array(img) -> tuple[NDArray, NDArray, bool]:

@@ -659,7 +659,7 @@ def _refine_affine(drawing: _Drawing, scan: Volume, data: NDArray, body: NDArray
     if contrast not in INTENSITY_MODELS:
         return m, f"none (no intensity model for {contrast!r})"
     from .affines import LPS_TO_RAS
-    from .itk import sitk_module, volume_to_sitk
+    from .itk import execute_registration, sitk_module, volume_to_sitk
 
     sitk = sitk_module()
     fixed = volume_to_sitk(Volume(data, scan.affine), "the scan")
@@ -689,7 +689,8 @@ def _refine_affine(drawing: _Drawing, scan: Volume, data: NDArray, body: NDArray
     reg.SmoothingSigmasAreSpecifiedInPhysicalUnitsOff()
     reg.SetInitialTransform(tx, inPlace=True)
     try:
-        reg.Execute(sitk.Cast(fixed, sitk.sitkFloat32), drawing.rendered(contrast))
+        execute_registration(reg, sitk.Cast(fixed, sitk.sitkFloat32),
+                             drawing.rendered(contrast))
     except RuntimeError as err:                 # e.g. too few samples inside the mask
         return m, f"none (the registration failed: {str(err).strip().splitlines()[-1]})"
     a = np.asarray(tx.GetMatrix(), float).reshape(3, 3)

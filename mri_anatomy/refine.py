@@ -299,7 +299,7 @@ def refine_anatomy(anatomy: ReferenceAnatomy, scan: Volume, body: NDArray[np.boo
 
     Returns the anatomy (the same object when nothing was applied) and the record.
     """
-    from .itk import sitk_module, volume_to_sitk
+    from .itk import execute_registration, sitk_module, volume_to_sitk
     from .placement import CLASSES, reference_classes
 
     params = params or RefineParams()
@@ -349,7 +349,7 @@ def refine_anatomy(anatomy: ReferenceAnatomy, scan: Volume, body: NDArray[np.boo
     names = dict(zip(CLASSES, lut.tolist()))
     try:
         before = reg.MetricEvaluate(fixed, moving)
-        reg.Execute(fixed, moving)
+        execute_registration(reg, fixed, moving)
     except RuntimeError as err:                 # e.g. too few samples inside the mask
         return anatomy, Refinement(False, f"none (the registration failed: "
                                           f"{str(err).strip().splitlines()[-1]})",
@@ -708,6 +708,8 @@ def _organ_transform(sitk, images, kind):
     """The map (4 x 4, RAS mm) that registers an organ's mask onto the scan (``images``, from
     :func:`_organ_images`) by Mattes MI: a ``"translation"`` or a ``"similarity"`` about the
     organ's centroid; ``None`` when the registration fails."""
+    from .itk import execute_registration
+
     fixed, moving, mask, samples, centre = images
     if kind == "translation":
         tx = sitk.TranslationTransform(3)
@@ -727,7 +729,7 @@ def _organ_transform(sitk, images, kind):
     reg.SetSmoothingSigmasPerLevel([1, 0])
     reg.SetInitialTransform(tx, inPlace=True)
     try:
-        reg.Execute(fixed, moving)
+        execute_registration(reg, fixed, moving)
     except RuntimeError:
         return None
     # ITK maps the organ's (fixed) points p to the scan's: M (p - c) + c + t, in LPS
