@@ -29,8 +29,9 @@ __all__ = ["cache_dir", "load_arrays", "store_arrays"]
 
 CACHE_ENV = "MRI_ANATOMY_CACHE"
 _OFF = {"0", "off", "no", "none", "false"}
-#: the libraries whose results an entry holds (marching cubes, the linear algebra)
-_LIBRARIES = ("numpy", "scipy", "scikit-image")
+#: this package (its version: its source may not be files to read) and the libraries whose
+#: results an entry holds (marching cubes, the linear algebra)
+_LIBRARIES = ("mri_anatomy", "numpy", "scipy", "scikit-image")
 
 
 def cache_dir() -> Path | None:
@@ -46,7 +47,7 @@ def cache_dir() -> Path | None:
 
 @lru_cache(maxsize=1)
 def code_version() -> str:
-    """A digest of this package's source and of the libraries' versions."""
+    """A digest of this package's source and version and of the libraries' versions."""
     root = Path(__file__).resolve().parent
     digest = hashlib.sha256()
     for path in sorted(root.rglob("*.py")):
