@@ -346,11 +346,11 @@ class _Drawing:
         self.affine = np.diag([step, step, step, 1.0])
         self.affine[:3, 3] = lo
         self.inverse = np.linalg.inv(self.affine)
-        # the drawing of a whole reference takes 5-25 s, the same in every process: kept on
-        # disk by what it is drawn from (the anatomy's geometry, the grid)
+        # the drawing of a whole reference takes up to 30 s (BodyParts3D), the same in every
+        # process: kept on disk by what it is drawn from (the anatomy's geometry, the grid)
         key = f"drawing {reference.digest} {step!r} {shape}"
         stored = load_arrays("reference_drawing", key)
-        if stored is None or stored.get("classes", np.zeros(0)).shape != shape:
+        if stored is None or "classes" not in stored:
             self.classes = reference_classes(reference, self.affine, shape)
             store_arrays("reference_drawing", key, {"classes": self.classes})
         else:

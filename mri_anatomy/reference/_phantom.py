@@ -124,8 +124,12 @@ def _structure_meshes(params, body, names, step_mm) -> dict:
                 if (params, n, step_mm) in _MESHES}
     missing = [n for n in names if n not in have]
     built = {}
+
+    def key(name):
+        return f"mesh {params!r} {name} {step_mm!r}"
+
     for n in missing:
-        stored = load_arrays("phantom_reference", f"mesh {params!r} {n} {step_mm!r}")
+        stored = load_arrays("phantom_reference", key(n))
         if stored is not None:
             built[n] = _from_arrays(stored).get(n)
     missing = [n for n in missing if n not in built]
@@ -133,8 +137,7 @@ def _structure_meshes(params, body, names, step_mm) -> dict:
         made = all_meshes(body, step_mm=step_mm, names=missing)
         for n in missing:
             built[n] = made.get(n)                          # None: not in this phantom
-            store_arrays("phantom_reference", f"mesh {params!r} {n} {step_mm!r}",
-                         _to_arrays({n: built[n]}))
+            store_arrays("phantom_reference", key(n), _to_arrays({n: built[n]}))
     with _LOCK:
         for n, mesh in built.items():
             _MESHES[(params, n, step_mm)] = mesh
