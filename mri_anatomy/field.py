@@ -27,30 +27,39 @@ def domain_jacobian(displacement: NDArray, domain: NDArray[np.bool_], affine: ND
     axis are in the domain, one-sided where one is, none where neither is.
 
     ``displacement`` is (I, J, K, 3) in mm; ``affine`` the grid's voxel-to-RAS matrix.
+    Each derivative is gathered from the padded box of the domain, component by component,
+    and the determinant is the 3x3 cofactor expansion (no per-voxel LAPACK call).
     """
     domain = np.asarray(domain, dtype=bool)
     if not domain.any():
         return np.zeros(0)
-    lo = [int(np.flatnonzero(domain.any(axis=tuple(b for b in range(3) if b != a))).min())
-          for a in range(3)]
-    hi = [int(np.flatnonzero(domain.any(axis=tuple(b for b in range(3) if b != a))).max()) + 1
-          for a in range(3)]
-    box = tuple(slice(a, b) for a, b in zip(lo, hi))
-    dom = np.pad(domain[box], 1)
-    u = np.pad(np.asarray(displacement[box], dtype=np.float64), ((1, 1),) * 3 + ((0, 0),))
+    box = []
+    for a in range(3):
+        hit = np.flatnonzero(domain.any(axis=tuple(b for b in range(3) if b != a)))
+        box.append(slice(int(hit[0]), int(hit[-1]) + 1))
+    dom = np.pad(domain[tuple(box)], 1)
+    sub = np.asarray(displacement)[tuple(box)]
     flat_dom = dom.ravel()
-    flat_u = u.reshape(-1, 3)
     p = np.flatnonzero(flat_dom)
-    u0 = flat_u[p]
-    grads = np.empty((len(p), 3, 3))             # [voxel, component, voxel axis]
+    comps = [np.pad(np.asarray(sub[..., c], dtype=np.float64), 1).ravel() for c in range(3)]
+    to_ijk = np.linalg.inv(np.asarray(affine, float)[:3, :3])   # d(ijk)/d(x)
+    jac = np.zeros((3, 3, len(p)))         # [component, world axis, voxel]
     for a, stride in enumerate(np.array(dom.strides) // dom.itemsize):
         fwd, bwd = flat_dom[p + stride], flat_dom[p - stride]
-        uf, ub = flat_u[p + stride], flat_u[p - stride]
-        d = np.where((fwd & bwd)[:, None], 0.5 * (uf - ub),
-                     np.where(fwd[:, None], uf - u0, np.where(bwd[:, None], u0 - ub, 0.0)))
-        grads[:, :, a] = d
-    jac = grads @ np.linalg.inv(np.asarray(affine, float)[:3, :3]) + np.eye(3)
-    return np.linalg.det(jac)
+        # central (1/2 each side) where both neighbours are in, one-sided where one is
+        w_fwd = np.where(bwd, 0.5, 1.0) * fwd
+        w_bwd = np.where(fwd, 0.5, 1.0) * bwd
+        for c in range(3):
+            u0 = comps[c][p]
+            d = w_fwd * (comps[c][p + stride] - u0) + w_bwd * (u0 - comps[c][p - stride])
+            for w in range(3):
+                if to_ijk[a, w] != 0.0:
+                    jac[c, w] += d * to_ijk[a, w]
+    for c in range(3):
+        jac[c, c] += 1.0
+    (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = jac
+    return (j00 * (j11 * j22 - j12 * j21) - j01 * (j10 * j22 - j12 * j20)
+            + j02 * (j10 * j21 - j11 * j20))
 
 
 @dataclass(frozen=True, eq=False, repr=False)

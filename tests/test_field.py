@@ -58,3 +58,52 @@ def test_a_field_followed_by_another_is_their_composition():
     assert np.allclose(composed.jacobian_determinant(), 1.1 ** 3, atol=1e-4)
     assert np.array_equal(composed.domain, first.domain)
     assert np.array_equal(composed.affine, first.affine)
+
+
+def _jacobian_voxel_by_voxel(disp, domain, affine):
+    """The definition, one voxel at a time: central differences where both neighbours along
+    an axis are in the domain, one-sided where one is, none where neither is; derivatives in
+    world mm; ``np.linalg.det``."""
+    to_ijk = np.linalg.inv(affine[:3, :3])
+    out = []
+    for v in np.argwhere(domain):
+        grad = np.zeros((3, 3))
+        for a in range(3):
+            step = np.eye(3, dtype=int)[a]
+            f, b = v + step, v - step
+            has_f = bool(np.all(f < domain.shape) and domain[tuple(f)])
+            has_b = bool(np.all(b >= 0) and domain[tuple(b)])
+            if has_f and has_b:
+                grad[:, a] = 0.5 * (disp[tuple(f)] - disp[tuple(b)])
+            elif has_f:
+                grad[:, a] = disp[tuple(f)] - disp[tuple(v)]
+            elif has_b:
+                grad[:, a] = disp[tuple(v)] - disp[tuple(b)]
+        out.append(np.linalg.det(np.eye(3) + grad @ to_ijk))
+    return np.array(out)
+
+
+def test_the_domain_jacobian_is_its_definition_on_a_ragged_domain(rng):
+    """:func:`domain_jacobian` on an oblique anisotropic grid, a domain with holes, one-voxel
+    strands and voxels on the grid's faces, and a rough field with folds: equal to the
+    voxel-by-voxel definition, in ``np.flatnonzero`` order."""
+    from mri_anatomy.field import domain_jacobian
+
+    shape = (13, 11, 9)
+    affine = _oblique_affine()
+    domain = rng.random(shape) > 0.35
+    domain[0, :, 4] = domain[:, 0, 0] = True
+    disp = rng.normal(scale=1.5, size=shape + (3,)).astype(np.float32)
+    got = domain_jacobian(disp, domain, affine)
+    want = _jacobian_voxel_by_voxel(disp.astype(np.float64), domain, affine)
+    assert got.shape == (domain.sum(),)
+    assert (want <= 0).any() and (want > 0).any()
+    np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10)
+    # a domain inside the grid: the same values whatever lies outside it
+    inner = np.zeros(shape, bool)
+    inner[3:9, 2:8, 2:6] = domain[3:9, 2:8, 2:6]
+    noisy = disp.copy()
+    noisy[~inner] = 1e3
+    np.testing.assert_allclose(domain_jacobian(noisy, inner, affine),
+                               _jacobian_voxel_by_voxel(disp.astype(np.float64), inner, affine),
+                               rtol=1e-10, atol=1e-10)
