@@ -23,7 +23,9 @@ The stages, each callable alone:
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
+import weakref
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -244,7 +246,8 @@ def erode_along_forest(skin: Surface, depth_mm: NDArray, forest, *, normal_smoot
     """Move each vertex of ``skin`` inward by ``depth_mm`` following the forest of shortest
     paths (paper, section 5): from the nearest skin voxel that roots a tree, along that tree's
     branch to its deepest voxel (:meth:`~.thickness.ThicknessForest.branches`) for that arc
-    length, and on along the smoothed inward normal for what is left of the depth beyond the branch's end.
+    length, and on along the smoothed inward normal for what is left of the depth beyond the
+    branch's end.
     Vertices farther than two voxels from every skin voxel with a tree (no fat there) move
     along the normal. The offsets are then averaged ``normal_smoothing`` times
     over each vertex's ring, as the normals are: a branch is a chain of voxel steps.
@@ -388,15 +391,28 @@ def reference_fat_thickness(reference: ReferenceAnatomy, *, skin_mm: float = 2.0
     return depth
 
 
+#: each reference skin's eroded skins, by the parameters that make them: a reference
+#: transferred into many targets (a cohort, or the same target twice) erodes its skin once,
+#: and the same surface object lets :func:`~.mesh_ops.voxelize` reuse its domain
+_ERODED_REFERENCE: "weakref.WeakKeyDictionary[Surface, dict]" = weakref.WeakKeyDictionary()
+_ERODED_REFERENCE_LOCK = threading.Lock()
+
+
 def reference_eroded_skin(reference: ReferenceAnatomy, params: TransferParams) -> Surface:
     """The reference skin moved inward by its own fat (:func:`reference_fat_thickness`) and
-    skin thickness."""
+    skin thickness; the same surface for the same reference skin and parameters."""
     skin = reference.skin
+    key = (params.reference_skin_mm, params.reference_fat, params.normal_smoothing)
+    with _ERODED_REFERENCE_LOCK:
+        hit = _ERODED_REFERENCE.get(skin, {}).get(key)
+    if hit is not None:
+        return hit
     fat = reference_fat_thickness(reference, skin_mm=params.reference_skin_mm,
                                   model=params.reference_fat)
     eroded, _ = erode_skin(skin, fat + params.reference_skin_mm,
                            normal_smoothing=params.normal_smoothing)
-    return eroded
+    with _ERODED_REFERENCE_LOCK:
+        return _ERODED_REFERENCE.setdefault(skin, {}).setdefault(key, eroded)
 
 
 @dataclass(frozen=True, eq=False, repr=False)
@@ -417,6 +433,9 @@ class SkinField:
         Where Laplace's equation was solved: the reference's interior over the target's band.
     report : dict
         The solver's figures, for people and JSON.
+    nearest : (I, J, K) int array, optional
+        The flat index of each voxel's nearest domain voxel (:func:`nearest_in`), by which
+        the fields on this domain take values outside it; ``None``: computed when needed.
     """
 
     field: DisplacementField
@@ -425,6 +444,7 @@ class SkinField:
     fixed_values: NDArray[np.float64]
     domain: NDArray[np.bool_]
     report: dict
+    nearest: NDArray[np.int64] | None = None
 
     def __repr__(self) -> str:
         return (f"SkinField({'x'.join(map(str, self.grid.shape))} voxels of "
@@ -478,24 +498,38 @@ def skin_field(reference: ReferenceAnatomy, eroded_target: Surface, params: Tran
     domain = keep[pieces]
     res = harmonic_fill(fixed_values, fixed, domain, (params.grid_mm,) * 3,
                         params=params.harmonic)
-    values_all = _extend(res.values, domain)
+    nearest = nearest_in(domain)
+    values_all = _extend(res.values, nearest)
     fld = DisplacementField(Volume(values_all.astype(np.float32), grid.affine), domain)
     report = {"unknowns": res.unknowns, "iterations": res.iterations,
               "error_estimate_mm": res.error_estimate, "seconds": sum(res.seconds.values()),
               "unreached_voxels": res.unreached,
               "grid_shape": list(grid.shape), "grid_mm": params.grid_mm,
               "fixed_voxels": int(fixed.sum()), "domain_voxels": int(domain.sum())}
-    return SkinField(fld, grid, fixed & domain, fixed_values, domain, report)
+    return SkinField(fld, grid, fixed & domain, fixed_values, domain, report, nearest)
 
 
-def _extend(values: NDArray, domain: NDArray) -> NDArray:
-    """Values outside ``domain`` replaced by those of the nearest domain voxel."""
+def nearest_in(domain: NDArray[np.bool_]) -> NDArray[np.int64] | None:
+    """For each voxel of the grid, the flat index of the nearest voxel of ``domain``
+    (Euclidean, in voxels: the transfer's grids are isotropic); ``None`` where every voxel
+    or none is in it."""
     from scipy import ndimage
 
     if domain.all() or not domain.any():
+        return None
+    _, ijk = ndimage.distance_transform_edt(~domain, return_indices=True)
+    flat = np.ravel_multi_index(tuple(ijk), domain.shape)
+    return flat.astype(np.int32) if domain.size < 2 ** 31 else flat
+
+
+def _extend(values: NDArray, nearest: NDArray[np.int64] | None) -> NDArray:
+    """Values (I, J, K, ...) outside the domain replaced by those of its nearest voxel
+    (``nearest``, from :func:`nearest_in`)."""
+    if nearest is None:
         return values
-    _, nearest = ndimage.distance_transform_edt(~domain, return_indices=True)
-    return values[tuple(nearest)]
+    shape = nearest.shape
+    flat = values.reshape(-1, *values.shape[len(shape):])
+    return flat[nearest.ravel()].reshape(values.shape)
 
 
 # =============================================================================================
@@ -661,7 +695,8 @@ def final_field(reference: ReferenceAnatomy, skin: SkinField, bones: dict[str, B
               "unreached_voxels": res.unreached}
     filled, repair = _release_folds(res.values, values, fixed, domain, grid, params)
     report["repair"] = repair
-    fld = DisplacementField(Volume(_extend(filled, domain).astype(np.float32), grid.affine),
+    nearest = skin.nearest if skin.nearest is not None else nearest_in(domain)
+    fld = DisplacementField(Volume(_extend(filled, nearest).astype(np.float32), grid.affine),
                             domain)
     return FinalField(fld, report)
 
