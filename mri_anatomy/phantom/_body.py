@@ -113,10 +113,18 @@ class PhantomBody:
         key = tuple(np.round(np.concatenate([lo, hi]), 3))
         cache = self.__dict__.setdefault("_fascia_cache", {})
         if key not in cache:
-            if len(cache) > 4:
-                cache.pop(next(iter(cache)))
+            boxes = [k for k in cache if k != self._whole_fascia_key]
+            if len(boxes) > 4:            # the whole body's is kept: every mesh reads it
+                cache.pop(boxes[0])
             cache[key] = _Fascia.build(self.anatomy, lo, np.maximum(hi, lo + 4 * step), step)
         return cache[key]
+
+    @cached_property
+    def _whole_fascia_key(self) -> tuple:
+        body_lo, body_hi = self.anatomy.bounds
+        step = _MESH_STEP
+        hi = body_lo + np.ceil((body_hi - body_lo) / (2 * step)) * 2 * step
+        return tuple(np.round(np.concatenate([body_lo, hi]), 3))
 
     @property
     def fascia(self) -> tuple[Array, Array, Array]:

@@ -38,15 +38,18 @@ def _to_surface(body: PhantomBody, phi: Array, origin: Array, step: float) -> Su
     return Surface(body.to_world(verts + origin), faces.astype(np.int64))
 
 
-def _effective_sdf(body: PhantomBody, index: int):
+def _effective_sdf(body: PhantomBody, index: int, fascia=None):
     """The function whose zero set bounds structure ``index`` as painted: its own implicit
-    function, clipped to the body, minus every structure painted after it."""
+    function, clipped to the body, minus every structure painted after it.
+
+    The depth below the fascia is read on ``fascia`` (default: the whole body's, built once
+    and shared by every structure; the same grid values as a box of it, whose own build
+    cost each structure a tenth of a second)."""
     structures = body.anatomy.structures
     st = structures[index]
     later = [o for o in structures[index + 1:]
              if np.all(o.lo <= st.hi) and np.all(o.hi >= st.lo)]
-    reach = body.anatomy.max_outer_mm + 2.0
-    fascia = body.fascia_in(st.lo - reach - 40, st.hi + reach + 40)
+    fascia = body.fascia_in() if fascia is None else fascia
 
     def fn(q):
         depth, _ = body.lean_depth(q, fascia=fascia, true_from=-2.0,
@@ -80,14 +83,16 @@ def _narrow_band(fn, lo: Array, hi: Array, step: float):
     return origin, phi
 
 
-def structure_mesh(body: PhantomBody, name: str, *, step_mm: float = 1.5) -> Surface | None:
-    """Mesh of one structure (world RAS mm), or None when it is empty."""
+def structure_mesh(body: PhantomBody, name: str, *, step_mm: float = 1.5,
+                   fascia=None) -> Surface | None:
+    """Mesh of one structure (world RAS mm), or None when it is empty. ``fascia``: see
+    :func:`_effective_sdf` (``benchmarks/bench_phantom.py`` passes each structure's box)."""
     structures = body.anatomy.structures
     index = next((i for i, st in enumerate(structures) if st.name == name), None)
     if index is None:
         raise KeyError(f"no structure {name!r}; known: {[st.name for st in structures]}")
     st = structures[index]
-    fn = _effective_sdf(body, index)
+    fn = _effective_sdf(body, index, fascia)
 
     def clipped(q):
         # the painting keeps a structure to its box (``_body``): so does its mesh, closed by
