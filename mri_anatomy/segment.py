@@ -626,8 +626,10 @@ def _segment_fat_image(vol: Volume, params: SegmentParams) -> np.ndarray:
 
     signal, body = _mr_signal(vol, params, edge_after_n4=False)
     values = signal[body]
+    # in double precision: Otsu squares differences of intensities, which single precision
+    # overflows for values beyond 1e19
     t_fat = float(params.fat_threshold) if params.fat_threshold is not None else \
-        float(threshold_otsu(values[:: max(1, values.size // 400000)]))
+        float(threshold_otsu(values[:: max(1, values.size // 400000)].astype(np.float64)))
     fat = body & (signal > t_fat)
     # the skin: the outer shell, and the dark tissue from the edge to the fat beneath it
     beyond = beyond_view(body)

@@ -360,6 +360,27 @@ def _body(shape, spacing, rng, *, fat_mm=12.0):
     return data * (1 + 0.03 * rng.standard_normal(shape))
 
 
+@pytest.mark.parametrize("contrast", ["t1", "t2fs", "fat"])
+def test_huge_intensities_segment_without_overflow(contrast):
+    """A body read at 1e30 (single precision, as a NIfTI stores it) is segmented as the same
+    body at 1: no overflow in the thresholds (Otsu squares intensity differences), no warning
+    of any library."""
+    import warnings
+
+    from mri_anatomy.segment import SegmentParams, segment
+
+    spacing = (4.0, 4.0, 4.0)
+    data = _body((40, 32, 4), spacing, np.random.default_rng(3))
+    affine = np.diag([*spacing, 1.0])
+    params = SegmentParams(contrast=contrast, bias_correction=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        huge = segment(Volume((data * 1e30).astype(np.float32), affine), params=params)
+    plain = segment(Volume(data.astype(np.float32), affine), params=params)
+    assert (huge.data > 0).any()
+    assert np.mean(huge.data != plain.data) < 0.01
+
+
 @settings(max_examples=30, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(kind=st.sampled_from(["body", "constant", "noise", "tiny", "slice", "huge", "int"]),
