@@ -57,7 +57,7 @@ MODULE_SECONDS = {
 def pytest_collection_modifyitems(config, items):
     """The slowest modules first (:data:`MODULE_SECONDS`); within a module, its own order."""
     def seconds(item):
-        return MODULE_SECONDS.get(Path(str(item.fspath)).stem, 0)
+        return MODULE_SECONDS.get(item.path.stem, 0)
 
     items.sort(key=seconds, reverse=True)    # stable: each module keeps its order
 

@@ -103,28 +103,29 @@ class PhantomBody:
 
     # ---- the fascia (lean envelope) as a mesh ------------------------------------------------
     def fascia_in(self, lo: Array | None = None, hi: Array | None = None) -> "_Fascia":
-        """The fascia within a body-frame box (the whole body by default), cached."""
-        body_lo, body_hi = self.anatomy.bounds
-        lo = body_lo if lo is None else np.maximum(lo, body_lo)
-        hi = body_hi if hi is None else np.minimum(hi, body_hi)
-        step = _MESH_STEP
-        lo = body_lo + np.floor((lo - body_lo) / (2 * step)) * 2 * step
-        hi = body_lo + np.ceil((hi - body_lo) / (2 * step)) * 2 * step
-        key = tuple(np.round(np.concatenate([lo, hi]), 3))
+        """The fascia within a body-frame box (the whole body by default), cached: the whole
+        body's for good (every structure's mesh reads it), the last five boxes besides."""
+        lo, hi, key = self._fascia_box(lo, hi)
         cache = self.__dict__.setdefault("_fascia_cache", {})
         if key not in cache:
-            boxes = [k for k in cache if k != self._whole_fascia_key]
-            if len(boxes) > 4:            # the whole body's is kept: every mesh reads it
+            whole = self._fascia_box(None, None)[2]
+            boxes = [k for k in cache if k != whole]
+            if len(boxes) > 4:
                 cache.pop(boxes[0])
+            step = _MESH_STEP
             cache[key] = _Fascia.build(self.anatomy, lo, np.maximum(hi, lo + 4 * step), step)
         return cache[key]
 
-    @cached_property
-    def _whole_fascia_key(self) -> tuple:
+    def _fascia_box(self, lo: Array | None, hi: Array | None) -> tuple[Array, Array, tuple]:
+        """A box clipped to the body and snapped outward to the fascia's coarse lattice
+        (every box's grid values are then the whole body's), and its cache key."""
         body_lo, body_hi = self.anatomy.bounds
-        step = _MESH_STEP
-        hi = body_lo + np.ceil((body_hi - body_lo) / (2 * step)) * 2 * step
-        return tuple(np.round(np.concatenate([body_lo, hi]), 3))
+        lo = body_lo if lo is None else np.maximum(lo, body_lo)
+        hi = body_hi if hi is None else np.minimum(hi, body_hi)
+        step = 2 * _MESH_STEP
+        lo = body_lo + np.floor((lo - body_lo) / step) * step
+        hi = body_lo + np.ceil((hi - body_lo) / step) * step
+        return lo, hi, tuple(np.round(np.concatenate([lo, hi]), 3))
 
     @property
     def fascia(self) -> tuple[Array, Array, Array]:
