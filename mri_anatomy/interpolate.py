@@ -95,17 +95,20 @@ def laplacian(unknown: NDArray[np.bool_], present: NDArray[np.bool_], spacing
     number[idx] = np.arange(n, dtype=itype)
     present = present.ravel()
     diag = np.zeros(n)
-    # the matrix as seven columns per row (the six neighbours, then the diagonal), -1 where
-    # a neighbour is not an unknown; rows come out sorted by construction
+    # the matrix as seven columns per row, -1 where a neighbour is not an unknown. Unknowns are
+    # numbered in flat order, so the slots (axis 0 back, axis 1 back, axis 2 back, the
+    # diagonal, axis 2 on, axis 1 on, axis 0 on) are the row's columns in ascending order:
+    # CSR's sorted rows come out by construction
     cols = np.full((n, 7), -1, itype)
     vals = np.zeros((n, 7), np.float64)
     boundary = []
     flat_strides = (shape[1] * shape[2], shape[2], 1)
-    slot = 0
+    ijk = np.unravel_index(idx, shape)
     for axis in range(3):
         w = 1.0 / float(spacing[axis]) ** 2
-        coord = np.unravel_index(idx, shape)[axis]
+        coord = ijk[axis]
         for step in (-1, 1):
+            slot = axis if step < 0 else 6 - axis
             inside = np.flatnonzero((coord + step >= 0) & (coord + step < shape[axis]))
             nb = idx[inside] + step * flat_strides[axis]
             ok = present[nb]
@@ -116,13 +119,9 @@ def laplacian(unknown: NDArray[np.bool_], present: NDArray[np.bool_], spacing
             cols[inside[free], slot] = j[free]
             vals[inside[free], slot] = -w
             boundary.append((inside[~free], nb[~free], w))
-            slot += 1
-        del coord
-    cols[:, 6] = np.arange(n, dtype=itype)
-    vals[:, 6] = diag
-    order = np.argsort(cols, axis=1, kind="stable")       # CSR wants sorted columns
-    cols = np.take_along_axis(cols, order, axis=1)
-    vals = np.take_along_axis(vals, order, axis=1)
+    del ijk
+    cols[:, 3] = np.arange(n, dtype=itype)
+    vals[:, 3] = diag
     keep = cols >= 0
     indptr = np.concatenate([[0], np.cumsum(keep.sum(axis=1))]).astype(itype)
     a = sp.csr_matrix((vals[keep], cols[keep], indptr), shape=(n, n))
@@ -264,7 +263,7 @@ def harmonic_fill(values: NDArray, fixed: NDArray[np.bool_], domain: NDArray[np.
     t_hier = time.perf_counter()
     # float32 vectors (the values are mm; single precision is 1e-5 mm at a metre), float64 sums
     x = np.zeros((n, comps), np.float32) if initial is None else \
-        np.asarray(initial, np.float32).reshape(-1, comps)[idx]
+        np.asarray(initial).reshape(-1, comps)[idx].astype(np.float32)
     r = b - a @ x
     norm_b = max(float(np.sqrt(_dot(b, b).sum())), 1e-300)
     z = hier.vcycle(r)

@@ -58,6 +58,39 @@ def test_matches_a_direct_solve_on_a_masked_domain(rng):
     np.testing.assert_array_equal(res.values[~domain], values[~domain])
 
 
+@pytest.mark.parametrize("shape", [(9, 8, 7), (4, 1, 3), (1, 6, 5), (1, 1, 7)])
+def test_the_laplacian_is_its_stencil_in_canonical_form(rng, shape):
+    """Entry by entry, the matrix is the 7-point stencil over the unknowns (1/h^2 per axis,
+    no coupling through voxels that are not present), with sorted, unique columns in every
+    row, on grids one voxel thick along any axis too."""
+    present = rng.random(shape) < 0.85
+    unknown = present & (rng.random(shape) < 0.7)
+    spacing = (0.7, 1.3, 5.0)
+    a, idx, boundary = laplacian(unknown, present, spacing)
+    assert a.has_canonical_format
+    number = {int(v): i for i, v in enumerate(idx)}
+    want = np.zeros(a.shape)
+    rhs = {}
+    for i, v in enumerate(idx):
+        ijk = np.unravel_index(v, shape)
+        for axis in range(3):
+            for step in (-1, 1):
+                nb = list(ijk)
+                nb[axis] += step
+                if not 0 <= nb[axis] < shape[axis] or not present[tuple(nb)]:
+                    continue
+                w = 1.0 / spacing[axis] ** 2
+                want[i, i] += w
+                flat = int(np.ravel_multi_index(nb, shape))
+                if flat in number:
+                    want[i, number[flat]] -= w
+                else:
+                    rhs[i, flat] = w
+    np.testing.assert_array_equal(a.toarray(), want)
+    got = {(int(r), int(f)): w for rows, nbs, w in boundary for r, f in zip(rows, nbs)}
+    assert got == rhs
+
+
 def test_bad_input():
     shape = (8, 8, 8)
     with pytest.raises(ValueError, match="fixed"):
