@@ -242,6 +242,20 @@ def _parser() -> argparse.ArgumentParser:
     ba.add_argument("--force", action="store_true", help="redo subjects already complete")
     ba.add_argument("--quiet", action="store_true",
                     help="no progress bar (it shows on a terminal's stderr only)")
+
+    da = command("data", help="sample scans to try it on: list them, fetch them into the "
+                              "user cache (with their licence and citation)")
+    dsub = da.add_subparsers(dest="data_command", required=True, metavar="ACTION")
+    dsub.add_parser("list", parents=[common], help="the sample datasets, their licence and "
+                                                   "whether they are at hand")
+    df = dsub.add_parser("fetch", parents=[common], help="fetch datasets (or a group, e.g. "
+                                                         "mr_abdomen_chaos) and print paths")
+    df.add_argument("names", nargs="+", metavar="NAME")
+    df.add_argument("--mirror", help="a server laid out as the offline copy, instead of the "
+                                     "origins")
+    df.add_argument("--cache", help="where to keep the files (default: "
+                                    "MRI_ANATOMY_DATA_CACHE or ~/.cache/mri_anatomy/data)")
+    df.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
 
@@ -561,8 +575,38 @@ def _demo(args, argv) -> int:
     return 0
 
 
+def _data(args, argv) -> int:
+    from . import datasets
+
+    if args.data_command == "list":
+        root = datasets.offline_root()
+        print(f"offline copy: {root} (MRI_ANATOMY_DATA)" if root else
+              f"cache: {datasets.cache_dir()} (MRI_ANATOMY_DATA_CACHE to move it)")
+        for name in datasets.names():
+            d = datasets.info(name)
+            here = "at hand" if datasets.where(name) else \
+                "to fetch" if all(f.origin for f in d.files) else "offline copy only"
+            print(f"{name:24s} {len(d.files):3d} files  {here:17s} {d.licence.split(' (')[0]}")
+        print("groups: " + ", ".join(f"{g} ({len(v)} datasets)"
+                                     for g, v in datasets.GROUPS.items()))
+        return 0
+    wanted = []
+    for name in args.names:
+        wanted += datasets.GROUPS.get(name, (name,))
+    for name in wanted:
+        datasets.info(name)                     # every name checked before any download
+    progress = not args.quiet and sys.stderr.isatty()
+    for name in wanted:
+        files = datasets.fetch(name, mirror=args.mirror, cache=args.cache, progress=progress)
+        d = datasets.info(name)
+        print(f"{name} ({d.licence}; cite: {d.citation})")
+        for role, path in files.items():
+            print(f"  {role}: {path}")
+    return 0
+
+
 COMMANDS = {"demo": _demo, "phantom": _phantom, "fatmap": _fatmap, "transfer": _transfer,
-            "validate": _validate, "fat-edit": _fat_edit, "batch": _batch}
+            "validate": _validate, "fat-edit": _fat_edit, "batch": _batch, "data": _data}
 
 
 def _fault(command: str, exc: BaseException) -> str:
@@ -614,6 +658,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"mri-anatomy {args.command}: interrupted; no result was written (an "
                   f"earlier one is left as it was)", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # what reads the output stopped reading (``| head``): nothing more to say, and
+        # Python's own flush at exit must not say it either
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except Exception as exc:   # a fault of the run, not of the input: one line, exit 1
         if debug:
             raise
