@@ -244,6 +244,9 @@ def fetch(name: str, *, mirror: str | None = None, cache: str | os.PathLike | No
         failed or does not match its SHA-256; it names the file and says what to do.
     """
     dataset = info(name)
+    if mirror is not None and not mirror.startswith(("http://", "https://", "ftp://")):
+        raise DataError(mirror, "a mirror is an http(s) or ftp URL; for a folder that holds a "
+                                "copy, set MRI_ANATOMY_DATA to it")
     root = offline_root() if mirror is None else None
     if root is not None:
         paths = []

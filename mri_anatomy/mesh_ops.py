@@ -314,6 +314,44 @@ def surface_samples(surface: Surface, step_mm: float) -> tuple[NDArray, NDArray,
     return np.vstack(pts), np.concatenate(faces), np.vstack(barys)
 
 
+def _sample_voxels(surface: Surface, affine: NDArray, step_mm: float) -> NDArray[np.int64]:
+    """The voxels (indices on the grid of ``affine``, each once, possibly off the grid) of the
+    points :func:`surface_samples` puts on ``surface`` at ``step_mm``: the same points, made
+    and rounded group by group and marked in a box of the surface's voxels, without their
+    triangles and weights or the whole list of them (most voxels hold many)."""
+    faces = np.asarray(surface.faces)
+    if not len(faces):
+        return np.zeros((0, 3), np.int64)
+    to_ijk = np.linalg.inv(affine[:3, :3]).T
+    corners = (surface.points_ras_mm[np.unique(faces)] - affine[:3, 3]) @ to_ijk
+    # every sample is a convex combination of corners: its voxel is in their box (one voxel
+    # of margin for the rounding)
+    lo = np.floor(corners.min(0)).astype(np.int64) - 1
+    marked = np.zeros(tuple(np.ceil(corners.max(0)).astype(np.int64) + 2 - lo), bool)
+    tri = surface.points_ras_mm[faces]
+    longest = np.max(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2), axis=1)
+    subdiv = np.maximum(1, np.ceil(longest / step_mm)).astype(np.int64)
+    for n in np.unique(subdiv):
+        sel = np.flatnonzero(subdiv == n)
+        if n == 1:
+            p = surface.points_ras_mm[np.unique(faces[sel].ravel())]
+        else:
+            i, j = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
+            keep = i + j <= n
+            b = np.column_stack([i[keep], j[keep]]) / n
+            bary = np.column_stack([1 - b.sum(1), b])
+            # surface_samples' einsum, term by term in its order (the same values; einsum
+            # over three terms is twice as slow)
+            t = tri[sel]
+            p = bary[None, :, 0, None] * t[:, None, 0, :]
+            for k in (1, 2):
+                p += bary[None, :, k, None] * t[:, None, k, :]
+            p = p.reshape(-1, 3)
+        ijk = np.rint((p - affine[:3, 3]) @ to_ijk).astype(np.int64)
+        marked[tuple((ijk - lo).T)] = True
+    return np.argwhere(marked) + lo
+
+
 #: voxelisations already made, per surface (weakly: an entry goes with its surface), per grid
 #: and options: the bounding box's bits. A surface is frozen, so its voxels on a grid do not
 #: change; the transfer's labels and its overlap report voxelize the same structures on the
@@ -383,8 +421,7 @@ def _voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int], ce
     from scipy import ndimage
 
     spacing = np.linalg.norm(affine[:3, :3], axis=0)
-    pts, _, _ = surface_samples(surface, 0.5 * float(spacing.min()))
-    ijk = np.rint((pts - affine[:3, 3]) @ np.linalg.inv(affine[:3, :3]).T).astype(np.int64)
+    ijk = _sample_voxels(surface, affine, 0.5 * float(spacing.min()))
     out = np.zeros(shape, dtype=bool)
     ok = np.all((ijk >= 0) & (ijk < shape), axis=1)
     if not ok.any():

@@ -169,6 +169,9 @@ def test_a_dataset_with_no_origin_says_where_to_put_it(tmp_path, monkeypatch):
     monkeypatch.delenv("MRI_ANATOMY_DATA", raising=False)
     with pytest.raises(DataError, match="mr_lumbar_partial_fov: no public origin is recorded"):
         datasets.fetch("mr_lumbar_partial_fov", cache=tmp_path)
+    with pytest.raises(DataError, match="a mirror is an http.* set MRI_ANATOMY_DATA"):
+        datasets.fetch("ct_torso", mirror="/some/folder", cache=tmp_path)
+    assert _left_in(tmp_path) == []
 
 
 def test_the_command_lists_and_fetches(server, tmp_path):

@@ -89,6 +89,28 @@ def test_voxelising_by_centres_keeps_the_volume():
     assert touched > 1.3 * mesh.volume_mm3()      # the conservative one is larger
 
 
+@pytest.mark.parametrize("spacing", [(2.0, 2.0, 3.0), (0.7, 0.7, 5.0)])
+def test_a_surface_marks_the_voxels_of_its_samples(spacing, rng):
+    """The voxels voxelize marks are those of surface_samples' points, rounded on the grid:
+    triangles of every size (a sphere's, a few stretched ones, and a soup of loose ones), on
+    an oblique anisotropic grid, partly off it."""
+    from mri_anatomy.mesh_ops import _sample_voxels, surface_samples
+
+    affine = oblique_affine(spacing=spacing)
+    ball = sphere((10.0, 5.0, 8.0), 25.0)
+    loose = rng.normal(scale=30.0, size=(60, 3))
+    mesh = Surface(np.vstack([ball.points_ras_mm, loose, [[500.0, 0, 0]]]),
+                   np.vstack([ball.faces, len(ball.points_ras_mm)
+                              + np.arange(60).reshape(20, 3)]))
+    step = 0.5 * min(spacing)
+    got = _sample_voxels(mesh, affine, step)
+    pts, _, _ = surface_samples(mesh, step)
+    ijk = np.rint((pts - affine[:3, 3]) @ np.linalg.inv(affine[:3, :3]).T).astype(np.int64)
+    want = np.unique(ijk, axis=0)
+    np.testing.assert_array_equal(got, want)          # each voxel once, in lexical order
+    assert len(got) < len(pts) / 2
+
+
 def _balls_mask(affine, shape, balls):
     ijk = np.indices(shape).reshape(3, -1).T
     ras = ijk @ affine[:3, :3].T + affine[:3, 3]
