@@ -85,6 +85,6 @@ __all__ = [
 def __getattr__(name):
     """``ma.viz`` (and the other subpackages) on first use: ``import mri_anatomy`` does not
     import Matplotlib."""
-    if name in ("viz", "phantom", "cli", "batch", "demo"):
+    if name in ("viz", "phantom", "cli", "batch", "demo", "datasets"):
         return import_module(f".{name}", __name__)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -35,6 +35,9 @@ def test_the_registry_describes_every_dataset():
             seen.add(f.path)
     assert all(n in datasets.names() for group in datasets.GROUPS.values() for n in group)
     assert len(datasets.info("ct_dicom_series").files) == 21
+    import mri_anatomy as ma
+
+    assert ma.datasets is datasets
     with pytest.raises(DataError, match="nonsense: no such sample dataset"):
         datasets.info("nonsense")
 
