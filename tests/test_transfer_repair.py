@@ -38,12 +38,10 @@ def _folded_case(shape=(48, 44, 36), step=4.0):
 def _rounds_written_out(filled, values, fixed, domain, grid, params):
     """The repair's definition: free the fixed voxels within ``round`` voxels of a fold,
     solve the whole domain again, until no fold is left or the rounds are spent."""
-    where = np.flatnonzero(domain)
-
     def folds(v):
-        out = np.zeros(domain.shape, bool)
-        out.ravel()[where[domain_jacobian(v, domain, grid.affine) <= 0]] = True
-        return out
+        det = np.ones(domain.shape)
+        det[domain] = domain_jacobian(v, domain, grid.affine)     # in the domain's C order
+        return det <= 0
 
     bad = folds(filled)
     fixed = fixed.copy()
