@@ -39,8 +39,13 @@ def cache_dir() -> Path | None:
     value = os.environ.get(CACHE_ENV, "").strip()
     if value.lower() in _OFF:
         return None
-    if value:
-        return Path(value).expanduser()
+    return Path(value).expanduser() if value else user_cache()
+
+
+def user_cache() -> Path:
+    """The package's folder in the user's cache: ``$XDG_CACHE_HOME/mri_anatomy``, else
+    ``~/.cache/mri_anatomy`` (the computed entries here, the fetched sample data in its
+    ``data`` folder: :mod:`..datasets`)."""
     base = os.environ.get("XDG_CACHE_HOME", "").strip()
     return (Path(base) if base else Path.home() / ".cache") / "mri_anatomy"
 

@@ -184,11 +184,10 @@ def offline_root() -> Path | None:
 def cache_dir() -> Path:
     """Where fetched files are kept: ``MRI_ANATOMY_DATA_CACHE``, else ``data`` in the user
     cache (``$XDG_CACHE_HOME/mri_anatomy/data``, else ``~/.cache/mri_anatomy/data``)."""
+    from ._cache import user_cache
+
     value = os.environ.get("MRI_ANATOMY_DATA_CACHE")
-    if value:
-        return Path(value).expanduser()
-    base = os.environ.get("XDG_CACHE_HOME")
-    return (Path(base) if base else Path.home() / ".cache") / "mri_anatomy" / "data"
+    return Path(value).expanduser() if value else user_cache() / "data"
 
 
 def _sha256(path: Path) -> str:
