@@ -16,6 +16,7 @@ cannot be the scan's. The pictures and the report are drawn by :mod:`mri_anatomy
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -34,8 +35,8 @@ from .surface import Surface
 from .tissue_classes import tissue_class_of
 from .volume import LabelVolume, Volume
 
-__all__ = ["as_meshes", "check_name_map", "check_overlap", "compare", "compare_labels",
-           "labels_and_map", "load_name_map", "per_slice_metrics"]
+__all__ = ["as_meshes", "check_name_map", "check_overlap", "cohort_rows", "cohort_table",
+           "compare", "compare_labels", "labels_and_map", "load_name_map", "per_slice_metrics"]
 
 
 def compare(reconstruction, labels: LabelVolume | str | os.PathLike,
@@ -180,6 +181,61 @@ def compare_labels(reconstruction: Mapping[str, NDArray], reference: LabelVolume
         out[name] = compare_masks(reconstruction[name], np.isin(reference.data, ids), spacing)
     return out
 
+
+
+#: the per-structure figures of a cohort's table: key of ``Comparison.metrics``, heading, scale
+#: and format of a cell
+COHORT_COLUMNS = (("dice", "Dice", 1.0, "{:.3f}"),
+                  ("assd_mm", "mean surface distance (mm)", 1.0, "{:.1f}"),
+                  ("centroid_distance_mm", "centroid distance (mm)", 1.0, "{:.1f}"),
+                  ("volume_difference_rel", "volume difference, (reconstruction - labels) / "
+                   "labels (%)", 100.0, "{:+.0f}"))
+
+
+def cohort_rows(comparisons: Mapping[str, Comparison]) -> list[dict]:
+    """One row per subject and structure of a cohort's comparisons (``{subject: Comparison}``):
+    ``subject``, ``structure`` and the figures of :data:`COHORT_COLUMNS` (for a CSV or a
+    DataFrame: ``pandas.DataFrame(cohort_rows(c))``)."""
+    return [{"subject": subject, "structure": name,
+             **{key: float(m.get(key, np.nan)) for key, *_ in COHORT_COLUMNS}}
+            for subject, comparison in comparisons.items()
+            for name, m in comparison.metrics.items()]
+
+
+def cohort_table(comparisons: Mapping[str, Comparison]) -> str:
+    """A cohort's comparisons (``{subject: Comparison}``) as text: for each figure of
+    :data:`COHORT_COLUMNS` (Dice, mean surface distance, centroid distance, volume
+    difference) a table of subjects by structures with each subject's mean, then per structure
+    the median, the least and the most over the subjects. A structure a subject's comparison
+    did not score (outside its labels' field of view) reads ``n/a``."""
+    rows = cohort_rows(comparisons)
+    if not rows:
+        return "(no comparisons)"
+    structures = list(dict.fromkeys(r["structure"] for r in rows))
+    by = {(r["subject"], r["structure"]): r for r in rows}
+    width = max(10, *(len(s) + 2 for s in structures))
+    first = max(8, *(len(str(s)) + 2 for s in comparisons))
+    out = []
+    for key, heading, scale, fmt in COHORT_COLUMNS:
+        def cell(v):
+            return f"{fmt.format(v) if np.isfinite(v) else 'n/a':>{width}s}"
+
+        def table_row(label, values):
+            return f"{str(label):{first}s}" + "".join(cell(v) for v in values)
+
+        out += [heading, table_row("subject", []) + "".join(f"{s:>{width}s}" for s in
+                                                             (*structures, "mean"))]
+        grid = np.array([[by[(subject, s)][key] * scale if (subject, s) in by else np.nan
+                          for s in structures] for subject in comparisons])
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)     # all-NaN columns: n/a
+            for subject, values in zip(comparisons, grid):
+                out.append(table_row(subject, [*values, np.nanmean(values)]))
+            for label, fn in (("median", np.nanmedian), ("least", np.nanmin),
+                              ("most", np.nanmax)):
+                out.append(table_row(label, fn(grid, axis=0)))
+        out.append("")
+    return "\n".join(out).rstrip()
 
 def _axial_axis(affine: NDArray) -> int:
     """The voxel axis closest to the world's superior axis."""

@@ -320,3 +320,61 @@ def test_labels_on_another_grid_overlap_the_scan_and_labels_elsewhere_are_refuse
         check_overlap(far, scan, "labels.nii.gz", "scan.nii.gz")
     with pytest.raises(InputError, match="no labelled voxel"):
         check_overlap(LabelVolume(np.zeros_like(data), affine), scan, "labels.nii.gz", "s")
+
+
+def test_a_cohort_is_tabled_and_drawn_subject_by_subject():
+    """Two subjects of spheres: one reconstructed exactly, one with its kidney 4 mm off and no
+    spleen scored; the cohort's rows are each comparison's figures, its table their median
+    and range (``n/a`` where a subject has no figure), and its pictures a point or a curve
+    per subject."""
+    import matplotlib.pyplot as plt
+
+    from mri_anatomy.validate import cohort_rows, cohort_table, compare
+    from mri_anatomy.viz import plot_cohort_metrics, plot_cohort_per_slice
+
+    affine = oblique_affine()
+    shape = (90, 80, 40)
+    balls = {5: ("liver", np.array([-30.0, 5.0, 18.0]), 18.0),
+             2: ("kidney_left", np.array([0.0, 25.0, 18.0]), 10.0),
+             1: ("spleen", np.array([30.0, 25.0, 18.0]), 8.0)}
+    labels = ball_labels(affine, shape, balls)
+    names = {"organ_liver": [5], "organ_kidney_L": [2], "organ_spleen": [1]}
+    exact = {n: sphere(balls[ids[0]][1], balls[ids[0]][2]) for n, ids in names.items()}
+    moved = {"organ_liver": exact["organ_liver"],
+             "organ_kidney_L": sphere(balls[2][1] + [4.0, 0, 0], 10.0)}
+    cohort = {"s01": compare(exact, labels, names), "s02": compare(moved, labels, names)}
+    rows = cohort_rows(cohort)
+    assert [(r["subject"], r["structure"]) for r in rows] == [
+        ("s01", "organ_liver"), ("s01", "organ_kidney_L"), ("s01", "organ_spleen"),
+        ("s02", "organ_liver"), ("s02", "organ_kidney_L")]
+    for r in rows:
+        assert r["dice"] == cohort[r["subject"]].metrics[r["structure"]]["dice"]
+    kidney = [r["dice"] for r in rows if r["structure"] == "organ_kidney_L"]
+    assert kidney[0] > 0.95 > 0.8 > kidney[1]
+
+    table = cohort_table(cohort).splitlines()
+    dice = table[:table.index("")]
+    assert dice[0] == "Dice" and dice[1].split() == ["subject", "organ_liver",
+                                                      "organ_kidney_L", "organ_spleen", "mean"]
+    s02 = dice[3].split()
+    assert s02[0] == "s02" and s02[3] == "n/a"
+    assert float(s02[4]) == pytest.approx((rows[3]["dice"] + rows[4]["dice"]) / 2, abs=1e-3)
+    median = dice[4].split()
+    assert median[0] == "median"
+    assert float(median[2]) == pytest.approx(np.median(kidney), abs=1e-3)
+    assert [line.split()[0] for line in dice[5:7]] == ["least", "most"]
+    assert float(dice[5].split()[2]) == pytest.approx(min(kidney), abs=1e-3)
+
+    fig = plot_cohort_metrics(cohort)
+    points = np.vstack([c.get_offsets() for c in fig.axes[0].collections])
+    assert sorted(points[:, 1][np.isfinite(points[:, 1])]) == pytest.approx(
+        sorted(r["dice"] for r in rows))
+    plt.close(fig)
+    fig = plot_cohort_per_slice(cohort)
+    kidney_panel = next(ax for ax in fig.axes if ax.get_title() == "organ_kidney_L")
+    curves = {line.get_label(): line for line in kidney_panel.get_lines()}
+    assert set(curves) == {"s01", "s02", "median"}
+    place = curves["s01"].get_ydata()
+    assert place.min() == pytest.approx(0.0) and place.max() == pytest.approx(1.0)
+    assert curves["s02"].get_xdata().mean() < curves["s01"].get_xdata().mean()
+    plt.close(fig)

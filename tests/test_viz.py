@@ -73,3 +73,34 @@ def test_offscreen_3d_render_needs_no_display(tmp_path, monkeypatch):
     assert img.shape == (240, 200, 3)
     assert (img.sum(axis=2) > 30).mean() > 0.05, "something was drawn"
     assert np.asarray(Image.open(tmp_path / "r.png")).shape[:2] == (240, 200)
+
+
+def test_the_fat_of_a_cohort_is_a_point_per_subject_by_side_and_height():
+    """Each subject's median thickness is drawn at its side and third; a side where a subject
+    has no fat has no point."""
+    import matplotlib.pyplot as plt
+
+    from mri_anatomy.viz import plot_fat_cohort
+
+    def summary(base, left=True):
+        sides = {"anterior": base, "right": base + 1, "posterior": base + 2, "left": base + 3}
+        if not left:
+            sides["left"] = None
+        return {"overall": {"median_mm": base},
+                "by_side": {k: {"median_mm": v} for k, v in sides.items()},
+                "by_height": {k: {"median_mm": base + 10 + i}
+                              for i, k in enumerate(("inferior", "middle", "superior"))}}
+
+    fig = plot_fat_cohort({"a": summary(2.0), "b": summary(5.0, left=False)})
+    overall, by_side, by_height = fig.axes[:3]
+    points = {c.get_label(): c.get_offsets() for c in by_side.collections if c.get_label()
+              in ("a", "b")}
+    np.testing.assert_allclose(points["a"][:, 1], [2, 3, 4, 5])
+    np.testing.assert_allclose(points["b"][:3, 1], [5, 6, 7])
+    assert np.isnan(np.asarray(points["b"], float)[3, 1])
+    assert [t.get_text() for t in by_side.get_xticklabels()] == ["anterior", "right",
+                                                                  "posterior", "left"]
+    heights = {c.get_label(): c.get_offsets() for c in by_height.collections
+               if c.get_label() == "b"}
+    np.testing.assert_allclose(heights["b"][:, 1], [15, 16, 17])
+    plt.close(fig)

@@ -102,10 +102,12 @@ def _label_classes(comparison: Comparison) -> dict[str, str]:
 
 
 def plot_comparison(comparison: Comparison, volume: Volume | None = None, *,
-                    view: str = "axial", n: int = 5, convention: str = "radiological"):
+                    view: str = "axial", n: int = 5, convention: str = "radiological",
+                    title: str | None = None):
     """A comparison slice by slice, in one figure: ``n`` slices of ``view`` with the
     reconstruction's contours (solid) and the labels' (dashed) on ``volume`` (default: the
-    label map), and a last panel with each structure's Dice against the slice's height."""
+    label map), and a last panel with each structure's Dice against the slice's height.
+    ``title`` (a subject's name, say) heads the figure's own."""
     labels = comparison.labels
     if labels is None:
         raise ValueError("this comparison was read from a folder: it holds no label map to draw")
@@ -136,7 +138,8 @@ def plot_comparison(comparison: Comparison, volume: Volume | None = None, *,
         ax.legend(fontsize=6 if len(comparison.per_slice) > 8 else 7, loc="lower left",
                   ncol=1 if len(comparison.per_slice) <= 8 else 2, framealpha=0.8)
     legend(fig, drawn, meshes=True, labels=True)
-    fig.suptitle(f"reconstruction (solid) against the labels (dashed): mean Dice "
+    fig.suptitle(f"{title + ': ' if title else ''}"
+                 f"reconstruction (solid) against the labels (dashed): mean Dice "
                  f"{comparison.mean.get('dice', float('nan')):.2f}, mean surface distance "
                  f"{comparison.mean.get('assd_mm', float('nan')):.1f} mm; {convention} "
                  f"convention")
