@@ -44,6 +44,22 @@ def in_notebook() -> bool:
         return False
 
 
+def _bar_class():
+    """tqdm's widget in a notebook that has ipywidgets; elsewhere its text bar, one updating
+    line (``tqdm.auto`` would take the same text bar in a notebook without ipywidgets, but
+    print a warning into the cell's output first)."""
+    if in_notebook():
+        try:
+            import ipywidgets  # noqa: F401
+        except ImportError:
+            pass
+        else:
+            from tqdm.notebook import tqdm
+            return tqdm
+    from tqdm.std import tqdm
+    return tqdm
+
+
 class _Sampler:
     """The largest resident memory seen between ``start`` and ``stop``."""
 
@@ -104,9 +120,7 @@ class Stages:
         if not self.show:
             return
         if self._bar is None:
-            from tqdm.auto import tqdm
-
-            self._bar = tqdm(total=self._total, desc=label, file=self.file, unit="stage",
+            self._bar = _bar_class()(total=self._total, desc=label, file=self.file, unit="stage",
                              leave=False, dynamic_ncols=True,
                              bar_format="{desc} {bar} {n_fmt}/{total_fmt} [{elapsed}]")
         if self._bar.total is not None and len(self.records) >= self._bar.total:

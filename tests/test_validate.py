@@ -378,3 +378,22 @@ def test_a_cohort_is_tabled_and_drawn_subject_by_subject():
     assert place.min() == pytest.approx(0.0) and place.max() == pytest.approx(1.0)
     assert curves["s02"].get_xdata().mean() < curves["s01"].get_xdata().mean()
     plt.close(fig)
+
+
+def test_many_structures_are_drawn_as_rows():
+    """Past eight structures the cohort's metrics are rows, a structure each, named."""
+    import matplotlib.pyplot as plt
+
+    from mri_anatomy.result import Comparison
+    from mri_anatomy.viz import plot_cohort_metrics
+
+    names = [f"organ_part{i}" for i in range(12)]
+    metrics = {n: {"dice": i / 12, "assd_mm": float(i), "volume_difference_rel": -0.1}
+               for i, n in enumerate(names)}
+    fig = plot_cohort_metrics({"a": Comparison(metrics, {}, {}, {})})
+    dice = fig.axes[0]
+    assert [t.get_text() for t in dice.get_yticklabels()] == [n[6:] for n in names]
+    points = np.vstack([c.get_offsets() for c in dice.collections])
+    np.testing.assert_allclose(points[:, 0], [i / 12 for i in range(12)])
+    np.testing.assert_allclose(points[:, 1], np.arange(12))
+    plt.close(fig)

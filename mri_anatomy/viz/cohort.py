@@ -25,27 +25,48 @@ _MARKERS = "osD^vP*Xhp<>"
 LEGEND_MAX = 12
 
 
+def _count(n: int) -> str:
+    return f"{n} subject{'' if n == 1 else 's'}"
+
+
 def _subject_styles(subjects) -> dict:
     cmap = plt.get_cmap("tab10" if len(subjects) <= 10 else "tab20")
     return {s: dict(color=cmap(i % cmap.N), marker=_MARKERS[i % len(_MARKERS)])
             for i, s in enumerate(subjects)}
 
 
-def _boxes_and_points(ax, columns: list[list[float]], names: list[str], subjects, styles):
+def _boxes_and_points(ax, columns: list[list[float]], names: list[str], subjects, styles, *,
+                      across: bool = False):
     """A box per column over the subjects' values (NaN left out) and each subject's point,
-    spread a little sideways so that equal values stay visible."""
+    spread a little sideways so that equal values stay visible. ``across``: the columns as
+    rows (the values along x, the names readable however many)."""
     finite = [[v for v in col if np.isfinite(v)] for col in columns]
-    ax.boxplot([f if f else [np.nan] for f in finite], positions=np.arange(len(columns)),
-               widths=0.55, showfliers=False, medianprops=dict(color="#333333"),
-               boxprops=dict(color="#777777"), whiskerprops=dict(color="#777777"),
-               capprops=dict(color="#777777"))
+    at = np.arange(len(columns), dtype=float)
+    style = dict(positions=at, widths=0.55, showfliers=False,
+                 medianprops=dict(color="#333333"), boxprops=dict(color="#777777"),
+                 whiskerprops=dict(color="#777777"), capprops=dict(color="#777777"))
+    data = [f if f else [np.nan] for f in finite]
+    if across:
+        try:
+            ax.boxplot(data, orientation="horizontal", **style)
+        except TypeError:          # Matplotlib before 3.10
+            ax.boxplot(data, vert=False, **style)
+    else:
+        ax.boxplot(data, **style)
     spread = np.linspace(-0.18, 0.18, len(subjects)) if len(subjects) > 1 else np.zeros(1)
     for j, subject in enumerate(subjects):
         values = [col[j] for col in columns]
-        ax.scatter(np.arange(len(columns)) + spread[j], values, s=22, zorder=3,
-                   label=str(subject), edgecolor="white", linewidth=0.4, **styles[subject])
-    ax.set_xticks(np.arange(len(columns)), names)
-    ax.grid(axis="y", alpha=0.3)
+        where = at + spread[j]
+        x, y = (values, where) if across else (where, values)
+        ax.scatter(x, y, s=22, zorder=3, label=str(subject), edgecolor="white",
+                   linewidth=0.4, **styles[subject])
+    if across:
+        ax.set_yticks(at, names)
+        ax.invert_yaxis()                 # the first column on top
+        ax.grid(axis="x", alpha=0.3)
+    else:
+        ax.set_xticks(at, names)
+        ax.grid(axis="y", alpha=0.3)
 
 
 def plot_fat_cohort(summaries: Mapping[str, Mapping], *, title: str | None = None):
@@ -73,17 +94,20 @@ def plot_fat_cohort(summaries: Mapping[str, Mapping], *, title: str | None = Non
     axes[2].set_title("by third of the scanned height")
     if len(subjects) <= LEGEND_MAX:
         axes[2].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
-    fig.suptitle(title or f"subcutaneous fat of {len(subjects)} subjects")
+    fig.suptitle(title or f"subcutaneous fat of {_count(len(subjects))}")
     return fig
 
 
 def plot_cohort_metrics(comparisons: Mapping[str, Comparison], *, title: str | None = None):
     """Each structure's Dice, mean surface distance and volume difference over a cohort
-    (``{subject: Comparison}``): a point per subject, the quartiles as a box."""
+    (``{subject: Comparison}``): a point per subject, the quartiles as a box. Up to eight
+    structures stand side by side; more are drawn as rows, one per structure."""
     subjects = list(comparisons)
     styles = _subject_styles(subjects)
     structures = list(dict.fromkeys(n for c in comparisons.values() for n in c.metrics))
-    fig, axes = plt.subplots(1, 3, figsize=(4.0 * 3 + 1.6, 4.4), constrained_layout=True)
+    across = len(structures) > 8
+    size = (14.0, 1.6 + 0.3 * len(structures)) if across else (13.6, 4.4)
+    fig, axes = plt.subplots(1, 3, figsize=size, constrained_layout=True, sharey=across)
     panels = (("dice", 1.0, "Dice"), ("assd_mm", 1.0, "mean surface distance (mm)"),
               ("volume_difference_rel", 100.0, "volume difference (%, reconstruction - "
                                                 "labels)"))
@@ -92,14 +116,20 @@ def plot_cohort_metrics(comparisons: Mapping[str, Comparison], *, title: str | N
         columns = [[float(comparisons[s].metrics[n][key]) * scale
                     if n in comparisons[s].metrics else np.nan for s in subjects]
                    for n in structures]
-        _boxes_and_points(ax, columns, short, subjects, styles)
-        ax.set_ylabel(label)
-        ax.tick_params(axis="x", labelrotation=30)
-    axes[0].set_ylim(0, 1)
-    axes[2].axhline(0.0, color="#333333", lw=0.8)
+        _boxes_and_points(ax, columns, short, subjects, styles, across=across)
+        if across:
+            ax.set_xlabel(label)
+        else:
+            ax.set_ylabel(label)
+            ax.tick_params(axis="x", labelrotation=30)
+    limits = ((axes[0].set_xlim, axes[1].set_xlim, axes[2].axvline) if across else
+              (axes[0].set_ylim, axes[1].set_ylim, axes[2].axhline))
+    limits[0](0, 1)
+    limits[1](0, None)
+    limits[2](0.0, color="#333333", lw=0.8)
     if len(subjects) <= LEGEND_MAX:
         axes[2].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
-    fig.suptitle(title or f"reconstruction against the labels, {len(subjects)} subjects")
+    fig.suptitle(title or f"reconstruction against the labels, {_count(len(subjects))}")
     return fig
 
 
@@ -155,5 +185,5 @@ def plot_cohort_per_slice(comparisons: Mapping[str, Comparison], *, title: str |
     if len(subjects) <= LEGEND_MAX:
         handles, labels = axes.ravel()[0].get_legend_handles_labels()
         fig.legend(handles, labels, fontsize=7, loc="outside right center")
-    fig.suptitle(title or f"Dice slice by slice, {len(subjects)} subjects")
+    fig.suptitle(title or f"Dice slice by slice, {_count(len(subjects))}")
     return fig
