@@ -21,6 +21,7 @@ from matplotlib import patheffects
 from matplotlib.lines import Line2D
 from numpy.typing import NDArray
 
+from ..progress import in_notebook
 from ..surface import Surface
 from ..tissue_classes import CLASS_COLORS
 from ..validate import as_meshes
@@ -164,12 +165,16 @@ def slice_viewer(volume: Volume, view: str = "axial", *, meshes=None,
                  labels: LabelVolume | None = None, label_ids=None,
                  convention: str = "radiological", n_static: int = 6):
     """In a notebook, a slider over the slices of ``view`` with the contours drawn; where
-    ipywidgets is not installed, a static montage of ``n_static`` slices (returned)."""
+    ipywidgets is not installed, a static montage of ``n_static`` slices (returned; in a
+    notebook it is shown once, as the cell's value, not a second time as an open figure)."""
     try:
         import ipywidgets as widgets
     except ImportError:
-        return plot_montage(volume, view, n=n_static, meshes=meshes, labels=labels,
-                            label_ids=label_ids, convention=convention)
+        fig = plot_montage(volume, view, n=n_static, meshes=meshes, labels=labels,
+                           label_ids=label_ids, convention=convention)
+        if in_notebook():
+            plt.close(fig)
+        return fig
     m = as_meshes(meshes)
     axis = _FIXED[view]
     corners = volume.corners_ras()
