@@ -40,13 +40,13 @@ def pytest_unconfigure(config):
 
 
 #: Seconds each of the slowest modules took, all its tests together (``--durations`` of
-#: ``.ci/run`` on 2 cores, 2026-12-21; ``test_notebooks_real`` estimated). The modules run
+#: ``.ci/run`` on 2 cores, 2026-12-21; ``test_notebooks_real`` at 74154bb). The modules run
 #: heaviest first, so that on several workers (``--dist loadscope``: a module on one worker)
 #: no long one starts last while the other workers idle; the others follow in their usual
 #: order. Only the wall time depends on it: refresh it when a module grows or shrinks by a
 #: minute.
 MODULE_SECONDS = {
-    "test_notebooks_real": 420, "test_placement": 242, "test_notebooks": 221, "test_cli": 215,
+    "test_notebooks_real": 491, "test_placement": 242, "test_notebooks": 221, "test_cli": 215,
     "test_segment": 212, "test_batch": 206, "test_transfer": 183, "test_chaos_real": 165,
     "test_register": 164, "test_transfer_real": 157, "test_constraints_real": 143,
     "test_constraints": 117, "test_fat_editor": 107, "test_subvoxel": 101, "test_phantom": 84,
