@@ -227,7 +227,7 @@ def cohort_table(comparisons: Mapping[str, Comparison]) -> str:
                                                              (*structures, "mean"))]
         grid = np.array([[by[(subject, s)][key] * scale if (subject, s) in by else np.nan
                           for s in structures] for subject in comparisons])
-        with np.errstate(all="ignore"), warnings.catch_warnings():
+        with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)     # all-NaN columns: n/a
             for subject, values in zip(comparisons, grid):
                 out.append(table_row(subject, [*values, np.nanmean(values)]))
