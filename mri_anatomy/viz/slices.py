@@ -261,6 +261,6 @@ def plot_thickness(volume: Volume, labels: LabelVolume, thickness, *, views=None
                           extent=plane.extent, interpolation="nearest", alpha=0.85)
     if image is not None:
         bar = fig.colorbar(image, ax=list(axes), shrink=0.8)
-        bar.set_label("subcutaneous fat thickness under the skin (mm)")
+        bar.set_label("subcutaneous fat thickness\nunder the skin (mm)")   # fits a small figure
     fig.suptitle(f"{title} - {convention} convention")
     return fig
