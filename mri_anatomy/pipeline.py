@@ -401,7 +401,7 @@ def _fatmap(image, params: PipelineParams, reference: ReferenceAnatomy | None,
     ``source``; an implausible fat map is noted."""
     t0 = time.perf_counter()
     with stages.stage("segment", "segmenting skin and fat"):
-        labels = segment(image, params=params.segment)
+        labels = segment(image, params=params.segment, source=source)
         checks = check_body(labels.data > 0, labels.affine, source)
         if params.segment.contrast == "dixon":
             checks.update(check_dixon_order(image["fat"], image["water"], labels.data > 0,

@@ -17,13 +17,16 @@ from scipy import ndimage
 from .errors import InputError
 from .volume import Volume
 
-__all__ = ["DIXON_CORE_FAT_FRACTION", "MIN_BODY_MM", "MIN_NEIGHBOUR_CORRELATION",
+__all__ = ["DIXON_CORE_FAT_FRACTION", "MIN_BODY_MM", "MIN_NEIGHBOUR_CORRELATION", "NO_BODY",
            "PLAUSIBLE_MEDIAN_MM", "check_body", "check_dixon_order", "check_signal",
            "fat_notes"]
 
 #: neighbouring voxels of any scan of a body are alike; of white noise they are not (the lag-one
 #: correlation along the axes, the largest of the three)
 MIN_NEIGHBOUR_CORRELATION = 0.3
+#: what an image without a body is told
+NO_BODY = ("no body found: nothing in the image stands out of the background as a body does (is "
+           "it the right contrast?)")
 #: a body is at least this wide (mm) across two of its axes
 MIN_BODY_MM = 30.0
 #: the deepest share of the body that is muscle, organs and bone in every human trunk or limb
@@ -86,8 +89,7 @@ def check_body(body: np.ndarray, affine, source: str | os.PathLike) -> dict:
     """Refuse a segmentation that found no body, or one smaller than a human body can be
     (under :data:`MIN_BODY_MM` across two axes). Returns its extent (mm)."""
     if not body.any():
-        raise InputError(source, "no body found: nothing in the image stands out of the "
-                                 "background as a body does (is it the right contrast?)")
+        raise InputError(source, NO_BODY)
     ijk = [np.flatnonzero(body.any(axis=tuple(a for a in range(3) if a != k))) for k in range(3)]
     spacing = np.sqrt((np.asarray(affine, float)[:3, :3] ** 2).sum(axis=0))
     extent = [float((idx[-1] - idx[0] + 1) * s) for idx, s in zip(ijk, spacing)]

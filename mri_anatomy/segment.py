@@ -24,6 +24,7 @@ Steps, for every contrast:
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -31,7 +32,9 @@ import numpy as np
 from scipy import ndimage
 
 from .affines import voxel_sizes
+from .errors import InputError
 from .itk import volume_to_sitk
+from .sanity import NO_BODY
 from .thickness import reachable_fat
 from .tissue_classes import INNER_BODY, MUSCLE, SKIN, SUBCUTANEOUS_FAT, TISSUE_LABELS
 from .volume import LabelVolume, Volume
@@ -53,8 +56,9 @@ class SegmentParams:
     ----------
     contrast : {"auto", "t1", "dixon", "ct", "fat", "t2fs"}
         ``auto``: recognised from the image (:func:`recognise_contrast`; ``dixon`` for a fat
-        and water pair). ``fat`` is a fat-only image (a Dixon fat image on its own, a fat-selective sequence):
-        muscle and skin read almost as dark as air there, so the skin is the dark tissue
+        and water pair). ``fat`` is a fat-only image (a Dixon fat image on its own, a
+        fat-selective sequence): muscle and skin read almost as dark as air there, so the
+        skin is the dark tissue
         between the body's edge and the fat, up to ``dermis_mm`` deep. ``t2fs`` is a
         fat-suppressed T2 (T2-SPIR, STIR): fat reads dark, darker than muscle, and the skin
         and the body's outline stay visible.
@@ -557,13 +561,29 @@ def _within_depth(mask: np.ndarray, spacing, limit_mm: float, axis: int) -> np.n
 # --------------------------------------------------------------------------------------------
 # the three contrasts
 # --------------------------------------------------------------------------------------------
+#: the fewest voxels of body whose histogram the tissue thresholds can split
+MIN_BODY_VOXELS = 100
+
+
+class _TooLittleBody(Exception):
+    """The body found is too small to threshold; :func:`segment` names the image."""
+
+
 def _mr_body(signal: np.ndarray, raw: np.ndarray, affine, params):
-    """The body, and the frame of tissue cut off at the image border (see _fill_holes)."""
+    """The body, and the frame of tissue cut off at the image border (see _fill_holes).
+    Raises _TooLittleBody where it holds under MIN_BODY_VOXELS voxels."""
     t_body, t_air = _mr_levels(signal, ignore_zeros=params.contrast == "t2fs")
     frame = signal > t_air  # the image border where tissue, not air, is cut off
     body = body_mask(signal > t_body, affine, opening_mm=params.opening_mm,
                      min_part_ml=params.min_part_ml, frame=frame)
-    return _fill_holes(refine_edge(body, raw), _slice_axis(affine), frame=frame), frame
+    body = _fill_holes(refine_edge(body, raw), _slice_axis(affine), frame=frame)
+    n = int(np.count_nonzero(body))
+    if n < MIN_BODY_VOXELS:
+        raise _TooLittleBody(NO_BODY if n == 0 else
+                             f"the body found is only {n} voxels: too few to tell its tissues "
+                             f"apart (does the body fill the whole image, with no air around "
+                             f"it?)")
+    return body, frame
 
 
 def _mode(values: np.ndarray, bins: int = 64) -> float:
@@ -749,7 +769,8 @@ def recognise_contrast(image: Volume | Mapping[str, Volume]) -> tuple[str, dict]
 
 
 def segment(image: Volume | Mapping[str, Volume], *,
-            params: SegmentParams = SegmentParams()) -> LabelVolume:
+            params: SegmentParams = SegmentParams(),
+            source: str | os.PathLike = "image") -> LabelVolume:
     """Tissue labels (background, skin, subcutaneous fat, inner body, muscle) of a scan.
 
     Parameters
@@ -757,12 +778,27 @@ def segment(image: Volume | Mapping[str, Volume], *,
     image : Volume, or mapping with ``"fat"`` and ``"water"`` Volumes for Dixon
     params : SegmentParams
         ``params.contrast`` says what the image is.
+    source : str or os.PathLike
+        What the errors name (the scan's file).
 
     Returns
     -------
     LabelVolume
         On the image's grid, ids and names of :data:`TISSUE_LABELS`.
+
+    Raises
+    ------
+    InputError
+        Naming ``source``, where an MR image holds no body, or one too small (under
+        :data:`MIN_BODY_VOXELS` voxels) to tell its tissues apart.
     """
+    try:
+        return _segment(image, params)
+    except _TooLittleBody as exc:
+        raise InputError(source, str(exc)) from None
+
+
+def _segment(image, params: SegmentParams) -> LabelVolume:
     if params.contrast == "auto":
         from dataclasses import replace
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import nibabel as nib
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from mri_anatomy.cli import main
@@ -390,6 +390,11 @@ def test_huge_intensities_segment_without_overflow(contrast):
        contrast=st.sampled_from([None, "t1", "t2fs", "ct", "fat"]),
        bias=st.booleans(), skin=st.one_of(st.none(), st.floats(-1.0, 6.0)),
        seed=st.integers(0, 2 ** 16))
+# a body that fills the whole grid (no air around it): the body found is 2 voxels, or none
+@example(kind="body", value=0.0, depth=2, signs=(-1.0, -1.0, -1.0), spacing=(4.25, 2.0, 4.0),
+         contrast=None, bias=False, skin=None, seed=0)
+@example(kind="body", value=0.0, depth=1, signs=(-1.0, -1.0, -1.0), spacing=(4.25, 2.0, 2.0),
+         contrast=None, bias=False, skin=None, seed=1)
 def test_any_small_volume_and_options_give_a_result_or_one_line(
         tmp_path, capsys, kind, value, depth, signs, spacing, contrast, bias, skin, seed):
     """Whatever the volume (a body, constant, noise, a speck, one slice, huge values, integer
