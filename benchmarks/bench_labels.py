@@ -1,15 +1,17 @@
 """The label map of a transfer (``transfer.anatomy_labels``: every structure voxelised on the
-scan's grid), against the implementation it replaced (every sample of every triangle listed
-with its triangle and weights, then rounded; kept here as the baseline), on the built-in
-reference's structures and on grids a user's scans have.
+scan's grid), against the sampling it replaced (the surface sampled every half of the grid's
+finest spacing in millimetres, through ``surface_samples``, then rounded; kept here as the
+baseline; now every half voxel along each of the grid's axes), on the built-in reference's
+structures and on grids a user's scans have, or on a saved anatomy on a scan's grid.
 
     python benchmarks/bench_labels.py                    # CHAOS-like and CT-like grids
     python benchmarks/bench_labels.py --mesh-step 3
+    python benchmarks/bench_labels.py --anatomy FOLDER --scan SCAN.nii.gz   # a transfer's
 
 Grids: 256x256x37 at 1.25x1.25x7.7 mm (a CHAOS MRI) and 200x160x220 at 2 mm (a CT), both over
-the reference's trunk. Prints, per grid, both times and their ratio, and how many of the
-structures' voxelisations differ between the two (they should not: the same samples, rounded
-the same way). Asserts nothing.
+the reference's trunk. Prints, per grid, both times and their ratio, how many of the
+structures' voxelisations differ between the two (on an isotropic grid they should not: the
+same samples), and the voxels that differ as a share of the voxels inside. Asserts nothing.
 """
 
 from __future__ import annotations
@@ -20,35 +22,57 @@ import time
 import numpy as np
 
 
-def previous_sample_voxels(surface, affine, step_mm):
+def previous_sample_voxels(surface, affine, step=0.5):
     """The voxels of every sample, as the previous implementation had them (before
-    2026-12-21): ``surface_samples`` whole (positions, triangles, weights), then rounded."""
+    2026-12-21): ``surface_samples`` every ``step`` of the grid's finest spacing (mm), then
+    rounded."""
     from mri_anatomy.mesh_ops import surface_samples
 
+    step_mm = step * float(np.linalg.norm(affine[:3, :3], axis=0).min())
     pts, _, _ = surface_samples(surface, step_mm)
     return np.rint((pts - affine[:3, 3]) @ np.linalg.inv(affine[:3, :3]).T).astype(np.int64)
 
 
-def main(argv=None):
-    from mri_anatomy import mesh_ops
+def _grids(args):
+    """name -> (structures, affine, shape)."""
+    if args.anatomy:
+        import mri_anatomy as ma
+
+        anatomy = ma.load_reference(args.anatomy)
+        scan = ma.load_volume(args.scan)
+        return {f"{args.scan} {scan.shape}": (list(anatomy.structures), scan.affine,
+                                              scan.shape)}
     from mri_anatomy.reference import phantom_reference
 
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--mesh-step", type=float, default=2.0)
-    args = parser.parse_args(argv)
     t0 = time.perf_counter()
     reference = phantom_reference(step_mm=args.mesh_step)
     structures = list(reference.structures)
     print(f"{reference} in {time.perf_counter() - t0:.1f} s (not counted)")
     points = np.vstack([s.mesh.points_ras_mm for s in structures])
     centre = np.median(points, axis=0)
-    grids = {"CHAOS-like 256x256x37 at 1.25x1.25x7.7 mm": ((1.25, 1.25, 7.7), (256, 256, 37)),
-             "CT-like 200x160x220 at 2 mm": ((2.0, 2.0, 2.0), (200, 160, 220))}
-    current = mesh_ops._sample_voxels
-    for name, (spacing, shape) in grids.items():
+    out = {}
+    for name, (spacing, shape) in {
+            "CHAOS-like 256x256x37 at 1.25x1.25x7.7 mm": ((1.25, 1.25, 7.7), (256, 256, 37)),
+            "CT-like 200x160x220 at 2 mm": ((2.0, 2.0, 2.0), (200, 160, 220))}.items():
         affine = np.diag([*spacing, 1.0])
         affine[:3, 3] = centre - np.asarray(spacing) * (np.asarray(shape) - 1) / 2
+        out[name] = (structures, affine, shape)
+    return out
+
+
+def main(argv=None):
+    from mri_anatomy import mesh_ops
+
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--mesh-step", type=float, default=2.0)
+    parser.add_argument("--anatomy", help="a saved reference (save_reference's folder)")
+    parser.add_argument("--scan", help="the scan whose grid it is voxelised on")
+    args = parser.parse_args(argv)
+    if bool(args.anatomy) != bool(args.scan):
+        parser.error("--anatomy and --scan go together")
+    current = mesh_ops._sample_voxels
+    for name, (structures, affine, shape) in _grids(args).items():
         seconds, masks = {}, {}
         for label, fn in (("previous", previous_sample_voxels), ("now", current)):
             mesh_ops._sample_voxels = fn
@@ -59,10 +83,16 @@ def main(argv=None):
                 seconds[label] = time.perf_counter() - t0
             finally:
                 mesh_ops._sample_voxels = current
-        differ = sum(not np.array_equal(a, b) for a, b in zip(masks["previous"], masks["now"]))
+        pairs = list(zip(masks["previous"], masks["now"]))
+        differ = sum(not np.array_equal(a, b) for a, b in pairs)
+        changed = sum(int((a != b).sum()) for a, b in pairs)
+        inside = sum(int(a.sum()) for a, _ in pairs)
+        worst = max((float((a != b).sum()) / max(int(a.sum()), 1), s.name)
+                    for (a, b), s in zip(pairs, structures))
         print(f"{name}: {len(structures)} structures, previous {seconds['previous']:.1f} s, "
               f"now {seconds['now']:.1f} s, ratio {seconds['now'] / seconds['previous']:.2f}; "
-              f"{differ} voxelisations differ")
+              f"{differ} voxelisations differ, by {changed} voxels of {inside} inside "
+              f"({changed / max(inside, 1):.4%}; the most: {worst[1]}, {worst[0]:.2%})")
     return 0
 
 

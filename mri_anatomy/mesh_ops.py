@@ -314,27 +314,31 @@ def surface_samples(surface: Surface, step_mm: float) -> tuple[NDArray, NDArray,
     return np.vstack(pts), np.concatenate(faces), np.vstack(barys)
 
 
-def _sample_voxels(surface: Surface, affine: NDArray, step_mm: float) -> NDArray[np.int64]:
+def _sample_voxels(surface: Surface, affine: NDArray, step: float = 0.5) -> NDArray[np.int64]:
     """The voxels (indices on the grid of ``affine``, each once, possibly off the grid) of the
-    points :func:`surface_samples` puts on ``surface`` at ``step_mm``: the same points, made
-    and rounded group by group and marked in a box of the surface's voxels, without their
-    triangles and weights or the whole list of them (most voxels hold many)."""
+    points :func:`surface_samples` puts on ``surface`` mapped into the grid's index space, at
+    ``step`` voxels: the same points, made and rounded group by group and marked in a box of
+    the surface's voxels, without their triangles and weights or the whole list of them (most
+    voxels hold many). The step is the voxel's along each axis, so a grid of thick slices is
+    sampled as finely as its voxels need, not as its finest axis's millimetres would ask (at
+    1.25 x 1.25 x 7.7 mm, six times fewer samples)."""
     faces = np.asarray(surface.faces)
     if not len(faces):
         return np.zeros((0, 3), np.int64)
     to_ijk = np.linalg.inv(affine[:3, :3]).T
-    corners = (surface.points_ras_mm[np.unique(faces)] - affine[:3, 3]) @ to_ijk
+    points = (surface.points_ras_mm - affine[:3, 3]) @ to_ijk
+    corners = points[np.unique(faces)]
     # every sample is a convex combination of corners: its voxel is in their box (one voxel
     # of margin for the rounding)
     lo = np.floor(corners.min(0)).astype(np.int64) - 1
     marked = np.zeros(tuple(np.ceil(corners.max(0)).astype(np.int64) + 2 - lo), bool)
-    tri = surface.points_ras_mm[faces]
+    tri = points[faces]
     longest = np.max(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2), axis=1)
-    subdiv = np.maximum(1, np.ceil(longest / step_mm)).astype(np.int64)
+    subdiv = np.maximum(1, np.ceil(longest / step)).astype(np.int64)
     for n in np.unique(subdiv):
         sel = np.flatnonzero(subdiv == n)
         if n == 1:
-            p = surface.points_ras_mm[np.unique(faces[sel].ravel())]
+            p = points[np.unique(faces[sel].ravel())]
         else:
             i, j = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
             keep = i + j <= n
@@ -347,8 +351,7 @@ def _sample_voxels(surface: Surface, affine: NDArray, step_mm: float) -> NDArray
             for k in (1, 2):
                 p += bary[None, :, k, None] * t[:, None, k, :]
             p = p.reshape(-1, 3)
-        ijk = np.rint((p - affine[:3, 3]) @ to_ijk).astype(np.int64)
-        marked[tuple((ijk - lo).T)] = True
+        marked[tuple((np.rint(p).astype(np.int64) - lo).T)] = True
     return np.argwhere(marked) + lo
 
 
@@ -420,8 +423,7 @@ def _voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int], ce
               by: str) -> NDArray[np.bool_]:
     from scipy import ndimage
 
-    spacing = np.linalg.norm(affine[:3, :3], axis=0)
-    ijk = _sample_voxels(surface, affine, 0.5 * float(spacing.min()))
+    ijk = _sample_voxels(surface, affine)
     out = np.zeros(shape, dtype=bool)
     ok = np.all((ijk >= 0) & (ijk < shape), axis=1)
     if not ok.any():

@@ -89,11 +89,14 @@ def test_voxelising_by_centres_keeps_the_volume():
     assert touched > 1.3 * mesh.volume_mm3()      # the conservative one is larger
 
 
-@pytest.mark.parametrize("spacing", [(2.0, 2.0, 3.0), (0.7, 0.7, 5.0)])
+@pytest.mark.parametrize("spacing", [(2.0, 2.0, 2.0), (2.0, 2.0, 3.0), (0.7, 0.7, 5.0)])
 def test_a_surface_marks_the_voxels_of_its_samples(spacing, rng):
-    """The voxels voxelize marks are those of surface_samples' points, rounded on the grid:
-    triangles of every size (a sphere's, a few stretched ones, and a soup of loose ones), on
-    an oblique anisotropic grid, partly off it."""
+    """The voxels voxelize marks are those of surface_samples' points on the surface mapped
+    into the grid's index space (every half voxel along each axis), rounded: triangles of
+    every size (a sphere's, a few stretched ones, and a soup of loose ones), on an oblique
+    anisotropic grid, partly off it. On an isotropic grid, the same voxels as the surface
+    sampled every half voxel in millimetres."""
+    from mri_anatomy.affines import apply_affine
     from mri_anatomy.mesh_ops import _sample_voxels, surface_samples
 
     affine = oblique_affine(spacing=spacing)
@@ -102,13 +105,16 @@ def test_a_surface_marks_the_voxels_of_its_samples(spacing, rng):
     mesh = Surface(np.vstack([ball.points_ras_mm, loose, [[500.0, 0, 0]]]),
                    np.vstack([ball.faces, len(ball.points_ras_mm)
                               + np.arange(60).reshape(20, 3)]))
-    step = 0.5 * min(spacing)
-    got = _sample_voxels(mesh, affine, step)
-    pts, _, _ = surface_samples(mesh, step)
-    ijk = np.rint((pts - affine[:3, 3]) @ np.linalg.inv(affine[:3, :3]).T).astype(np.int64)
-    want = np.unique(ijk, axis=0)
+    got = _sample_voxels(mesh, affine)
+    in_index_space = mesh.with_points(apply_affine(np.linalg.inv(affine), mesh.points_ras_mm))
+    pts, _, _ = surface_samples(in_index_space, 0.5)
+    want = np.unique(np.rint(pts).astype(np.int64), axis=0)
     np.testing.assert_array_equal(got, want)          # each voxel once, in lexical order
     assert len(got) < len(pts) / 2
+    if len(set(spacing)) == 1:
+        pts, _, _ = surface_samples(mesh, 0.5 * spacing[0])
+        ijk = np.rint(apply_affine(np.linalg.inv(affine), pts)).astype(np.int64)
+        np.testing.assert_array_equal(got, np.unique(ijk, axis=0))
 
 
 def _balls_mask(affine, shape, balls):
