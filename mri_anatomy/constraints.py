@@ -26,6 +26,7 @@ label.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import time
 from collections.abc import Mapping
@@ -35,6 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from ._cache import load_arrays, store_arrays
 from .affines import fit_similarity
 from .errors import InputError
 from .mesh_ops import closest_points, mask_surface, vertex_components, voxelize
@@ -261,10 +263,12 @@ class ConstraintFit:
                 f"{self.coverage:.0%})")
 
 
-def _outer(mesh: Surface, *, step_mm: float = 1.5) -> NDArray[np.bool_]:
+def _outer(mesh: Surface, *, step_mm: float = 1.5, stored: bool = False) -> NDArray[np.bool_]:
     """The vertices on the outside of a structure's solid (within two voxels of ``step_mm``
     of its outside): all of a closed mesh's; of a mesh made of parts that share walls
-    (BodyParts3D's liver is its segments), not the walls inside."""
+    (BodyParts3D's liver is its segments), not the walls inside. With ``stored``, kept in
+    the disk cache by the mesh's geometry (a reference's own mesh: the same in every run,
+    0.5-2 s of winding numbers each for BodyParts3D's bones)."""
     from scipy import ndimage
 
     from .transfer import Grid
@@ -278,12 +282,23 @@ def _outer(mesh: Surface, *, step_mm: float = 1.5) -> NDArray[np.bool_]:
         _, counts = np.unique(edges, axis=0, return_counts=True)
         if (counts == 2).all() and not vertex_components(mesh).any():
             return np.ones(len(x), bool)
+    key = None
+    if stored:
+        digest = hashlib.sha256(np.ascontiguousarray(x, np.float64).tobytes())
+        digest.update(np.ascontiguousarray(f, np.int64).tobytes())
+        key = f"outer {digest.hexdigest()} {step_mm!r}"
+        hit = load_arrays("constraint_outer", key)
+        if hit is not None and hit.get("outer", np.zeros(0)).shape == (len(x),):
+            return hit["outer"].astype(bool)
     grid = Grid.around(x, step_mm, 3 * step_mm)
     solid = voxelize(mesh, grid.affine, grid.shape)
     depth = ndimage.distance_transform_edt(solid, sampling=step_mm)
     ijk = np.clip(grid.ijk(x), 0, np.asarray(grid.shape) - 1)
     outer = depth[tuple(ijk.T)] <= 2.0 * step_mm
-    return outer if outer.sum() >= 4 else np.ones(len(x), bool)
+    outer = outer if outer.sum() >= 4 else np.ones(len(x), bool)
+    if key is not None:
+        store_arrays("constraint_outer", key, {"outer": outer})
+    return outer
 
 
 def _adjacency(mesh: Surface, use: NDArray, *, k: int = 6):
@@ -347,7 +362,8 @@ class _Pairs:
 
 
 def fit_constraint(reference_mesh: Surface, start: NDArray, target: ConstraintTarget,
-                   params: ConstraintParams | None = None) -> ConstraintFit:
+                   params: ConstraintParams | None = None, *,
+                   store_outer: bool = True) -> ConstraintFit:
     """Fit a reference structure onto its label's surface.
 
     ``reference_mesh`` is the structure in the reference's space, ``start`` (N, 3) where the
@@ -356,14 +372,16 @@ def fit_constraint(reference_mesh: Surface, start: NDArray, target: ConstraintTa
     label; then, with ``params.nonrigid``, a displacement per vertex: at each round every
     vertex is pulled by its closest-point pairs, the pulls are averaged over its nearest
     neighbours (``stiffness`` passes, decreasing) and added. Only the vertices on the outside
-    of the structure's solid are matched (:func:`_outer`); the others follow them.
+    of the structure's solid are matched (:func:`_outer`); the others follow them. Which
+    vertices those are is kept in the disk cache (``store_outer``: for a reference's own
+    mesh, the same in every run; not for a mesh made for one subject).
     """
     params = params or ConstraintParams()
     t0 = time.perf_counter()
     x = reference_mesh.points_ras_mm
     start = np.asarray(start, float)
     pairs = _Pairs(target, params.sample_mm)
-    outer = np.flatnonzero(_outer(reference_mesh))
+    outer = np.flatnonzero(_outer(reference_mesh, stored=store_outer))
     m = fit_similarity(x, start)
     gate = params.max_distance_mm
     for it in range(params.rigid_iterations):
@@ -616,7 +634,7 @@ def bone_targets(bone: NDArray[np.bool_], affine: NDArray, starts: Mapping[str, 
                             np.vstack([starts[n].faces + o for n, o in zip(anchors, offset)]))
             whole = ConstraintTarget("skeleton", near, np.asarray(affine, float), surface, ())
             fit = fit_constraint(union, union.points_ras_mm, whole,
-                                 replace(params, nonrigid=False))
+                                 replace(params, nonrigid=False), store_outer=False)
             m = fit.similarity
             moved = {n: starts[n].points_ras_mm @ m[:3, :3].T + m[:3, 3] for n in names}
             owner = _partition(bone, affine, {n: starts[n].with_points(moved[n])

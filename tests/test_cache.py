@@ -107,3 +107,37 @@ def test_a_references_drawing_is_kept_by_its_geometry(cache, monkeypatch):
     with pytest.raises(AssertionError, match="drawn again"):
         placement._Drawing(_box_reference(shift=1.0), 10.0)
     assert not any(p.name.startswith(".tmp") for p in cache.rglob("*")), os.listdir(cache)
+
+
+def test_a_reference_meshs_outer_vertices_are_kept_by_its_geometry(cache, monkeypatch):
+    """A mesh of two parts that share a wall (as BodyParts3D's liver is its segments): its
+    outer vertices (not the wall's) computed once, then read back for the same geometry,
+    computed again for a moved one and never stored for a subject's own mesh."""
+    from mri_anatomy import constraints
+    from mri_anatomy.surface import Surface
+
+    def two_boxes(shift=0.0):
+        import trimesh
+
+        parts = [trimesh.creation.box((20.0, 20.0, 20.0)).subdivide().subdivide().subdivide()
+                 for _ in range(2)]
+        parts[1].apply_translation((20.0, 0.0, 0.0))
+        both = trimesh.util.concatenate(parts)
+        return Surface(np.asarray(both.vertices) + shift, np.asarray(both.faces))
+
+    mesh = two_boxes()
+    outer = constraints._outer(mesh, stored=True)
+    x = mesh.points_ras_mm
+    wall = np.isclose(x[:, 0], 10.0) & (np.abs(x[:, 1:]) < 6.0).all(1)    # 4 mm deep or more
+    faces = (np.abs(x - [10.0, 0.0, 0.0]) >= [19.9, 9.9, 9.9]).any(1)      # the outside's
+    assert wall.sum() > 10 and outer[faces].all() and not outer[wall].any()
+
+    def no_voxels(*args, **kwargs):
+        raise AssertionError("voxelised again")
+
+    monkeypatch.setattr(constraints, "voxelize", no_voxels)
+    assert np.array_equal(constraints._outer(two_boxes(), stored=True), outer)
+    with pytest.raises(AssertionError, match="voxelised again"):
+        constraints._outer(two_boxes(shift=1.0), stored=True)
+    with pytest.raises(AssertionError, match="voxelised again"):
+        constraints._outer(mesh)                                   # not stored: computed
