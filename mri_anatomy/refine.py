@@ -55,7 +55,15 @@ CHAOS 0.436 -> 0.407 scored the same way): CHAOS 0.407 -> 0.554 (liver 0.66 -> 0
 13/10/5/32 mm); CT torso 0.510 -> 0.520 (spleen 0.26 -> 0.61, liver 0.77 -> 0.81, gallbladder
 0.20 -> 0). On a phantom CT cohort (``tests/test_batch.py``), whose organs the transfer put
 well, it moved some off (mean surface distance 9.2 mm against < 8). Hence ``search_mm: auto``
-searches for fat-suppressed T2 only (:data:`SEARCH`).
+searches for fat-suppressed T2 only (:data:`SEARCH`). Measured again with the neighbours'
+starts (below; 2026-12-21): the CT torso 0.510 without a search, 0.517 / 0.541 / 0.515 with 20
+/ 30 / 45 mm (the spleen 0.27 -> 0.60 from 30 mm on; the gallbladder 0.20 -> 0.55 up to 30 mm,
+0 at 45; the pancreas 0.05 -> 0); with the lumbar vertebrae and the hips held to their labels,
+30 mm gave 0.503 against 0.514 over the twelve other scored structures; on the phantom CT cohort
+of ``tests/test_batch.py`` 30 mm moved the kidneys 10-15 mm off (mean Dice 0.464, under its
+0.5), on score gains (0.002-0.015) within those of the real CT's organs (0.005-0.037). One real
+CT, a result that turns on the reach, and no score margin that tells a true move from a false
+one: CT keeps no search.
 
 Each organ's search is its own, and a kidney the transfer left 60 mm off (the placement of
 case_01, 02 and 08 lands 44-67 mm low) is out of its reach: the search put it 80-94 mm off.
