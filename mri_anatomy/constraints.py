@@ -268,7 +268,7 @@ def _outer(mesh: Surface, *, step_mm: float = 1.5, stored: bool = False) -> NDAr
     of its outside): all of a closed mesh's; of a mesh made of parts that share walls
     (BodyParts3D's liver is its segments), not the walls inside. With ``stored``, kept in
     the disk cache by the mesh's geometry (a reference's own mesh: the same in every run,
-    0.5-2 s of winding numbers each for BodyParts3D's bones)."""
+    0.3-3 s of winding numbers each for BodyParts3D's bones)."""
     from scipy import ndimage
 
     from .transfer import Grid
