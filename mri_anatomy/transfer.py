@@ -79,12 +79,24 @@ class TransferParams:
         ``skin_mm``, so that the skin the fat was measured under is the skin eroded.
     reference_skin_mm : float
         Skin thickness of the reference.
-    reference_fat : {"lean", "gap"}
-        The reference's own fat (:func:`reference_fat_thickness`): "lean", as the paper has
-        it ("our source model includes almost no fat"), takes the fat the reference's skin
-        carries as ``thickness_mm`` (the phantom's, true) and none elsewhere; "gap" estimates
-        it, for an atlas without such data, as the gap from the skin to the nearest muscle or
-        bone, which overestimates it wherever the atlas leaves a muscle out.
+    reference_fat : {"gap", "lean"}
+        The reference's own fat (:func:`reference_fat_thickness`), where its skin carries none
+        as ``thickness_mm`` (the phantom's, true, is taken either way). "lean", as the paper
+        has it ("our source model includes almost no fat"): none. "gap": the gap from the
+        skin to the nearest muscle or bone, at most ``reference_fat_max_mm``; the gap alone
+        overestimates it wherever the atlas leaves a muscle out (BodyParts3D has no rectus
+        abdominis, no latissimus dorsi), and a lean body's fat is thin. Measured through the
+        whole chain with the BodyParts3D reference (``benchmarks/bench_real.py``; the CT
+        torso's 21 structures, the ten CHAOS scans' four organs), mean Dice: "lean" CT 0.510,
+        CHAOS 0.614; "gap" up to 5 / 7 / 10 / 20 mm, CT 0.517 / 0.517 / 0.521 / 0.512;
+        10 mm, CHAOS 0.611: 37 of the 40 organs as well placed or better (the kidneys
+        0.55/0.66 -> 0.58/0.69 and more; erector spinae 0.33 -> 0.40, gluteus maximus
+        0.47/0.42 -> 0.52/0.52, gluteus medius 0.39 -> 0.26/0.32 on CT), but case_08's
+        spleen and left kidney sent off by the organ search (0.40/0.73 -> 0/0.01); a uniform
+        10 mm, CT 0.514. Uncapped (80 mm), the pelvic structures of the CT torso fell (0.35
+        against 0.39, measured before the CT's bone was held).
+    reference_fat_max_mm : float
+        The thickest fat "gap" gives the reference.
     normal_smoothing : int
         Averaging passes over the mesh applied to the normals the erosion follows.
     margin_mm : float
@@ -119,7 +131,8 @@ class TransferParams:
     register_bones: bool = True
     symmetric_axial: bool = True
     bone_model: str = "affine"
-    reference_fat: str = "lean"
+    reference_fat: str = "gap"
+    reference_fat_max_mm: float = 10.0
     repair_rounds: int = 4
     erosion: str = "normals"
 
@@ -138,6 +151,9 @@ class TransferParams:
         if self.reference_fat not in ("lean", "gap"):
             raise ValueError(f"reference_fat must be 'lean' or 'gap', got "
                              f"{self.reference_fat!r}")
+        if not 0 <= self.reference_fat_max_mm < np.inf:
+            raise ValueError(f"reference_fat_max_mm must be a finite length >= 0, got "
+                             f"{self.reference_fat_max_mm!r}")
 
     def with_defaults(self) -> "TransferParams":
         """These parameters with ``None`` replaced by the defaults of a target known by
@@ -362,15 +378,15 @@ def _splat(grid: Grid, points: NDArray, values: NDArray) -> tuple[NDArray, NDArr
 
 
 def reference_fat_thickness(reference: ReferenceAnatomy, *, skin_mm: float = 2.0,
-                            smoothing: int = 10, model: str = "lean") -> NDArray:
+                            smoothing: int = 10, model: str = "gap", max_mm: float = 10.0
+                            ) -> NDArray:
     """The reference's own fat under each skin vertex: its ``thickness_mm`` when the skin
     carries one (the phantom's, true); else, with ``model="lean"``, none (the paper's lean
     source), and with ``model="gap"`` the distance from the skin to the nearest muscle or bone
-    less the skin's thickness, smoothed over the mesh (0 without muscles and bones). A mesh
-    atlas such as BodyParts3D models no fat layer, but it leaves muscles out too (latissimus
-    dorsi, rectus abdominis), and there the gap is no fat: transferred into the CT torso its
-    bones and muscles came out larger and further back with "gap" (mean Dice of the pelvic
-    structures 0.35 against 0.39 with "lean")."""
+    less the skin's thickness, at most ``max_mm``, smoothed over the mesh (0 without muscles
+    and bones). A mesh atlas such as BodyParts3D models no fat layer, but it leaves muscles
+    out too (latissimus dorsi, rectus abdominis), and there the gap is no fat: hence the cap
+    (:class:`TransferParams`, ``reference_fat``, for what each measured)."""
     skin = reference.skin
     if "thickness_mm" in skin.point_data:
         return np.asarray(skin.point_data["thickness_mm"], float)
@@ -383,7 +399,7 @@ def reference_fat_thickness(reference: ReferenceAnatomy, *, skin_mm: float = 2.0
     offset = np.cumsum([0] + [m.n_points for m in inner[:-1]])
     faces = np.vstack([m.faces + o for m, o in zip(inner, offset)])
     depth = closest_points(Surface(pts, faces), skin.points_ras_mm).distance - skin_mm
-    depth = np.clip(depth, 0.0, 80.0)
+    depth = np.clip(depth, 0.0, max_mm)
     adj = _vertex_neighbours(skin)
     degree = np.asarray(adj.sum(axis=1)).ravel() + 1.0
     for _ in range(smoothing):
@@ -402,13 +418,15 @@ def reference_eroded_skin(reference: ReferenceAnatomy, params: TransferParams) -
     """The reference skin moved inward by its own fat (:func:`reference_fat_thickness`) and
     skin thickness; the same surface for the same reference skin and parameters."""
     skin = reference.skin
-    key = (params.reference_skin_mm, params.reference_fat, params.normal_smoothing)
+    key = (params.reference_skin_mm, params.reference_fat, params.reference_fat_max_mm,
+           params.normal_smoothing)
     with _ERODED_REFERENCE_LOCK:
         hit = _ERODED_REFERENCE.get(skin, {}).get(key)
     if hit is not None:
         return hit
     fat = reference_fat_thickness(reference, skin_mm=params.reference_skin_mm,
-                                  model=params.reference_fat)
+                                  model=params.reference_fat,
+                                  max_mm=params.reference_fat_max_mm)
     eroded, _ = erode_skin(skin, fat + params.reference_skin_mm,
                            normal_smoothing=params.normal_smoothing)
     with _ERODED_REFERENCE_LOCK:

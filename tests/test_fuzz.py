@@ -81,7 +81,8 @@ VALUES = st.one_of(st.none(), st.booleans(), st.integers(-5, 1000), st.floats(al
 
 @SETTINGS
 @given(section=st.dictionaries(st.sampled_from(["grid_mm", "skin_mm", "repair_rounds",
-                                                "bone_model", "reference_fat", "margin_mm",
+                                                "bone_model", "reference_fat",
+                                                "reference_fat_max_mm", "margin_mm",
                                                 "colour", "register_bones"]), VALUES,
                                max_size=4))
 def test_config_sections_are_checked(section):
