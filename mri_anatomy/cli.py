@@ -126,6 +126,10 @@ def _parser() -> argparse.ArgumentParser:
     demo.add_argument("--shape", type=_triple(int), default=(192, 128, 160),
                       help="grid size I,J,K (default: 192,128,160)")
     demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--quiet", action="store_true",
+                      help="no progress bar (it shows on a terminal's stderr only)")
+    demo.add_argument("--profile", action="store_true",
+                      help="print each stage's time and peak memory as a table at the end")
 
     ph = command("phantom", help="generate a phantom subject: scan, labels, truth, meshes")
     ph.add_argument("--out", required=True, help="output folder")
@@ -569,8 +573,10 @@ def _batch(args, argv) -> int:
 def _demo(args, argv) -> int:
     params = DemoParams(preset=args.preset, contrast=args.contrast, shape=args.shape,
                         seed=args.seed)
+    stages = Stages(False if args.quiet else "auto")
     t0 = time.perf_counter()
-    files = run_demo(args.out, params, command=["mri-anatomy", *argv])
+    files = run_demo(args.out, params, command=["mri-anatomy", *argv], progress=stages)
+    _say_profile(args, stages)
     print(f"demo done in {time.perf_counter() - t0:.1f} s; look at {files['figure']}")
     return 0
 

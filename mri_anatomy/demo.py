@@ -9,7 +9,6 @@ are then checked against the phantom's truth."""
 from __future__ import annotations
 
 import os
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,6 +18,7 @@ from .io import check_folder, save_labels, save_result, save_volume, whole_folde
 from .params import PipelineParams
 from .phantom import PhantomBody, PhantomParams, ScanParams, make_subject
 from .pipeline import run
+from .progress import Stages
 from .provenance import provenance
 from .reference import phantom_reference
 from .register import RegisterParams
@@ -58,23 +58,35 @@ class DemoParams:
 
 
 def run_demo(out_dir: str | os.PathLike, params: DemoParams = DemoParams(), *,
-             command: list[str] | None = None) -> dict[str, Path]:
+             command: list[str] | None = None, progress: Stages | bool | str = "auto"
+             ) -> dict[str, Path]:
     """Generate a phantom subject and run the whole chain on it; write, whole, into
     ``out_dir``: the scan and its labels, ``demo_slices.png`` (the true contours),
     ``result/`` (the run's result folder: fat map, transfer, their pictures),
     ``comparison.png`` (the transferred structures against the true ones, slice by slice) and
     ``result.json`` (the checks against the truth, parameters, versions, timings). Returns the
-    written files by role."""
+    written files by role.
+
+    ``progress``: as :func:`mri_anatomy.pipeline.run`'s (the demo's own stages, the
+    phantom's, the reference's, the figures' and the writing, are on the same bar and in the
+    same records)."""
     out = check_folder(out_dir)
-    timings = {}
-    t0 = time.perf_counter()
-    subject = make_subject(PhantomParams.preset(params.preset),
-                           ScanParams(contrast=params.contrast, shape=params.shape,
-                                      region=params.region, seed=params.seed))
-    timings["phantom_s"] = round(time.perf_counter() - t0, 3)
-    t0 = time.perf_counter()
-    reference = phantom_reference(structures=STRUCTURES, step_mm=3.0)
-    timings["reference_s"] = round(time.perf_counter() - t0, 3)
+    stages = progress if isinstance(progress, Stages) else Stages(progress)
+    try:
+        return _run_demo(out, params, command, stages)
+    finally:
+        stages.close()
+
+
+def _run_demo(out: Path, params: DemoParams, command, stages: Stages) -> dict[str, Path]:
+    stages.expect(4)
+    with stages.stage("phantom", "generating the phantom subject"):
+        subject = make_subject(PhantomParams.preset(params.preset),
+                               ScanParams(contrast=params.contrast, shape=params.shape,
+                                          region=params.region, seed=params.seed))
+    with stages.stage("reference", "building the reference"):
+        reference = phantom_reference(structures=STRUCTURES, step_mm=3.0)
+    timings = {f"{r['stage']}_s": r["seconds"] for r in stages.records}
     marks, ref_marks = subject.body.landmarks(), PhantomBody(PhantomParams()).landmarks()
     chain = PipelineParams(
         segment=SegmentParams(contrast=params.contrast),
@@ -82,7 +94,7 @@ def run_demo(out_dir: str | os.PathLike, params: DemoParams = DemoParams(), *,
                                 landmarks_reference=tuple(tuple(ref_marks[n]) for n in LANDMARKS),
                                 landmarks_subject=tuple(tuple(marks[n]) for n in LANDMARKS)))
     result = run(subject.images if params.contrast == "dixon" else subject.image,
-                 reference=reference, params=chain)
+                 reference=reference, params=chain, progress=stages)
     timings.update(result.timings)
     # the measured thickness and the fat map sampled back at each skin voxel's (u,v), against
     # the truth
@@ -108,16 +120,17 @@ def run_demo(out_dir: str | os.PathLike, params: DemoParams = DemoParams(), *,
     # contours of every structure, the skin and the subcutaneous fat (not of the fillers)
     shown = [i for i, name in subject.labels.names.items()
              if name not in ("background", "visceral_fat", "soft_tissue")]
-    t0 = time.perf_counter()
-    pictures = {
-        "demo_slices.png": figure_png(plot_views(
-            subject.image, marks_views, labels=subject.labels, label_ids=shown,
-            title=f"phantom '{params.preset}', {params.contrast.upper()}, true contours")),
-        "comparison.png": figure_png(plot_comparison(comparison, subject.image)),
-    }
-    figures = result_figures(result, title=f"phantom '{params.preset}'")
-    timings["figures_s"] = round(time.perf_counter() - t0, 3)
-    with whole_folder(out) as tmp:
+    stages.expect(2)
+    with stages.stage("figures", "drawing the figures"):
+        pictures = {
+            "demo_slices.png": figure_png(plot_views(
+                subject.image, marks_views, labels=subject.labels, label_ids=shown,
+                title=f"phantom '{params.preset}', {params.contrast.upper()}, true contours")),
+            "comparison.png": figure_png(plot_comparison(comparison, subject.image)),
+        }
+        figures = result_figures(result, title=f"phantom '{params.preset}'")
+    timings["figures_s"] = stages.records[-1]["seconds"]
+    with stages.stage("write", "writing the outputs"), whole_folder(out) as tmp:
         for name, data in pictures.items():
             (tmp / name).write_bytes(data)
         for name, vol in subject.images.items():

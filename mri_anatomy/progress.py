@@ -121,7 +121,7 @@ class Stages:
             return
         if self._bar is None:
             self._bar = _bar_class()(total=self._total, desc=label, file=self.file, unit="stage",
-                             leave=False, dynamic_ncols=True,
+                             initial=len(self.records), leave=False, dynamic_ncols=True,
                              bar_format="{desc} {bar} {n_fmt}/{total_fmt} [{elapsed}]")
         if self._bar.total is not None and len(self.records) >= self._bar.total:
             self._bar.total = len(self.records) + 1

@@ -63,17 +63,25 @@ def test_bad_arguments_exit_2_with_a_message_naming_the_parameter(tmp_path, caps
 
 
 @pytest.mark.slow
-def test_demo_writes_a_figure_and_its_record(tmp_path):
+def test_demo_writes_a_figure_and_its_record(tmp_path, capsys):
     from PIL import Image
 
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--shape", "72,48,60"]) == 0
+    assert main(["demo", "--out", str(out), "--shape", "72,48,60", "--profile"]) == 0
+    # --profile: every stage of the demo, its own (the phantom, the figures...) and the chain's
+    lines = capsys.readouterr().out.splitlines()
+    head = next(i for i, line in enumerate(lines) if line.split()[:2] == ["stage", "seconds"])
+    rows = [line.split()[0] for line in lines[head + 1:]]
+    assert rows[:3] == ["phantom", "reference", "segment"], rows
+    assert rows[rows.index("total") - 2:rows.index("total")] == ["figures", "write"], rows
+    assert {"register", "transfer", "labels"} <= set(rows), rows
     img = np.asarray(Image.open(out / "demo_slices.png").convert("RGB"))
     assert img.shape[0] > 400 and img.shape[1] > 800
     # not blank: the scan shows grey levels and the contours bright colours
     assert img.std() > 20
     record = json.loads((out / "result.json").read_text())
     assert record["kind"] == "demo" and record["provenance"]["step"] == "demo"
+    assert {"phantom_s", "reference_s", "segment_s", "figures_s"} <= set(record["timings"])
     assert load_labels(out / "labels.nii.gz").shape == (72, 48, 60)
     # the transferred anatomy lands on the subject's true structures
     dice = record["transfer_vs_truth"]["dice_vs_truth"]

@@ -51,6 +51,24 @@ def test_the_bar_is_one_updating_line_on_a_terminal_and_absent_elsewhere():
     assert pipe.getvalue() == ""
 
 
+def test_stages_after_a_close_go_on_counting_on_one_line():
+    # the demo's figures come after the chain, which closes the bar it was handed
+    terminal = _Terminal()
+    stages = Stages("auto", total=4, file=terminal)
+    for name in ("phantom", "segment"):
+        with stages.stage(name):
+            time.sleep(0.01)
+    stages.close()
+    with stages.stage("figures", "drawing the figures"):
+        time.sleep(0.01)
+    stages.close()
+    shown = terminal.getvalue()
+    # two done while the third runs: the count goes on from the records, not from 0
+    assert any("drawing the figures" in part and "2/4" in part for part in shown.split("\r"))
+    assert "0/4" not in shown.split("drawing the figures")[1] and "\n" not in shown
+    assert [r["stage"] for r in stages.records] == ["phantom", "segment", "figures"]
+
+
 def test_profile_prints_the_stages_and_the_record_keeps_them(tmp_path, capsys):
     from mri_anatomy.cli import main
     from mri_anatomy.io import save_volume
