@@ -89,11 +89,12 @@ class TransferParams:
         whole chain with the BodyParts3D reference (``benchmarks/bench_real.py``; the CT
         torso's 21 structures, the ten CHAOS scans' four organs), mean Dice: "lean" CT 0.510,
         CHAOS 0.614; "gap" up to 5 / 7 / 10 / 20 mm, CT 0.517 / 0.517 / 0.521 / 0.512;
-        10 mm, CHAOS 0.611: 37 of the 40 organs as well placed or better (the kidneys
-        0.55/0.66 -> 0.58/0.69 and more; erector spinae 0.33 -> 0.40, gluteus maximus
-        0.47/0.42 -> 0.52/0.52, gluteus medius 0.39 -> 0.26/0.32 on CT), but case_08's
-        spleen and left kidney sent off by the organ search (0.40/0.73 -> 0/0.01); a uniform
-        10 mm, CT 0.514. Uncapped (80 mm), the pelvic structures of the CT torso fell (0.35
+        10 mm, CHAOS 0.611: 37 of the 40 organs as well placed or better (medians over the
+        ten: liver 0.754 -> 0.768, kidneys R/L 0.593/0.681 -> 0.685/0.693, spleen 0.503 ->
+        0.521), but case_08's spleen and left kidney sent off by the organ search (0.40/0.73
+        -> 0/0.01); on CT the muscles gained most (erector spinae 0.33/0.34 -> 0.40/0.41,
+        gluteus maximus 0.47/0.42 -> 0.52/0.52; gluteus medius 0.39/0.39 -> 0.26/0.32); a
+        uniform 10 mm, CT 0.514. Uncapped (80 mm), the pelvic structures of the CT torso fell (0.35
         against 0.39, measured before the CT's bone was held).
     reference_fat_max_mm : float
         The thickest fat "gap" gives the reference.
