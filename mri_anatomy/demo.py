@@ -86,7 +86,7 @@ def _run_demo(out: Path, params: DemoParams, command, stages: Stages) -> dict[st
                                           region=params.region, seed=params.seed))
     with stages.stage("reference", "building the reference"):
         reference = phantom_reference(structures=STRUCTURES, step_mm=3.0)
-    timings = {f"{r['stage']}_s": r["seconds"] for r in stages.records}
+    timings = {f"{r['stage']}_s": r["seconds"] for r in stages.records[-2:]}
     marks, ref_marks = subject.body.landmarks(), PhantomBody(PhantomParams()).landmarks()
     chain = PipelineParams(
         segment=SegmentParams(contrast=params.contrast),
