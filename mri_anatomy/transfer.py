@@ -378,9 +378,10 @@ def _splat(grid: Grid, points: NDArray, values: NDArray) -> tuple[NDArray, NDArr
     return fixed.reshape(grid.shape), out.reshape(grid.shape + (3,))
 
 
-def reference_fat_thickness(reference: ReferenceAnatomy, *, skin_mm: float = 2.0,
-                            smoothing: int = 10, model: str = "gap", max_mm: float = 10.0
-                            ) -> NDArray:
+def reference_fat_thickness(reference: ReferenceAnatomy, *,
+                            skin_mm: float = TransferParams.reference_skin_mm,
+                            smoothing: int = 10, model: str = TransferParams.reference_fat,
+                            max_mm: float = TransferParams.reference_fat_max_mm) -> NDArray:
     """The reference's own fat under each skin vertex: its ``thickness_mm`` when the skin
     carries one (the phantom's, true); else, with ``model="lean"``, none (the paper's lean
     source), and with ``model="gap"`` the distance from the skin to the nearest muscle or bone
