@@ -385,23 +385,34 @@ def _interfaces(s, prof, eprof, fat, under, edge_fat, edge_under, air, reach, vo
     first, seen = _longest_run(is_fat, window)
     p = _crossing(s, is_fat | (idx[None, :] < first[:, None]), fat_sign * prof,
                   fat_sign[:, 0] * half, first)
-    # the skin: what the layer from the edge to the fascia lacks of the fat's signal,
-    # J = I_skin s + I_fat (p - o - s). On one image the integral runs ``margin`` past both
-    # edges, where the point spread carries the layer's signal (without, at 3 mm voxels the
-    # skin read 0.9 mm thick too many), and the air and the tissue under the fat are counted
-    # there at their levels; a fat fraction is no mixture of its neighbours at an edge:
-    # there it stops at them.
+    # the skin: what the layer from the edge lacks of the fat's signal, J = I_skin s +
+    # I_fat (q - o - s). On one image ``q`` lies two voxels into the fat (past the skin's
+    # blur), not at the fascia: the fat's level there is a local mean, within a percent
+    # where a bias field shades the image, and an integral to the fascia multiplies its
+    # error by the whole layer (on the layered trunk at 1 mm voxels, T1, the skin read
+    # 0.25 mm thick too many so, its 90th percentile error 0.84 mm; the fat's 0.72). Where
+    # the fat is too thin for a ``q`` two voxels short of the fascia, and on a fat fraction
+    # (no bias field in it; read to ``q``, its skin at 1 mm read 0.2 mm thinner), the
+    # integral runs to the fascia, and on one image ``margin`` past it, counting the tissue
+    # under the fat there at its level. On one image the integral starts ``margin`` before
+    # the edge too, where the point spread carries the layer's signal (without, at 3 mm
+    # voxels the skin read 0.9 mm thick too many), and counts the air there at its level; a
+    # fat fraction is no mixture of its neighbours at an edge: there it stops at the edge.
     po = p - o
     w = margin * voxel
-    ends = np.column_stack([np.nan_to_num(o) - w, np.nan_to_num(p) + w])
-    integral = np.diff(_integral(s, prof, ends), axis=1)[:, 0]
-    deficit = fat * np.nan_to_num(po) + (air_prof + under) * w - integral
+    o0 = np.nan_to_num(o)
+    start = s[np.minimum(first, len(s) - 1)]
+    q = start + 2.0 * voxel
+    thick = (margin > 0) & (q <= np.nan_to_num(p, nan=-np.inf) - 2.0 * voxel)
+    end = np.where(thick, q, np.nan_to_num(p) + w)
+    integral = np.diff(_integral(s, prof, np.column_stack([o0 - w, end])), axis=1)[:, 0]
+    deficit = fat * np.where(thick, q - o0, np.nan_to_num(po)) + air_prof * w \
+        + np.where(thick, 0.0, under * w) - integral
     # the skin's level, where the edge lies 1.5 voxels and 3 mm or more before the fat
     # begins (and no more than the thickest skin): the profile halfway between them (the
     # blur of the air on one side and of the fat on the other about cancel there), as a
     # share of the fat's. On coarser voxels the skin is never that wide: what is, is blur
     # (at 3 mm the share read so made the skin 0.2 mm too thick)
-    start = s[np.minimum(first, len(s) - 1)]
     apparent = start - o
     wide = seen & np.isfinite(o) & (apparent >= np.maximum(1.5 * voxel, 3.0)) & \
         (apparent <= _SKIN_MAX_MM)

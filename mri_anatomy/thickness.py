@@ -59,7 +59,8 @@ class ForestParams:
         ``image`` for ``t1`` and ``dixon``, ``labels`` for the others. Measured on the
         layered trunk (``benchmarks/bench_thickness.py --accuracy``; skin 1.2-3.5 mm, fat
         6.7-29 mm) at 3 mm voxels, median and 90th percentile of the absolute error: T1
-        2.30/3.49 mm with the labels, 0.40/0.87 with the image; Dixon 0.89/2.22 and
+        2.30/3.49 mm with the labels, 0.47/0.90 with the image (at 1 mm 0.10/0.28, at 2 mm
+        0.18/0.43); Dixon 0.89/2.22 and
         0.17/0.42; CT 1.03/2.79 and 0.71/1.76, but on the real CT torso (3 mm) the
         BodyParts3D transfer's mean Dice over 21 structures was 0.502 with the image against
         0.512 with the labels, so CT keeps the labels. On the phantom of

@@ -117,18 +117,20 @@ def test_fat_suppressed_t2_read_on_the_image_finds_the_fascia(trunk):
     assert np.percentile(np.abs(after), 90) < 0.6 * np.percentile(np.abs(before), 90)
 
 
-@pytest.mark.parametrize("contrast", ["dixon", "t1"])
-def test_2mm_voxels_meet_the_fine_voxel_target(trunk, contrast):
+@pytest.mark.parametrize("contrast, p90", [("dixon", 0.6), ("t1", 0.5)])
+def test_2mm_voxels_meet_the_fine_voxel_target(trunk, contrast, p90):
     """At 2 mm the image's reading meets the issue's 0.3 and 0.6 mm. On T1 the skin is read
     with its own level, where the image resolves it (taken as lean, it read 0.45 mm thin and
-    the fat 0.46/0.90 mm off)."""
+    the fat 0.46/0.90 mm off), from what the layer lacks of the fat's signal from the edge to
+    two voxels into the fat: measured 0.18/0.46 mm here; read to the fascia, where the fat's
+    local level (a percent off under the bias field) counts over the whole layer, 0.22/0.58."""
     body, truth = trunk
     scan = body.scan(spacing_mm=(2.0, 2.0, 2.0), rotation_deg=(-5, 4, 25), flip=(0, 2),
                      length_mm=30, truth=truth, seed=5)
     _, after, record, _ = _errors(scan, contrast, ForestParams(interfaces="auto"))
     assert record["skin"] == "image"
     assert np.median(np.abs(after)) <= 0.3
-    assert np.percentile(np.abs(after), 90) <= 0.6
+    assert np.percentile(np.abs(after), 90) <= p90
 
 
 @pytest.mark.parametrize("contrast, median", [("t1", 0.8), ("dixon", 0.4)])
