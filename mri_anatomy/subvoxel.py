@@ -403,11 +403,13 @@ def _interfaces(s, prof, eprof, fat, under, edge_fat, edge_under, air, reach, vo
     o0 = np.nan_to_num(o)
     start = s[np.minimum(first, len(s) - 1)]
     q = start + 2.0 * voxel
-    thick = (margin > 0) & (q <= np.nan_to_num(p, nan=-np.inf) - 2.0 * voxel)
-    end = np.where(thick, q, np.nan_to_num(p) + w)
+    one_image = margin > 0
+    near_edge = one_image & (q <= np.nan_to_num(p, nan=-np.inf) - 2.0 * voxel)
+    end = np.where(near_edge, q, np.nan_to_num(p) + w)
     integral = np.diff(_integral(s, prof, np.column_stack([o0 - w, end])), axis=1)[:, 0]
-    deficit = fat * np.where(thick, q - o0, np.nan_to_num(po)) + air_prof * w \
-        + np.where(thick, 0.0, under * w) - integral
+    # fat up to ``q``, or fat to the fascia and the tissue under it ``margin`` past it
+    expected = np.where(near_edge, fat * (q - o0), fat * np.nan_to_num(po) + under * w)
+    deficit = expected + air_prof * w - integral
     # the skin's level, where the edge lies 1.5 voxels and 3 mm or more before the fat
     # begins (and no more than the thickest skin): the profile halfway between them (the
     # blur of the air on one side and of the fat on the other about cancel there), as a

@@ -63,8 +63,7 @@ class ForestParams:
         0.18/0.43); Dixon 0.89/2.22 and 0.17/0.42; CT 1.03/2.79 and 0.71/1.76, but on the
         real CT torso (3 mm) the BodyParts3D transfer's mean Dice over 21 structures was
         0.502 with the image against 0.512 with the labels, so CT keeps the labels. On the
-        phantom of
-        :mod:`mri_anatomy.phantom` (a constant 2 mm skin), T1: lean at 3.5 x 3.5 x 6 mm
+        phantom of :mod:`mri_anatomy.phantom` (a constant 2 mm skin), T1: lean at 3.5 x 3.5 x 6 mm
         (2.9 mm of fat) 0.88/2.34 with the labels, 0.82/2.67 with the image; obese at 3 mm
         2.21/11.3 and 0.91/2.11; android at 3.5 x 3.5 x 6 mm 2.59/4.60 and 0.87/2.36. T2-FS
         (fat darker than the edge's level, halfway from the air to the bright skin), read on
