@@ -14,9 +14,10 @@ in <= 3 s, on 512x512x400 in <= 30 s within 6 GB, on a 2-core machine).
 6-29 mm whose truth is the distance from the skin's inner surface to the fascia surface,
 partial volume, point spread, bias field, noise; an oblique, flipped grid), segmented and
 measured as ``fatmap`` does, for each voxel size and contrast: the subcutaneous fat's Dice
-against the voxel-centre truth, and per skin voxel the error of each thickness estimator
-(median and 90th percentile of its absolute value, its median: the bias), and the share of skin
-voxels given 0 mm over more than 2 mm of true fat.
+against the voxel-centre truth (of the labels ``fatmap`` writes, and of the segmentation's
+alone), and per skin voxel the error of each thickness estimator (median and 90th percentile
+of its absolute value, its median: the bias), and the share of skin voxels given 0 mm over
+more than 2 mm of true fat.
 """
 
 from __future__ import annotations
@@ -90,7 +91,7 @@ def accuracy(voxels=VOXELS, contrasts=("t1", "dixon", "ct", "t2fs"), estimators=
     body = LayeredTrunk()
     truth = body.truth()
     rows = []
-    print(f"{'voxels mm':>11} {'contrast':>8} {'SAT Dice':>8} {'estimator':>9} | "
+    print(f"{'voxels mm':>11} {'contrast':>8} {'SAT Dice':>8} {'segment':>7} {'estimator':>9} | "
           f"{'median':>6} {'p90':>6} {'bias':>6} {'0 mm':>6}")
     for text in voxels:
         spacing = tuple(float(v) for v in text.split(","))
@@ -101,23 +102,29 @@ def accuracy(voxels=VOXELS, contrasts=("t1", "dixon", "ct", "t2fs"), estimators=
         for contrast in contrasts:
             image = scan.image(contrast)
             labels = segment(image, params=SegmentParams(contrast=contrast))
-            sat = labels.mask("subcutaneous_fat")
-            dice = 2.0 * (sat & true_sat).sum() / max(sat.sum() + true_sat.sum(), 1)
+            # the labels ``fatmap`` writes: the segmentation's, with the skin read on the
+            # image where the contrast's default reads it
+            _, written, _ = subvoxel_forest(thickness_forest(labels), labels, image, contrast)
+            seg_dice, dice = (
+                2.0 * (m & true_sat).sum() / max(m.sum() + true_sat.sum(), 1)
+                for m in (labels.mask("subcutaneous_fat"), written.mask("subcutaneous_fat")))
             for name in estimators:
                 if name == "image":
                     forest = thickness_forest(labels, params=ForestParams(interfaces="image"))
-                    forest, _ = subvoxel_forest(forest, labels, image, contrast)
+                    forest, _, _ = subvoxel_forest(forest, labels, image, contrast)
                 else:
                     forest = thickness_forest(labels, params=ForestParams(thickness_from=name))
                 true = truth.at(forest.skin_points_ras())
                 err = forest.thickness_mm - true
                 row = {"voxels_mm": spacing, "contrast": contrast, "sat_dice": float(dice),
+                       "segment_sat_dice": float(seg_dice),
                        "estimator": name, "median_abs_mm": float(np.median(np.abs(err))),
                        "p90_abs_mm": float(np.percentile(np.abs(err), 90)),
                        "bias_mm": float(np.median(err)),
                        "zero_share": float(np.mean((forest.thickness_mm == 0) & (true > 2.0)))}
                 rows.append(row)
                 print(f"{'x'.join(f'{v:g}' for v in spacing):>11} {contrast:>8} {dice:8.3f} "
+                      f"{seg_dice:7.3f} "
                       f"{name:>9} | {row['median_abs_mm']:6.2f} {row['p90_abs_mm']:6.2f} "
                       f"{row['bias_mm']:+6.2f} {row['zero_share']:6.3f}", flush=True)
     return rows

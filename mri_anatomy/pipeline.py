@@ -409,8 +409,8 @@ def _fatmap(image, params: PipelineParams, reference: ReferenceAnatomy | None,
     t1 = time.perf_counter()
     with stages.stage("forest", "measuring the fat (forest of shortest paths)"):
         forest = thickness_forest(labels, params=params.forest)
-        forest, read = subvoxel_forest(forest, labels, image, params.segment.contrast,
-                                       skin_mm=params.segment.skin_mm)
+        forest, labels, read = subvoxel_forest(forest, labels, image, params.segment.contrast,
+                                               skin_mm=params.segment.skin_mm)
     t2 = time.perf_counter()
     timings.update(segment_s=round(t1 - t0, 3), forest_s=round(t2 - t1, 3))
     summary = thickness_summary(forest, labels)

@@ -648,19 +648,23 @@ def _stats(values: np.ndarray) -> dict:
             "p90_mm": float(p[4]), "max_mm": float(values.max())}
 
 
-def thickness_summary(forest: ThicknessForest, labels: LabelVolume) -> dict:
+def thickness_summary(forest: ThicknessForest, labels: LabelVolume, *,
+                      fat: str = "subcutaneous_fat") -> dict:
     """Thickness statistics over the skin voxels with fat under them: overall, by side of the
     body (anterior, posterior, right, left: the angle around the body's centre in each axial
-    slice) and by third of the scanned height (inferior, middle, superior)."""
+    slice) and by third of the scanned height (inferior, middle, superior); and the volume of
+    the ``fat`` the labels hold."""
     t = forest.thickness_mm
     with_fat = t > 0
     pts = forest.skin_points_ras()
     body = labels.data > 0
+    # the fat the labels hold: the forest's, and skin voxels whose centre the image shows to
+    # lie under the skin (:func:`mri_anatomy.subvoxel.skin_read_labels`)
+    n_fat = int(np.count_nonzero(labels.mask(fat)))
     out = {"skin_voxels": int(forest.n_skin),
            "skin_voxels_with_fat": int(with_fat.sum()),
-           "fat_voxels": int(forest.n_fat),
-           "fat_volume_ml": float(forest.n_fat * abs(np.linalg.det(labels.affine[:3, :3]))
-                                  / 1000.0),
+           "fat_voxels": n_fat,
+           "fat_volume_ml": float(n_fat * abs(np.linalg.det(labels.affine[:3, :3])) / 1000.0),
            "overall": _stats(t[with_fat])}
     if not with_fat.any():
         return out

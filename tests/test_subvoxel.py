@@ -24,7 +24,7 @@ def _errors(scan, contrast, params=ForestParams()):
     image = scan.image(contrast)
     labels = segment(image, params=SegmentParams(contrast=contrast))
     forest = thickness_forest(labels, params=params)
-    read, record = subvoxel_forest(forest, labels, image, contrast)
+    read, _, record = subvoxel_forest(forest, labels, image, contrast)
     true = scan.truth.at(forest.skin_points_ras())
     return forest.thickness_mm - true, read.thickness_mm - true, record, true
 
@@ -131,6 +131,38 @@ def test_2mm_voxels_meet_the_fine_voxel_target(trunk, contrast, p90):
     assert record["skin"] == "image"
     assert np.median(np.abs(after)) <= 0.3
     assert np.percentile(np.abs(after), 90) <= p90
+
+
+def _dice(a, b):
+    return 2.0 * (a & b).sum() / max(a.sum() + b.sum(), 1)
+
+
+@pytest.mark.parametrize("contrast", ["t1", "dixon"])
+def test_3mm_voxels_under_the_skin_read_on_the_image_are_fat(trunk, contrast):
+    """At 3 mm the segmentation's skin (a shell of constant depth from an edge placed to the
+    voxel) takes voxels whose centre lies in the fat under a thin skin: the subcutaneous
+    fat's Dice misses the issue's 0.97 on T1. The labels the chain writes hold those as fat
+    where the edge and the skin read on the image put their centre under the skin. Only skin
+    voxels change, only to fat, and most of those are fat by the truth. Measured here: T1
+    0.949 -> 0.980 (2081 voxels moved, 81 % of them fat), Dixon 0.974 -> 0.986 (488, all)."""
+    body, truth = trunk
+    scan = body.scan(spacing_mm=(3.0, 3.0, 3.0), rotation_deg=(4, -3, 10), flip=(1,),
+                     length_mm=40, truth=truth, seed=3)
+    image = scan.image(contrast)
+    labels = segment(image, params=SegmentParams(contrast=contrast))
+    kept = labels.data.copy()
+    _, written, record = subvoxel_forest(thickness_forest(labels), labels, image, contrast)
+    true = scan.labels.mask("subcutaneous_fat")
+    before = _dice(labels.mask("subcutaneous_fat"), true)
+    after = _dice(written.mask("subcutaneous_fat"), true)
+    assert after >= 0.97, (before, after)
+    assert after > before + 0.005
+    changed = written.data != labels.data
+    assert record["skin_voxels_to_fat"] == changed.sum() > 0
+    assert np.all(labels.data[changed] == labels.id_of("skin"))
+    assert np.all(written.data[changed] == labels.id_of("subcutaneous_fat"))
+    assert np.mean(true[changed]) > 0.7
+    assert np.array_equal(labels.data, kept)                       # the input is kept
 
 
 @pytest.mark.parametrize("contrast, median", [("t1", 0.8), ("dixon", 0.4)])
