@@ -694,9 +694,11 @@ def _segment_t2fs(vol: Volume, params: SegmentParams) -> np.ndarray:
             t_fat = 0.5 * (fat_level + float(np.median(signal[near])))
     fat = body & (signal < t_fat) & (signal > floor)
     # the skin reads bright: the voxel under it, half skin and half fat, is fat when darker
-    # than halfway between the two
+    # than halfway between the two. The skin's level is its shell's brightest tenth: the
+    # shell's voxels share theirs with the air and the fat (the layered trunk at 3 mm: median
+    # 198 against 272, and with the median's level 1586 fat voxels under the skin were muscle)
     under = ndimage.binary_dilation(skin) & body & ~skin
-    skin_level = float(np.median(signal[skin])) if skin.any() else t_fat
+    skin_level = float(np.percentile(signal[skin], 90)) if skin.any() else t_fat
     fat |= under & (signal < 0.5 * (fat_level + max(skin_level, t_fat))) & (signal > floor)
     soft = body & ~fat
     return _assemble(body, skin, fat, soft, vol.affine, params)
