@@ -57,6 +57,10 @@ class DemoParams:
                              f"least {MIN_SHAPE} voxels along each axis")
 
 
+def _dice(a: np.ndarray, b: np.ndarray) -> float:
+    return round(2.0 * float((a & b).sum()) / max(int(a.sum()) + int(b.sum()), 1), 4)
+
+
 def run_demo(out_dir: str | os.PathLike, params: DemoParams = DemoParams(), *,
              command: list[str] | None = None, progress: Stages | bool | str = "auto"
              ) -> dict[str, Path]:
@@ -110,7 +114,10 @@ def _run_demo(out: Path, params: DemoParams, command, stages: Stages) -> dict[st
              "fatmap_round_trip_median_abs_error_mm": float(np.median(map_error))
              if map_error.size else None,
              "registration_mean_distance_mm":
-                 result.diagnostics["registration"]["mean_distance_mm"]}
+                 result.diagnostics["registration"]["mean_distance_mm"],
+             # the subcutaneous fat the run's labels hold, against the phantom's
+             "subcutaneous_fat_dice": _dice(result.tissue_labels.mask("subcutaneous_fat"),
+                                            subject.labels.mask("subcutaneous_fat"))}
     # the transferred anatomy against the phantom's true labels
     truth_ids = {name: [i] for i, name in subject.labels.names.items() if name in STRUCTURES}
     comparison = compare(result, subject.labels, truth_ids)

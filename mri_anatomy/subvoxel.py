@@ -90,8 +90,9 @@ def skin_read_labels(labels: LabelVolume, skin_index: NDArray[np.int64], depth: 
     shallower than the fascia (``skin_mm + thickness_mm``) is in the fat. On the layered
     trunk (T1, 3 mm voxels), 2401 of the 32 067 fat voxels had been labelled skin; read so,
     2385 of them are fat again, and 656 of 4054 skin voxels are taken for fat: the
-    subcutaneous fat's Dice went 0.950 to 0.979. The voxels stay roots of the forest: the
-    skin's surface points, whose thickness is the layer's under them.
+    subcutaneous fat's Dice went 0.950 to 0.979; on the demo's phantom (a 2 mm skin, 3.9 x
+    3.9 x 4.7 mm voxels) 0.870 to 0.984. The voxels stay roots of the forest: the skin's
+    surface points, whose thickness is the layer's under them.
     """
     flat = labels.data.reshape(-1)
     with np.errstate(invalid="ignore"):

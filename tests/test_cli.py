@@ -87,6 +87,9 @@ def test_demo_writes_a_figure_and_its_record(tmp_path, capsys):
     dice = record["transfer_vs_truth"]["dice_vs_truth"]
     assert {"liver", "kidney_left", "vertebrae_L3", "sacrum"} <= set(dice)
     assert np.median(list(dice.values())) > 0.4, dice
+    # the subcutaneous fat its labels hold, on 10 x 10 x 13 mm voxels (with the skin's
+    # voxels whose centre the image puts under the skin: 0.78; the segmentation's alone 0.44)
+    assert record["fat_thickness_vs_truth"]["subcutaneous_fat_dice"] > 0.7
     for name in ("result/transfer_slices.png", "result/fatmap_slices.png", "comparison.png"):
         assert (out / name).stat().st_size > 10_000, name
 

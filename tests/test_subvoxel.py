@@ -204,7 +204,8 @@ def test_the_chain_reads_t1_on_the_image_and_records_it(trunk, tmp_path):
     """``mri_anatomy.run`` (the fat map alone) reads a T1 scan's interfaces on the image by
     default and says so in its diagnostics; its skin voxels' thickness is the image's
     reading, and each carries the skin's own thickness, written to the table and baked
-    nowhere without a reference. ``forest: interfaces: labels`` keeps the forest's lengths."""
+    nowhere without a reference; its labels hold the fat so read. ``forest: interfaces:
+    labels`` keeps the forest's lengths."""
     import mri_anatomy as ma
 
     body, truth = trunk
@@ -222,6 +223,15 @@ def test_the_chain_reads_t1_on_the_image_and_records_it(trunk, tmp_path):
     true_skin = truth.at(voxels.points_ras_mm[read], "skin")
     assert np.median(np.abs(voxels.skin_mm[read] - true_skin)) < 0.8
     assert 1.2 <= record["skin_mm"]["median"] <= 3.5
+    # the labels it writes hold as fat the skin voxels whose centre the reading puts under
+    # the skin, and its fat volume is theirs
+    written = result.tissue_labels
+    assert record["skin_voxels_to_fat"] > 0
+    true = scan.labels.mask("subcutaneous_fat")
+    assert _dice(written.mask("subcutaneous_fat"), true) >= 0.97
+    voxel_ml = abs(np.linalg.det(written.affine[:3, :3])) / 1000.0
+    assert result.summary["fat_volume_ml"] == pytest.approx(
+        written.mask("subcutaneous_fat").sum() * voxel_ml)
     ma.save_result(result, tmp_path / "out")
     back = ma.load_result(tmp_path / "out")
     np.testing.assert_allclose(back.skin_voxels.skin_mm, voxels.skin_mm, atol=1e-3)
