@@ -14,9 +14,12 @@ step is the step):
   the skin on the way in (the levels are local: smooth maps of the segmented fat and of the
   tissue just under it, so a bias field moves them with it).
 
-The fat thickness is ``p - o`` less the skin's thickness. It is read under every skin voxel,
-as deep as the trees near it reach; those whose profile shows no fat (a layer thinner than the
-voxel, where the image cannot tell the two interfaces apart) keep the forest's value.
+The fat thickness is ``p - o`` less the skin's thickness, which is what the layer lacks of the
+fat's signal near the edge over the fat's level less the skin's; the skin's level is read where
+rows resolve the skin, else from the moments of the profile's slope (:func:`_skin_share`),
+which hold whatever the point spread. The thickness is read under every skin voxel, as deep as
+the trees near it reach; those whose profile shows no fat (a layer thinner than the voxel,
+where the image cannot tell the two interfaces apart) keep the forest's value.
 """
 
 from __future__ import annotations
@@ -41,6 +44,9 @@ _SKIN_CONTRASTS = ("t1", "dixon", "t2fs")
 
 #: the thickest skin looked for (and measured)
 _SKIN_MAX_MM = 5.0
+#: what :func:`_interfaces` reads along each row
+_READINGS = ("po", "deficit", "share", "o", "edge_m0", "edge_m1", "edge_m2", "fascia_m0",
+             "fascia_m1", "fascia_m2")
 
 
 def read_on_image(params, contrast: str) -> tuple[bool, bool]:
@@ -275,7 +281,7 @@ def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, 
     if single:
         lv["edge_fat"] = _level_at(signal, sat, sigma_vox, ijk)
         lv["edge_under"] = lv["under"]
-    po, deficit, share, o = (np.full(len(roots), np.nan) for _ in range(4))
+    read = {key: np.full(len(roots), np.nan) for key in _READINGS}
     # chunks of roots of about the same reach, each read as deep as it needs
     order = np.argsort(reach, kind="stable")
     for start in range(0, len(roots), 4096):
@@ -288,11 +294,16 @@ def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, 
             pts.shape[:2])
         eprof = prof if single else ndimage.map_coordinates(
             edge_signal, coords, order=1, mode="nearest").reshape(pts.shape[:2])
-        po[sl], deficit[sl], share[sl], o[sl] = _interfaces(
-            s, prof, eprof, lv["fat"][sl], lv["under"][sl], lv["edge_fat"][sl],
-            lv["edge_under"][sl], air, reach[sl], voxel[sl], margin, air_prof)
-    out, skin_read = _lengths(po, deficit, share, lv["fat"], lv["under"], skin_mm,
-                              measure_skin and single, measure_skin)
+        for key, values in _interfaces(
+                s, prof, eprof, lv["fat"][sl], lv["under"][sl], lv["edge_fat"][sl],
+                lv["edge_under"][sl], air, reach[sl], voxel[sl], margin, air_prof).items():
+            read[key][sl] = values
+    level = None
+    if measure_skin and single:
+        level = _skin_share(read, lv["fat"])
+    out, skin_read = _lengths(read["po"], read["deficit"], lv["fat"], lv["under"], skin_mm,
+                              level, measure_skin)
+    o = read["o"]
     good = np.isfinite(out)
     thickness[roots[good]] = out[good]
     measured[roots[good]] = True
@@ -364,24 +375,55 @@ def _integral(s: NDArray, prof: NDArray, ends: NDArray) -> NDArray[np.float64]:
     return cum[rows, j] + (s[j + 1] - s[j]) * (v0 * frac + 0.5 * (v1 - v0) * frac ** 2)
 
 
-def _lengths(po, deficit, share, fat, under, skin_mm, skin_level_from_image, measure_skin):
-    """The fat's and the skin's thickness per row from the edge-to-fascia length ``po``, the
-    signal the layer lacks of the fat's (``deficit``, mm times the fat's level) and the skin's
-    share of the fat's level where the image resolves the skin (``share``; NaN elsewhere).
+def _skin_share(read: dict, fat: NDArray) -> float | None:
+    """The skin's level as a share of the fat's, on one image; None where it cannot be read.
 
-    The skin is ``deficit / (fat - skin level)``. Its level is the median share times the
-    row's fat level where 5 % of the rows (and 50) resolve the skin and the image is one
-    image (on the layered trunk: 12-17 % at 0.8-2 mm voxels, 1.5 % at 3 mm, all blur; T1:
-    the dermis reads brighter than the muscle; taken as lean, the skin read 0.45 mm thin at
-    1-3 mm voxels), else the tissue under the fat (a fat fraction's skin is about as lean as
-    the muscle, and its air is noise).
+    Where 5 % of the rows (and 50) resolve the skin (``read["share"]``; on the layered
+    trunk 12-17 % at 0.8-2 mm voxels, 1.5 % at 3 mm), their median. Elsewhere the skin is
+    thinner than the blur, and its level is read from the moments of the profile's slope
+    (:func:`_interfaces`): a step of height ``h`` at ``a``, blurred by any symmetric point
+    spread of variance ``v``, has mass ``h``, first moment ``h a`` and second ``h (a^2 +
+    v)``. The fascia is one step: ``v`` is the variance of its slope. The layer from the air
+    to the fat is two, at the edge ``o`` and under the skin at ``o + s``; with ``o`` read
+    (halfway crossing) and ``v``, its moments give ``(F - S) s`` and ``(F - S) s^2``, so the
+    skin ``s`` and its level ``S``, per row; the share is the median of ``S / F``. On the
+    layered trunk (T1, dermis at 0.45 of the fat), four grids each: 0.445-0.464 at 3 mm,
+    0.413-0.475 at 4 mm; the tissue under the fat, which stood in before, reads 0.30, and
+    the skin read 0.4-0.6 mm thin. The moments are taken on the slope, not against the
+    tissues' local levels: a level 2 % off moved the fascia's variance by a fifth.
+    """
+    share = read["share"]
+    if np.isfinite(share).sum() >= max(50, 0.05 * len(share)):
+        return float(np.nanmedian(share))
+    ok = np.isfinite(read["edge_m0"]) & np.isfinite(read["fascia_m0"]) & \
+        (np.abs(read["fascia_m0"]) > 1e-6) & np.isfinite(read["o"])
+    if ok.sum() < 50:
+        return None
+    m0, m1, m2, f0, f1, f2, o = (read[key][ok] for key in (
+        "edge_m0", "edge_m1", "edge_m2", "fascia_m0", "fascia_m1", "fascia_m2", "o"))
+    variance = float(np.median(f2 / f0 - (f1 / f0) ** 2))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lack = m1 - m0 * o                                          # (F - S) s
+        skin = (m2 - m0 * (o ** 2 + variance) - 2.0 * o * lack) / lack
+        shares = 1.0 - lack / (skin * fat[ok])
+    good = np.isfinite(shares) & (skin > 0.3) & (skin < _SKIN_MAX_MM + 1.0)
+    return float(np.median(shares[good])) if good.sum() >= 50 else None
+
+
+def _lengths(po, deficit, fat, under, skin_mm, share, measure_skin):
+    """The fat's and the skin's thickness per row from the edge-to-fascia length ``po`` and
+    the signal the layer lacks of the fat's (``deficit``, mm times the fat's level).
+
+    The skin is ``deficit / (fat - skin level)``; its level is ``share`` times the row's fat
+    level (:func:`_skin_share`), or where that is None the tissue under the fat (a fat
+    fraction's skin is about as lean as the muscle, and its air is noise; on T1 the dermis
+    reads brighter than the muscle: taken as lean, the skin read 0.45 mm thin at 1-3 mm
+    voxels).
     """
     if not measure_skin:
         skin = np.full(len(po), float(skin_mm))
     else:
-        level = under
-        if skin_level_from_image and np.isfinite(share).sum() >= max(50, 0.05 * len(share)):
-            level = float(np.nanmedian(share)) * fat
+        level = under if share is None else share * fat
         skin = np.clip(deficit / np.where(np.abs(fat - level) > 0, fat - level, 1.0), 0.5,
                        _SKIN_MAX_MM)
     t = po - skin
@@ -391,11 +433,12 @@ def _lengths(po, deficit, share, fat, under, skin_mm, skin_level_from_image, mea
 
 def _interfaces(s, prof, eprof, fat, under, edge_fat, edge_under, air, reach, voxel,
                 margin=0.0, air_prof=0.0):
-    """Along each row's profile: the length from the body's edge to the fascia (see the
-    module notes), the signal the layer lacks of the fat's (:func:`_lengths`), and the skin's
-    share of the fat's level where the profile resolves the skin; NaN where the profile shows
-    no fat (the share: where it does not resolve the skin); and the edge's position on the
-    profile (its ``s``)."""
+    """Along each row's profile (:data:`_READINGS`): the length from the body's edge to the
+    fascia (``po``; see the module notes), the signal the layer lacks of the fat's
+    (``deficit``, :func:`_lengths`), the skin's share of the fat's level where the profile
+    resolves the skin (``share``), the edge's position on the profile (``o``, its ``s``), and
+    the moments the skin's level is read from where none does (:func:`_skin_share`); NaN
+    where the profile shows no fat (the share: where it does not resolve the skin)."""
     n = len(prof)
     # the body's edge: going in, the first crossing of halfway from air to the tissue that
     # reads nearest air
@@ -462,5 +505,28 @@ def _interfaces(s, prof, eprof, fat, under, edge_fat, edge_under, air, reach, vo
     j = np.clip(np.searchsorted(s, 0.5 * (np.nan_to_num(o) + start)), 0, len(s) - 1)
     share = np.where(wide, prof[rows, j] / np.where(fat != 0, fat, 1.0), np.nan)
     bad = ~seen | ~np.isfinite(po) | (p > reach) | (np.abs(fat - under) <= 0)
-    return (np.where(bad, np.nan, po), np.where(bad, np.nan, deficit), share,
-            np.where(bad, np.nan, o))
+    # the moments the skin's level is read from where no row resolves it (:func:`_skin_share`),
+    # of the profile's slope (no level assumed: a blurred step of height h at a has mass h,
+    # first moment h a and second h (a^2 + v)): over the layer from before the edge to ``q``,
+    # and over the fascia's step, 2 voxels either side of it, on rows where the two do not
+    # meet; on every fourth row (a median over the body's: on 256x256x200 they took 0.4 s
+    # of 3.9 on all)
+    every = slice(None, None, 4)
+    mid = 0.5 * (s[1:] + s[:-1])
+    slope = np.diff(prof[every], axis=1)
+    p0 = np.nan_to_num(p)
+
+    def moments(lo_, hi_):
+        inside = (mid[None, :] >= lo_[every, None]) & (mid[None, :] <= hi_[every, None])
+        out = np.full((3, n), np.nan)
+        out[:, every] = [((mid[None, :] ** k) * slope * inside).sum(1) for k in range(3)]
+        return out
+
+    e0, e1, e2 = moments(o0 - w, q)
+    f0, f1, f2 = moments(p0 - 2.0 * voxel, p0 + 2.0 * voxel)
+    clean = near_edge & ~bad & (q + 2.0 * voxel <= p0)
+    return {"po": np.where(bad, np.nan, po), "deficit": np.where(bad, np.nan, deficit),
+            "share": share, "o": np.where(bad, np.nan, o),
+            **{key: np.where(clean, value, np.nan) for key, value in
+               (("edge_m0", e0), ("edge_m1", e1), ("edge_m2", e2), ("fascia_m0", f0),
+                ("fascia_m1", f1), ("fascia_m2", f2))}}

@@ -133,6 +133,28 @@ def test_2mm_voxels_meet_the_fine_voxel_target(trunk, contrast, p90):
     assert np.percentile(np.abs(after), 90) <= p90
 
 
+def test_a_skin_thinner_than_the_blur_is_read_with_its_own_level(trunk):
+    """At 3 mm almost no row resolves the skin (1.2-3.5 mm, blurred over two voxels), and
+    the tissue under the fat (muscle: 0.30 of the fat, the dermis 0.45) stood in for its
+    level: the skin read 0.5 mm thin and the fat 0.45 mm thick. Its level is now read from
+    the moments of the profile's slope. Measured on this grid: skin -0.03 mm, fat 0.22 /
+    0.53 mm (before: -0.53 mm, fat 0.45 / 0.88)."""
+    body, truth = trunk
+    scan = body.scan(spacing_mm=(3.0, 3.0, 3.0), rotation_deg=(4, -3, 10), flip=(1,),
+                     length_mm=40, truth=truth, seed=3)
+    image = scan.image("t1")
+    labels = segment(image, params=SegmentParams(contrast="t1"))
+    read, _, record = subvoxel_forest(thickness_forest(labels), labels, image, "t1")
+    assert record["skin"] == "image"
+    points = read.skin_points_ras()
+    after = read.thickness_mm - truth.at(points)
+    assert np.median(np.abs(after)) <= 0.3
+    assert np.percentile(np.abs(after), 90) <= 0.7
+    ok = np.isfinite(read.skin_mm)
+    assert ok.mean() > 0.6
+    assert abs(np.median(read.skin_mm[ok] - truth.at(points[ok], "skin"))) <= 0.2
+
+
 def _dice(a, b):
     return 2.0 * (a & b).sum() / max(a.sum() + b.sum(), 1)
 
