@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import textwrap
+
 import numpy as np
 from scipy import ndimage
 
@@ -51,7 +53,9 @@ def plot_fatmap(fatmap: FatMap, *, title: str | None = None, vmax: float | None 
                     fontsize=7)
     ax.set_xlabel("u")
     ax.set_ylabel("v")
-    ax.set_title(title or f"{layer} thickness on {fatmap.reference or 'the reference'}'s "
-                          f"(u,v) (dimmed: filled in, not measured)", fontsize=9, pad=22)
+    text = title or (f"{layer} thickness on {fatmap.reference or 'the reference'}'s (u,v) "
+                     f"(dimmed: filled in, not measured)")
+    # a long title on lines of its own: on one line it ran past the figure's edges
+    ax.set_title(textwrap.fill(text, 72), fontsize=9, pad=22)
     fig.colorbar(image, ax=ax, shrink=0.85, label=f"{layer} thickness (mm)")
     return fig
