@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .io import check_folder, save_labels, save_result, save_volume, whole_folder, write_record
+from .metrics import dice
 from .params import PipelineParams
 from .phantom import PhantomBody, PhantomParams, ScanParams, make_subject
 from .pipeline import run
@@ -55,10 +56,6 @@ class DemoParams:
         if len(shape) != 3 or min(shape) < MIN_SHAPE:
             raise ValueError(f"--shape {','.join(map(str, shape))}: the demo's phantom needs at "
                              f"least {MIN_SHAPE} voxels along each axis")
-
-
-def _dice(a: np.ndarray, b: np.ndarray) -> float:
-    return round(2.0 * float((a & b).sum()) / max(int(a.sum()) + int(b.sum()), 1), 4)
 
 
 def run_demo(out_dir: str | os.PathLike, params: DemoParams = DemoParams(), *,
@@ -116,8 +113,8 @@ def _run_demo(out: Path, params: DemoParams, command, stages: Stages) -> dict[st
              "registration_mean_distance_mm":
                  result.diagnostics["registration"]["mean_distance_mm"],
              # the subcutaneous fat the run's labels hold, against the phantom's
-             "subcutaneous_fat_dice": _dice(result.tissue_labels.mask("subcutaneous_fat"),
-                                            subject.labels.mask("subcutaneous_fat"))}
+             "subcutaneous_fat_dice": round(dice(result.tissue_labels.mask("subcutaneous_fat"),
+                                                 subject.labels.mask("subcutaneous_fat")), 4)}
     # the transferred anatomy against the phantom's true labels
     truth_ids = {name: [i] for i, name in subject.labels.names.items() if name in STRUCTURES}
     comparison = compare(result, subject.labels, truth_ids)

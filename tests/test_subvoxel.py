@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from mri_anatomy.metrics import dice
 from mri_anatomy.phantom.layers import LayeredTrunk
 from mri_anatomy.segment import SegmentParams, segment
 from mri_anatomy.subvoxel import read_on_image, subvoxel_forest
@@ -155,10 +156,6 @@ def test_a_skin_thinner_than_the_blur_is_read_with_its_own_level(trunk):
     assert abs(np.median(read.skin_mm[ok] - truth.at(points[ok], "skin"))) <= 0.2
 
 
-def _dice(a, b):
-    return 2.0 * (a & b).sum() / max(a.sum() + b.sum(), 1)
-
-
 @pytest.mark.parametrize("contrast", ["t1", "dixon"])
 def test_3mm_voxels_under_the_skin_read_on_the_image_are_fat(trunk, contrast):
     """At 3 mm the segmentation's skin (a shell of constant depth from an edge placed to the
@@ -175,8 +172,8 @@ def test_3mm_voxels_under_the_skin_read_on_the_image_are_fat(trunk, contrast):
     kept = labels.data.copy()
     _, written, record = subvoxel_forest(thickness_forest(labels), labels, image, contrast)
     true = scan.labels.mask("subcutaneous_fat")
-    before = _dice(labels.mask("subcutaneous_fat"), true)
-    after = _dice(written.mask("subcutaneous_fat"), true)
+    before = dice(labels.mask("subcutaneous_fat"), true)
+    after = dice(written.mask("subcutaneous_fat"), true)
     assert after >= 0.97, (before, after)
     assert after > before + 0.005
     changed = written.data != labels.data
@@ -250,7 +247,7 @@ def test_the_chain_reads_t1_on_the_image_and_records_it(trunk, tmp_path):
     written = result.tissue_labels
     assert record["skin_voxels_to_fat"] > 0
     true = scan.labels.mask("subcutaneous_fat")
-    assert _dice(written.mask("subcutaneous_fat"), true) >= 0.97
+    assert dice(written.mask("subcutaneous_fat"), true) >= 0.97
     voxel_ml = abs(np.linalg.det(written.affine[:3, :3])) / 1000.0
     assert result.summary["fat_volume_ml"] == pytest.approx(
         written.mask("subcutaneous_fat").sum() * voxel_ml)
