@@ -15,10 +15,12 @@ Two methods (:class:`RefineParams`):
     similarity whose scale leaves ``scale_range``, or that is refused, gives way to a
     translation alone. A move longer than ``max_shift_mm`` from the search's place, or one
     that moves the organ into the others (``max_overlap`` more of its voxels inside them than
-    before), is refused and the organ stays where the search put it. Hollow organs
-    (``hollow``: the stomach, the bowel, the bladder, the oesophagus), whose shape is their
-    content's, are left where the transfer put them. The organs move as solids; the bones,
-    muscles and skin stay the transfer's.
+    before), is refused and the organ stays where the search put it. Then each organ is
+    scaled about its centroid and moved up to 10 mm where the search's score prefers it
+    (``rescale``; ``auto``: scales 1-1.4 for CT and fat-suppressed T2, :data:`RESCALE`).
+    Hollow organs (``hollow``: the stomach, the bowel, the bladder, the oesophagus), whose
+    shape is their content's, are left where the transfer put them. The organs move as
+    solids; the bones, muscles and skin stay the transfer's.
 ``bspline``
     The transferred anatomy drawn as an image on the scan's grid (:func:`~.placement.
     reference_classes` inside the scan's own body), each tissue class at the scan's own median
@@ -78,6 +80,25 @@ its own. On the same transferred anatomies of the ten CHAOS scans: 0.533 -> 0.61
 organ masks kept as the organs move, each score built once). CT, without a search, is not
 concerned.
 
+The transfer leaves the real organs smaller than they are (the CT torso's kidneys at 69-61 %,
+its spleen at 55 % of their labels' volume; the CHAOS kidneys and spleens 28-65 % short), and
+the registration's similarity does not restore them: its metric, the Mattes mutual information
+of the organ's mask with the scan, is as well satisfied by a smaller organ inside the organ's
+image (it shrank the CT's kidneys by 4-9 % more). So after the registrations each organ is
+rescaled (``rescale``, :func:`_rescale`): the scales from 1 to 1.4, every 0.05, and the
+translations up to 10 mm, scored by the search's score (inside and surroundings together: a
+mask too small puts organ in its surroundings), twice in turn, a move into the other organs
+refused. Measured through the whole chain (``benchmarks/bench_real.py``; 2026-12-22): the CT
+torso 0.518 -> 0.540 (spleen 0.35 -> 0.67, scaled by 1.35 and moved 18 mm; kidneys
+0.67/0.65 -> 0.73/0.71; pancreas 0.03 -> 0.06; nothing else moved), with its lumbar
+vertebrae and hips held to their labels 0.502 -> 0.535 over the twelve other scored
+structures; the ten CHAOS scans 0.592 -> 0.623 (8 of 10 better, case_01 and case_08 0.002 and
+0.004 worse; mean liver 0.73 -> 0.75, kidneys R/L 0.60/0.62 -> 0.62/0.66, spleen 0.42 ->
+0.47; kidneys scaled by 1.10-1.25 on case_03, 15 and 20, case_20's left 0.56 -> 0.75, case_10's
+spleen moved 0.27 -> 0.56). Scales under 1 measured worse on CHAOS (0.85-1.4: its spleens and
+livers shrunk by 0.85-0.95, case_02 0.713 -> 0.688) and changed nothing on CT. The rescale adds
+about 6 s on the CT torso (4.6 -> 10.3 s for the refinement).
+
 hence ``method="auto"``: ``organs`` for fat-suppressed T2 and CT (:data:`AUTO`), ``none`` for
 the contrasts where it did not measure better or was not measured on real scans.
 """
@@ -96,7 +117,8 @@ from .anatomy import ReferenceAnatomy, Structure
 from .placement import _intensity_bins, _nmi
 from .volume import Volume
 
-__all__ = ["AUTO", "SEARCH", "RefineParams", "Refinement", "refine_anatomy", "search_organ"]
+__all__ = ["AUTO", "RESCALE", "SEARCH", "RefineParams", "Refinement", "refine_anatomy",
+           "search_organ"]
 
 #: ``method: auto`` per contrast: where a refinement measured better through the whole chain
 AUTO = {"t2fs": "organs", "ct": "organs"}
@@ -104,6 +126,10 @@ AUTO = {"t2fs": "organs", "ct": "organs"}
 #: ``search_mm: auto`` per contrast (``organs``): where the search measured better through the
 #: whole chain (the module's notes); elsewhere no search
 SEARCH = {"t2fs": 45.0}
+
+#: ``rescale: auto`` per contrast (``organs``): the scales tried after the registrations,
+#: where that measured better through the whole chain (the module's notes); elsewhere none
+RESCALE = {"ct": (1.0, 1.4), "t2fs": (1.0, 1.4)}
 
 #: organs whose shape is their content's: ``organs`` leaves them where the transfer put them
 HOLLOW = ("organ_stomach", "organ_small_intestine", "organ_large_intestine", "organ_bladder",
@@ -145,6 +171,18 @@ class RefineParams:
     scale_range : (float, float)
         ``organs``: the similarity's scale accepted; beyond it the organ is translated only
         (``(1, 1)``: translations only).
+    rescale : (float, float), "auto" or None
+        ``organs``: after the registrations, each organ is scaled about its centroid by the
+        one of the scales from the first to the second, every 0.05, and translated up to
+        10 mm, that the search's score (:func:`search_organ`'s: the mutual information of
+        the organ's inside and its surroundings with the scan) prefers to where it is, the
+        scale and the translation in turn, twice; a move into the other organs is refused
+        as a registration's is. The registration's own scale (``scale_range``) comes from a
+        metric that a smaller organ inside its image satisfies as well as a larger one (it
+        shrank the CT torso's kidneys, left at 61-69 % of their labels' volume by the
+        transfer, by 4-9 % more). ``auto`` (the default): per contrast, as measured
+        (:data:`RESCALE`: 1-1.4 for CT and fat-suppressed T2; scales under 1 measured worse
+        on the CHAOS scans); ``None`` or ``"none"``: none.
     hollow : tuple of str
         ``organs``: organs not registered (their shape is their content's).
     mesh_mm : float
@@ -172,6 +210,7 @@ class RefineParams:
     max_shift_mm: float = 30.0
     max_overlap: float = 0.1
     scale_range: tuple[float, float] = (0.9, 1.1)
+    rescale: tuple[float, float] | str | None = "auto"
     hollow: tuple[str, ...] = HOLLOW
     mesh_mm: float = 150.0
     iterations: int = 40
@@ -202,6 +241,17 @@ class RefineParams:
             raise ValueError(f"scale_range must hold 1 between two positive bounds, got "
                              f"{self.scale_range!r}")
         object.__setattr__(self, "scale_range", (float(lo), float(hi)))
+        if self.rescale in ("none", None):
+            object.__setattr__(self, "rescale", None)
+        elif self.rescale != "auto":
+            try:
+                lo, hi = (float(v) for v in self.rescale)
+            except (TypeError, ValueError):
+                lo = hi = float("nan")
+            if not 0 < lo <= 1 <= hi:
+                raise ValueError(f"rescale must be auto, none or two scales about 1 (e.g. "
+                                 f"[0.85, 1.4]), got {self.rescale!r}")
+            object.__setattr__(self, "rescale", (lo, hi))
         object.__setattr__(self, "hollow", tuple(self.hollow))
         if not 0 < self.min_jacobian < 1:
             raise ValueError(f"min_jacobian must be in (0, 1), got {self.min_jacobian!r}")
@@ -259,6 +309,7 @@ class Refinement:
     searched: dict = field(default_factory=dict)
     search_mm: float = 0.0
     taken_from: dict = field(default_factory=dict)
+    rescaled: dict = field(default_factory=dict)
 
     def at(self, points_ras_mm) -> NDArray[np.float64]:
         """The displacement at points (N, 3): trilinear inside the scan's grid, the nearest
@@ -295,6 +346,7 @@ class Refinement:
                 "searched_mm": {k: np.round(v, 2).tolist() for k, v in self.searched.items()},
                 "search_mm": float(self.search_mm),
                 "taken_from": dict(self.taken_from),
+                "rescaled": dict(self.rescaled),
                 "seconds": round(self.seconds, 3)}
 
 
@@ -328,6 +380,8 @@ def refine_anatomy(anatomy: ReferenceAnatomy, scan: Volume, body: NDArray[np.boo
     if method == "organs":
         if params.search_mm == "auto":
             params = replace(params, search_mm=SEARCH.get(contrast, 0.0))
+        if params.rescale == "auto":
+            params = replace(params, rescale=RESCALE.get(contrast))
         return _refine_organs(anatomy, scan, body, data, params, t0, set(held))
     classes = reference_classes(anatomy, scan.affine, data.shape, body=body)
     lut = _intensities(classes, data, contrast, params.intensities)
@@ -432,7 +486,7 @@ def _refine_organs(anatomy, scan, body, data, params, t0, held=frozenset()):
              for s in anatomy.structures if s.tissue_class == "organ"}
     wanted = [s.name for s in anatomy.structures if s.name in masks and s.name not in held
               and s.name not in params.hollow and masks[s.name].sum() >= 200]
-    searched, taken_from, scores = {}, {}, {}
+    searched, taken_from, scores, edges = {}, {}, {}, None
     if params.search_mm > 0:
         edges = _intensity_bins(data[body])
         for name in wanted:
@@ -454,6 +508,12 @@ def _refine_organs(anatomy, scan, body, data, params, t0, held=frozenset()):
         for name in better:
             why.pop(name, None)
         why.update(why_again)
+    rescaled = {}
+    if params.rescale is not None:
+        if edges is None:
+            edges = _intensity_bins(data[body])
+        rescaled = _rescale_organs(anatomy, wanted, moves, masks, scan, body, data, edges,
+                                   params, why)
     moves = {n: None if np.allclose(m, np.eye(4)) else m for n, m in moves.items()}
     out = tuple(_moved(s, moves[s.name]) if moves.get(s.name) is not None else s
                 for s in anatomy.structures)
@@ -465,7 +525,55 @@ def _refine_organs(anatomy, scan, body, data, params, t0, held=frozenset()):
     return refined, Refinement(applied, "applied" if applied else "none (no organ moved)",
                                translations=translations, transforms=moves, refused=why,
                                searched=searched, search_mm=float(params.search_mm),
-                               taken_from=taken_from, seconds=time.perf_counter() - t0)
+                               taken_from=taken_from, rescaled=rescaled,
+                               seconds=time.perf_counter() - t0)
+
+
+def _rescale_organs(anatomy, names, moves, masks, scan, body, data, edges, params, why):
+    """Each organ of ``names``, where its registration left it (``moves``: name -> 4 x 4
+    map from ``anatomy``), scaled about its centroid and translated where the search's score
+    (:func:`_organ_score`) prefers (:func:`_rescale`: the scales of ``params.rescale`` every
+    0.05, translations up to 10 mm), unless that moves it into the other organs (the share
+    of its voxels inside them grows by more than ``params.max_overlap``; ``why`` records the
+    refusal). ``moves`` and ``masks`` are updated.
+
+    Returns name -> {"scale", "shift_mm", "score_gain"} of the organs rescaled."""
+    from .mesh_ops import voxelize
+
+    lo, hi = params.rescale
+    scales = np.round(np.arange(lo, hi + 1e-6, 0.05), 3)
+    affine = np.asarray(scan.affine, float)
+    taken = np.zeros(body.shape, np.int16)
+    for own in masks.values():
+        taken += own
+    out = {}
+    for name in names:
+        at = _moved(anatomy.structure(name), moves[name])
+        score = _organ_score(at.mesh, scan, body, data, edges, params.margin_mm)
+        scale, t = _rescale(score, scales)
+        gain = score(t, scale) - score(np.zeros(3))
+        if not np.isfinite(gain) or gain <= 0:
+            continue
+        centre = at.mesh.points_ras_mm.mean(0)
+        m = np.eye(4)
+        m[:3, :3] *= scale
+        m[:3, 3] = (1.0 - scale) * centre + t
+        moved = voxelize(at.mesh.with_points(at.mesh.points_ras_mm * scale + m[:3, 3]),
+                         affine, body.shape, centres=True) & body
+        own = masks[name]
+        others = (taken - own) > 0
+        before = float((own & others).sum()) / max(int(own.sum()), 1)
+        after = float((moved & others).sum()) / max(int(moved.sum()), 1)
+        if after > before + params.max_overlap:
+            why[name] = (why.get(name, "") + "; " if name in why else "") + \
+                f"rescaled by {scale:.2f}: into another organ ({before:.0%} -> {after:.0%})"
+            continue
+        moves[name] = m @ moves[name]
+        taken += moved.astype(np.int16) - own
+        masks[name] = moved
+        out[name] = {"scale": scale, "shift_mm": np.round(t, 2).tolist(),
+                     "score_gain": round(float(gain), 5)}
+    return out
 
 
 def _register_organs(anatomy, names, starts, masks, scan, body, data, params):
@@ -615,8 +723,9 @@ def search_organ(mesh, scan: Volume, body: NDArray[np.bool_], params: RefinePara
 
 
 def _organ_score(mesh, scan, body, data, edges, margin, samples=10_000):
-    """The search's score of an organ (``mesh``) translated by ``t`` (mm): a function of
-    ``t``, ``-inf`` where the organ is mostly out of the scan's body (:func:`search_organ`)."""
+    """The search's score of an organ (``mesh``) scaled by ``s`` about the centroid of its
+    vertices and translated by ``t`` (mm): a function of ``t`` and ``s`` (default 1),
+    ``-inf`` where the organ is mostly out of the scan's body (:func:`search_organ`)."""
     from .mesh_ops import voxelize
 
     step = 2.5
@@ -635,11 +744,13 @@ def _organ_score(mesh, scan, body, data, edges, margin, samples=10_000):
     to_ijk = np.linalg.inv(np.asarray(scan.affine, float))
     bounds = np.asarray(data.shape) - 1
     enough = inside.sum() >= 20
+    centre = pts.mean(0)
 
-    def score(t):
+    def score(t, s=1.0):
         if not enough:
             return -np.inf
-        ijk = (points + t) @ to_ijk[:3, :3].T + to_ijk[:3, 3]
+        at = points if s == 1.0 else centre + s * (points - centre)
+        ijk = (at + t) @ to_ijk[:3, :3].T + to_ijk[:3, 3]
         r = np.rint(ijk).astype(np.int64)
         ok = np.all((r >= 0) & (r <= bounds), axis=1)
         ok[ok] = body[tuple(r[ok].T)]
@@ -670,6 +781,22 @@ def _search(score, reach: float, start=None,
             break
         best = cands[int(np.argmax(scores))]
     return best
+
+
+def _rescale(score, scales, reach: float = 10.0, rounds: int = 2
+             ) -> tuple[float, NDArray[np.float64]]:
+    """The scale (one of ``scales``) and the translation (mm) that ``score`` (a function of
+    ``t`` and ``s``, :func:`_organ_score`) prefers, from (0, 1): the scale at the current
+    translation, then the translation (:func:`_search`, up to ``reach`` around it, every 5
+    then 2 mm) at that scale, ``rounds`` times."""
+    scale, t = 1.0, np.zeros(3)
+    for _ in range(rounds):
+        values = [score(t, x) for x in scales]
+        if not np.isfinite(values).any():
+            break
+        scale = float(scales[int(np.argmax(values))])
+        t = t + _search(lambda u: score(u, scale), reach, t, ((5.0, 10.0), (2.0, 4.0)))
+    return scale, t
 
 
 def _translation(t) -> NDArray:

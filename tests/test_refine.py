@@ -9,7 +9,7 @@ import pytest
 
 from mri_anatomy.phantom import PhantomParams, ScanParams, make_subject
 from mri_anatomy.reference import phantom_reference
-from mri_anatomy.refine import SEARCH, RefineParams, refine_anatomy, search_organ
+from mri_anatomy.refine import RESCALE, SEARCH, RefineParams, refine_anatomy, search_organ
 
 ORGANS = ["liver", "spleen", "kidney_left", "kidney_right"]
 SHIFT = np.array([9.0, -6.0, 0.0])
@@ -207,10 +207,58 @@ def test_organs_beyond_the_search_are_found_from_their_neighbours_moves(case):
     assert record.to_dict()["taken_from"] == record.taken_from
 
 
+def test_organs_transferred_too_small_are_rescaled_by_the_scan(case):
+    """Each organ shrunk to 80 % about its centroid and moved by ``SHIFT`` (the transfer
+    leaves real organs smaller than they are: on the CT torso its kidneys at 69 and 61 % of
+    their labels' volume, its spleen at 55 %). After the registrations, which may scale by
+    0.9-1.1 only, the scales of ``rescale`` (with translations up to 10 mm) scored by the
+    search's score bring them back towards their size; without it they stay small. Measured:
+    the right kidney scaled by 1.2 (mean vertex error 6.0 -> 2.5 mm), the liver by 1.15
+    (29.5 -> 13.6 mm), the left kidney, which its registration had scaled by 1.10, moved
+    3 mm (12.2 -> 10.3); the spleen, refused by its registration, left as it was."""
+    subject, truth, _ = case
+    body = subject.labels.data > 0
+    structures = []
+    for s in truth.structures:
+        p = s.mesh.points_ras_mm
+        c = p.mean(0)
+        structures.append(type(s)(s.name, s.tissue_class, s.mesh.with_points(
+            (p - c) * 0.8 + c + SHIFT), side=s.side, mirror=s.mirror, axial=s.axial,
+            label=s.label))
+    moved = type(truth)(truth.name, truth.skin, tuple(structures), truth.sagittal_plane)
+    errors = {}
+    for rescale in (None, (0.85, 1.4)):
+        refined, record = refine_anatomy(moved, subject.image, body, "t1", RefineParams(
+            method="organs", rescale=rescale))
+        errors[rescale] = {n: float(np.linalg.norm(refined.structure(n).mesh.points_ras_mm
+                                                   - truth.structure(n).mesh.points_ras_mm,
+                                                   axis=1).mean()) for n in ORGANS}
+        for name, move in record.transforms.items():
+            if move is not None:
+                assert np.allclose(refined.structure(name).mesh.points_ras_mm,
+                                   moved.structure(name).mesh.points_ras_mm @ move[:3, :3].T
+                                   + move[:3, 3])
+        if rescale is None:
+            assert not record.rescaled
+    assert {"kidney_right", "liver"} <= set(record.rescaled), record.rescaled
+    assert all(1.0 <= v["scale"] <= 1.4 and v["score_gain"] > 0
+               for v in record.rescaled.values()), record.rescaled
+    assert record.to_dict()["rescaled"] == record.rescaled
+    before, after = errors[None], errors[(0.85, 1.4)]
+    for name in ("kidney_right", "liver"):
+        assert after[name] < 0.6 * before[name], (name, before, after)
+    assert all(after[n] < before[n] + 1.0 for n in ORGANS), (before, after)
+    # auto: none for T1 (RESCALE: CT and fat-suppressed T2, where it measured better)
+    _, record = refine_anatomy(moved, subject.image, body, "t1", RefineParams(method="organs"))
+    assert not record.rescaled and "t1" not in RESCALE
+
+
 @pytest.mark.parametrize("bad", [dict(method="demons"), dict(mesh_mm=0), dict(samples=1.5),
                                  dict(search_mm=-1.0), dict(search_mm="far"),
                                  dict(intensities="guess"), dict(min_jacobian=1.0),
-                                 dict(scale_range=(1.1, 1.2)), dict(scale_range=(0, 1.1))])
+                                 dict(scale_range=(1.1, 1.2)), dict(scale_range=(0, 1.1)),
+                                 dict(rescale=(1.1, 1.4)), dict(rescale="big"),
+                                 dict(rescale=(0.9,))])
 def test_bad_parameters_are_refused(bad):
     with pytest.raises(ValueError):
         RefineParams(**bad)
