@@ -17,7 +17,8 @@ Two methods (:class:`RefineParams`):
     that moves the organ into the others (``max_overlap`` more of its voxels inside them than
     before), is refused and the organ stays where the search put it. Then each organ is
     scaled about its centroid and moved up to 10 mm where the search's score prefers it
-    (``rescale``; ``auto``: scales 1-1.4 for CT and fat-suppressed T2, :data:`RESCALE`).
+    (``rescale``; ``auto``: scales 1-1.4 for CT and fat-suppressed T2, :data:`RESCALE`), and on
+    CT each muscle too (``rescale_classes``).
     Hollow organs (``hollow``: the stomach, the bowel, the bladder, the oesophagus), whose
     shape is their content's, are left where the transfer put them. The organs move as
     solids; the bones, muscles and skin stay the transfer's.
@@ -96,8 +97,17 @@ structures; the ten CHAOS scans 0.592 -> 0.623 (8 of 10 better, case_01 and case
 0.004 worse; mean liver 0.73 -> 0.75, kidneys R/L 0.60/0.62 -> 0.62/0.66, spleen 0.42 ->
 0.47; kidneys scaled by 1.10-1.25 on case_03, 15 and 20, case_20's left 0.56 -> 0.75, case_10's
 spleen moved 0.27 -> 0.56). Scales under 1 measured worse on CHAOS (0.85-1.4: its spleens and
-livers shrunk by 0.85-0.95, case_02 0.713 -> 0.688) and changed nothing on CT. The rescale adds
-about 6 s on the CT torso (4.6 -> 10.3 s for the refinement).
+livers shrunk by 0.85-0.95, case_02 0.713 -> 0.688) and changed nothing on CT. On CT the
+muscles the scan covers are rescaled too, after the organs (``rescale_classes``): the CT torso
+0.540 -> 0.562 (iliopsoas 0.58/0.51 -> 0.68/0.65, gluteus medius 0.26/0.32 -> 0.38/0.39, gluteus
+maximus 0.52/0.52 -> 0.54/0.52, each moved 9-18 mm at scale 1; the erector spinae, less than
+half of whose surroundings the scan covers, has no score and stays), with the lumbar
+vertebrae and hips held 0.535 -> 0.569 over the twelve other structures; registered by the
+organs' Mattes registration instead, they measured worse (0.502 -> 0.483, the left iliopsoas
+0.58 -> 0.31).
+The CHAOS scans have no muscle labels, so MR rescales the organs only. The refinement of the CT
+torso takes 27 s (4.6 s with neither, 10.3 s with the organs alone): the muscles' scores, one
+winding-number voxelisation each, 11 s, and their searches 9 s.
 
 hence ``method="auto"``: ``organs`` for fat-suppressed T2 and CT (:data:`AUTO`), ``none`` for
 the contrasts where it did not measure better or was not measured on real scans.
@@ -117,8 +127,8 @@ from .anatomy import ReferenceAnatomy, Structure
 from .placement import _intensity_bins, _nmi
 from .volume import Volume
 
-__all__ = ["AUTO", "RESCALE", "SEARCH", "RefineParams", "Refinement", "refine_anatomy",
-           "search_organ"]
+__all__ = ["AUTO", "RESCALE", "RESCALE_CLASSES", "SEARCH", "RefineParams", "Refinement",
+           "refine_anatomy", "search_organ"]
 
 #: ``method: auto`` per contrast: where a refinement measured better through the whole chain
 AUTO = {"t2fs": "organs", "ct": "organs"}
@@ -130,6 +140,10 @@ SEARCH = {"t2fs": 45.0}
 #: ``rescale: auto`` per contrast (``organs``): the scales tried after the registrations,
 #: where that measured better through the whole chain (the module's notes); elsewhere none
 RESCALE = {"ct": (1.0, 1.4), "t2fs": (1.0, 1.4)}
+
+#: ``rescale_classes: auto`` per contrast: the tissue classes rescaled, where the muscles'
+#: rescale measured better on a real scan's labels (elsewhere the organs only)
+RESCALE_CLASSES = {"ct": ("organ", "muscle")}
 
 #: organs whose shape is their content's: ``organs`` leaves them where the transfer put them
 HOLLOW = ("organ_stomach", "organ_small_intestine", "organ_large_intestine", "organ_bladder",
@@ -183,6 +197,12 @@ class RefineParams:
         transfer, by 4-9 % more). ``auto`` (the default): per contrast, as measured
         (:data:`RESCALE`: 1-1.4 for CT and fat-suppressed T2; scales under 1 measured worse
         on the CHAOS scans); ``None`` or ``"none"``: none.
+    rescale_classes : tuple of {"organ", "muscle"}, or "auto"
+        ``organs``, with ``rescale``: the tissue classes rescaled; the muscles (those the
+        scan covers, not held) after the organs, each refused where it would move into the
+        others as the organs are. ``auto`` (the default): per contrast (:data:`RESCALE_CLASSES`:
+        the muscles too for CT, measured better on the CT torso's labels; elsewhere, where
+        no real scan's muscle labels measured it, the organs only).
     hollow : tuple of str
         ``organs``: organs not registered (their shape is their content's).
     mesh_mm : float
@@ -211,6 +231,7 @@ class RefineParams:
     max_overlap: float = 0.1
     scale_range: tuple[float, float] = (0.9, 1.1)
     rescale: tuple[float, float] | str | None = "auto"
+    rescale_classes: tuple[str, ...] | str = "auto"
     hollow: tuple[str, ...] = HOLLOW
     mesh_mm: float = 150.0
     iterations: int = 40
@@ -252,6 +273,13 @@ class RefineParams:
                 raise ValueError(f"rescale must be auto, none or two scales about 1 (e.g. "
                                  f"[0.85, 1.4]), got {self.rescale!r}")
             object.__setattr__(self, "rescale", (lo, hi))
+        if self.rescale_classes != "auto":
+            classes = (self.rescale_classes,) if isinstance(self.rescale_classes, str) \
+                else tuple(self.rescale_classes)
+            if not classes or not set(classes) <= {"organ", "muscle"}:
+                raise ValueError(f"rescale_classes must be auto or some of organ, muscle, got "
+                                 f"{self.rescale_classes!r}")
+            object.__setattr__(self, "rescale_classes", classes)
         object.__setattr__(self, "hollow", tuple(self.hollow))
         if not 0 < self.min_jacobian < 1:
             raise ValueError(f"min_jacobian must be in (0, 1), got {self.min_jacobian!r}")
@@ -382,6 +410,8 @@ def refine_anatomy(anatomy: ReferenceAnatomy, scan: Volume, body: NDArray[np.boo
             params = replace(params, search_mm=SEARCH.get(contrast, 0.0))
         if params.rescale == "auto":
             params = replace(params, rescale=RESCALE.get(contrast))
+        if params.rescale_classes == "auto":
+            params = replace(params, rescale_classes=RESCALE_CLASSES.get(contrast, ("organ",)))
         return _refine_organs(anatomy, scan, body, data, params, t0, set(held))
     classes = reference_classes(anatomy, scan.affine, data.shape, body=body)
     lut = _intensities(classes, data, contrast, params.intensities)
@@ -514,6 +544,16 @@ def _refine_organs(anatomy, scan, body, data, params, t0, held=frozenset()):
             edges = _intensity_bins(data[body])
         rescaled = _rescale_organs(anatomy, wanted, moves, masks, scan, body, data, edges,
                                    params, why)
+        if "muscle" in params.rescale_classes:
+            # the muscles the scan covers, after the organs, none of those moved again
+            muscles = [s for s in anatomy.structures if s.tissue_class == "muscle"
+                       and s.name not in held and _overlaps(s.mesh, scan)]
+            for m in muscles:
+                masks[m.name] = voxelize(m.mesh, affine, body.shape, centres=True) & body
+            names = [m.name for m in muscles if masks[m.name].sum() >= 200]
+            moves.update({n: np.eye(4) for n in names})
+            rescaled.update(_rescale_organs(anatomy, names, moves, masks, scan, body, data,
+                                            edges, params, why))
     moves = {n: None if np.allclose(m, np.eye(4)) else m for n, m in moves.items()}
     out = tuple(_moved(s, moves[s.name]) if moves.get(s.name) is not None else s
                 for s in anatomy.structures)
@@ -527,6 +567,15 @@ def _refine_organs(anatomy, scan, body, data, params, t0, held=frozenset()):
                                searched=searched, search_mm=float(params.search_mm),
                                taken_from=taken_from, rescaled=rescaled,
                                seconds=time.perf_counter() - t0)
+
+
+def _overlaps(mesh, scan: Volume) -> bool:
+    """Whether the box of ``mesh`` meets the box of the scan's grid (RAS mm)."""
+    shape = np.asarray(scan.shape[:3])
+    corners = np.array(np.meshgrid(*[(0, n - 1) for n in shape], indexing="ij")).reshape(3, -1).T
+    world = corners @ np.asarray(scan.affine, float)[:3, :3].T + np.asarray(scan.affine)[:3, 3]
+    pts = mesh.points_ras_mm
+    return bool(np.all(pts.min(0) <= world.max(0)) and np.all(pts.max(0) >= world.min(0)))
 
 
 def _rescale_organs(anatomy, names, moves, masks, scan, body, data, edges, params, why):
@@ -566,7 +615,7 @@ def _rescale_organs(anatomy, names, moves, masks, scan, body, data, edges, param
         after = float((moved & others).sum()) / max(int(moved.sum()), 1)
         if after > before + params.max_overlap:
             why[name] = (why.get(name, "") + "; " if name in why else "") + \
-                f"rescaled by {scale:.2f}: into another organ ({before:.0%} -> {after:.0%})"
+                f"rescaled by {scale:.2f}: into another structure ({before:.0%} -> {after:.0%})"
             continue
         moves[name] = m @ moves[name]
         taken += moved.astype(np.int16) - own

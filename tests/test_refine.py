@@ -9,7 +9,8 @@ import pytest
 
 from mri_anatomy.phantom import PhantomParams, ScanParams, make_subject
 from mri_anatomy.reference import phantom_reference
-from mri_anatomy.refine import RESCALE, SEARCH, RefineParams, refine_anatomy, search_organ
+from mri_anatomy.refine import (RESCALE, RESCALE_CLASSES, SEARCH, RefineParams, refine_anatomy,
+                                search_organ)
 
 ORGANS = ["liver", "spleen", "kidney_left", "kidney_right"]
 SHIFT = np.array([9.0, -6.0, 0.0])
@@ -253,12 +254,44 @@ def test_organs_transferred_too_small_are_rescaled_by_the_scan(case):
     assert not record.rescaled and "t1" not in RESCALE
 
 
+def test_muscles_are_rescaled_on_ct_by_default():
+    """The gluteal muscles of a phantom pelvis (CT, 4 mm) moved 8.4 mm: with CT's defaults
+    (:data:`RESCALE_CLASSES`: organs and muscles) each is moved back by most of it; with the
+    organs only (every other contrast's default) they stay. Measured: 8.4 mm -> 2.2-3.7 mm,
+    at scale 1."""
+    subject = make_subject(PhantomParams(arms=False), ScanParams(
+        contrast="ct", shape=(96, 64, 56), spacing_mm=(4.0, 4.0, 4.0), region="pelvis", seed=3))
+    body = subject.labels.data > 0
+    names = ["gluteus_maximus_left", "gluteus_maximus_right", "gluteus_medius_left",
+             "gluteus_medius_right"]
+    truth = phantom_reference(structures=names, step_mm=4.0)
+    off = np.array([6.0, -5.0, 3.0])
+    moved = type(truth)(truth.name, truth.skin, tuple(type(s)(
+        s.name, s.tissue_class, s.mesh.with_points(s.mesh.points_ras_mm + off), side=s.side,
+        mirror=s.mirror, axial=s.axial, label=s.label) for s in truth.structures),
+        truth.sagittal_plane)
+    errors, records = {}, {}
+    for run, params in (("organs", RefineParams(method="organs", rescale_classes="organ")),
+                        ("default", RefineParams(method="organs"))):
+        refined, records[run] = refine_anatomy(moved, subject.image, body, "ct", params)
+        errors[run] = {n: float(np.linalg.norm(e)) for n, e in
+                       _centroid_errors(refined, truth).items()}
+    assert "muscle" in RESCALE_CLASSES["ct"] and not records["organs"].rescaled
+    assert all(e == pytest.approx(np.linalg.norm(off), abs=0.01)
+               for e in errors["organs"].values()), errors
+    assert set(records["default"].rescaled) == set(names), records["default"].rescaled
+    assert all(RESCALE["ct"][0] <= v["scale"] <= RESCALE["ct"][1]
+               for v in records["default"].rescaled.values())
+    assert all(e < 0.5 * np.linalg.norm(off) for e in errors["default"].values()), errors
+
+
 @pytest.mark.parametrize("bad", [dict(method="demons"), dict(mesh_mm=0), dict(samples=1.5),
                                  dict(search_mm=-1.0), dict(search_mm="far"),
                                  dict(intensities="guess"), dict(min_jacobian=1.0),
                                  dict(scale_range=(1.1, 1.2)), dict(scale_range=(0, 1.1)),
                                  dict(rescale=(1.1, 1.4)), dict(rescale="big"),
-                                 dict(rescale=(0.9,))])
+                                 dict(rescale=(0.9,)), dict(rescale_classes="bone"),
+                                 dict(rescale_classes=())])
 def test_bad_parameters_are_refused(bad):
     with pytest.raises(ValueError):
         RefineParams(**bad)
