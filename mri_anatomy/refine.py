@@ -545,7 +545,7 @@ def _refine_organs(anatomy, scan, body, data, params, t0, held=frozenset()):
         rescaled = _rescale_organs(anatomy, wanted, moves, masks, scan, body, data, edges,
                                    params, why)
         if "muscle" in params.rescale_classes:
-            # the muscles the scan covers, after the organs, none of those moved again
+            # then the muscles the scan covers; the organs stay where their rescale left them
             muscles = [s for s in anatomy.structures if s.tissue_class == "muscle"
                        and s.name not in held and _overlaps(s.mesh, scan)]
             for m in muscles:
@@ -579,14 +579,14 @@ def _overlaps(mesh, scan: Volume) -> bool:
 
 
 def _rescale_organs(anatomy, names, moves, masks, scan, body, data, edges, params, why):
-    """Each organ of ``names``, where its registration left it (``moves``: name -> 4 x 4
-    map from ``anatomy``), scaled about its centroid and translated where the search's score
-    (:func:`_organ_score`) prefers (:func:`_rescale`: the scales of ``params.rescale`` every
-    0.05, translations up to 10 mm), unless that moves it into the other organs (the share
-    of its voxels inside them grows by more than ``params.max_overlap``; ``why`` records the
-    refusal). ``moves`` and ``masks`` are updated.
+    """Each structure of ``names`` (organs, or muscles), where its registration left it
+    (``moves``: name -> 4 x 4 map from ``anatomy``), scaled about its centroid and translated
+    where the search's score (:func:`_organ_score`) prefers (:func:`_rescale`: the scales of
+    ``params.rescale`` every 0.05, translations up to 10 mm), unless that moves it into the
+    others of ``masks`` (the share of its voxels inside them grows by more than
+    ``params.max_overlap``; ``why`` records the refusal). ``moves`` and ``masks`` are updated.
 
-    Returns name -> {"scale", "shift_mm", "score_gain"} of the organs rescaled."""
+    Returns name -> {"scale", "shift_mm", "score_gain"} of the structures rescaled."""
     from .mesh_ops import voxelize
 
     lo, hi = params.rescale
