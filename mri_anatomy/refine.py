@@ -546,8 +546,9 @@ def _refine_organs(anatomy, scan, body, data, params, t0, held=frozenset()):
                                    params, why)
         if "muscle" in params.rescale_classes:
             # then the muscles the scan covers; the organs stay where their rescale left them
+            box = _world_box(scan)
             muscles = [s for s in anatomy.structures if s.tissue_class == "muscle"
-                       and s.name not in held and _overlaps(s.mesh, scan)]
+                       and s.name not in held and _meets(s.mesh.bounds_ras_mm, box)]
             for m in muscles:
                 masks[m.name] = voxelize(m.mesh, affine, body.shape, centres=True) & body
             names = [m.name for m in muscles if masks[m.name].sum() >= 200]
@@ -569,13 +570,17 @@ def _refine_organs(anatomy, scan, body, data, params, t0, held=frozenset()):
                                seconds=time.perf_counter() - t0)
 
 
-def _overlaps(mesh, scan: Volume) -> bool:
-    """Whether the box of ``mesh`` meets the box of the scan's grid (RAS mm)."""
-    shape = np.asarray(scan.shape[:3])
-    corners = np.array(np.meshgrid(*[(0, n - 1) for n in shape], indexing="ij")).reshape(3, -1).T
+def _world_box(scan: Volume) -> NDArray[np.float64]:
+    """The box (2, 3: lowest and highest corner, RAS mm) of the scan's voxel centres."""
+    n = np.asarray(scan.shape[:3]) - 1
+    corners = np.array(np.meshgrid(*[(0, k) for k in n], indexing="ij")).reshape(3, -1).T
     world = corners @ np.asarray(scan.affine, float)[:3, :3].T + np.asarray(scan.affine)[:3, 3]
-    pts = mesh.points_ras_mm
-    return bool(np.all(pts.min(0) <= world.max(0)) and np.all(pts.max(0) >= world.min(0)))
+    return np.stack([world.min(0), world.max(0)])
+
+
+def _meets(a, b) -> bool:
+    """Whether two boxes (2, 3 arrays: lowest and highest corner) meet."""
+    return bool(np.all(a[0] <= b[1]) and np.all(a[1] >= b[0]))
 
 
 def _rescale_organs(anatomy, names, moves, masks, scan, body, data, edges, params, why):
