@@ -39,7 +39,8 @@ from scipy.spatial import cKDTree
 from ._cache import load_arrays, store_arrays
 from .affines import fit_similarity
 from .errors import InputError
-from .mesh_ops import closest_points, mask_surface, vertex_components, voxelize
+from .mesh_ops import (closest_points, is_closed, kd_workers, mask_surface, vertex_components,
+                       voxelize)
 from .surface import Surface
 from .volume import LabelVolume
 
@@ -275,13 +276,10 @@ def _outer(mesh: Surface, *, step_mm: float = 1.5, stored: bool = False) -> NDAr
 
     x = mesh.points_ras_mm
     f = np.asarray(mesh.faces)
-    if len(f):
-        # one closed piece (every vertex in it), every edge between two triangles: no wall
-        # inside, all outside
-        edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-        _, counts = np.unique(edges, axis=0, return_counts=True)
-        if (counts == 2).all() and not vertex_components(mesh).any():
-            return np.ones(len(x), bool)
+    # one closed piece (every vertex in it), every edge between two triangles: no wall inside,
+    # all outside
+    if is_closed(mesh) and not vertex_components(mesh).any():
+        return np.ones(len(x), bool)
     key = None
     if stored:
         digest = hashlib.sha256(np.ascontiguousarray(x, np.float64).tobytes())
@@ -317,7 +315,7 @@ def _adjacency(mesh: Surface, use: NDArray, *, k: int = 6):
     k = int(min(k, n - 1))
     if k >= 1:
         _, j = cKDTree(mesh.points_ras_mm[use]).query(mesh.points_ras_mm[use], k=k + 1,
-                                                      workers=-1)
+                                                      workers=kd_workers(n))
         rows.append(np.repeat(np.arange(n), k))
         cols.append(j[:, 1:].ravel())
     r, c = np.concatenate(rows), np.concatenate(cols)
@@ -341,10 +339,11 @@ class _Pairs:
     def __call__(self, y: NDArray, gate: float, use: NDArray):
         """Pairs of the vertices ``use`` (indices) only."""
         inside = use[self.target.inside_grid(y[use])]
-        d_fwd, j = self.tree.query(y[inside], workers=-1)
+        d_fwd, j = self.tree.query(y[inside], workers=kd_workers(len(inside)))
         keep = d_fwd <= gate
         fwd_v, fwd_p = inside[keep], self.points[j[keep]]
-        d_back, i = cKDTree(y[use]).query(self.points, workers=-1)
+        d_back, i = cKDTree(y[use]).query(self.points,
+                                          workers=kd_workers(len(self.points)))
         keep = d_back <= gate
         back_v, back_p = use[i[keep]], self.points[keep]
         return fwd_v, fwd_p, back_v, back_p, d_fwd, d_back
@@ -466,7 +465,7 @@ def _idw(points: NDArray, values: NDArray, queries: NDArray, *, k: int = 8) -> N
     """``values`` at ``points`` carried to ``queries`` by inverse-square-distance weights of
     the ``k`` nearest."""
     k = int(min(k, len(points)))
-    d, i = cKDTree(points).query(queries, k=k, workers=-1)
+    d, i = cKDTree(points).query(queries, k=k, workers=kd_workers(len(queries)))
     d, i = d.reshape(len(queries), k), i.reshape(len(queries), k)
     w = 1.0 / np.maximum(d, 1e-3) ** 2
     w /= w.sum(axis=1, keepdims=True)

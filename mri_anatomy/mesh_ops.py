@@ -19,7 +19,20 @@ from .surface import Surface
 from .volume import Volume
 
 __all__ = ["ClosestPoints", "boundary_edges", "boundary_vertices", "closest_points", "is_closed",
-           "mask_surface", "skin_surface", "voxelize", "weld", "winding_inside", "winding_numbers"]
+           "kd_workers", "mask_surface", "skin_surface", "voxelize", "weld", "winding_inside",
+           "winding_numbers"]
+
+#: below this many queries a k-d tree answers in the calling thread: starting the threads of
+#: ``workers=-1`` costs about 0.3 ms a query, more than a thousand points take (measured on
+#: 2 cores; break-even near 3000 points)
+_KD_THREADED = 4096
+
+
+def kd_workers(n_queries: int) -> int:
+    """The ``workers`` to give :meth:`scipy.spatial.cKDTree.query` for ``n_queries`` points:
+    every core for many, the calling thread for few (a mesh's ICP asks for a few thousand
+    hundreds of times). The answers are the same either way."""
+    return -1 if n_queries >= _KD_THREADED else 1
 
 
 def mask_surface(mask: Volume | NDArray, affine: NDArray | None = None, *,
@@ -239,7 +252,7 @@ def closest_points(surface: Surface, queries: NDArray, *, k: int = 12,
     out_b = np.empty((len(q), 3))
     for start in range(0, len(q), chunk):
         sl = slice(start, start + chunk)
-        _, cand = tree.query(q[sl], k=k, workers=-1)
+        _, cand = tree.query(q[sl], k=k, workers=kd_workers(len(q[sl])))
         cand = cand.reshape(len(q[sl]), k)
         p, b = _point_triangle(q[sl, None, :], tri[cand])
         d2 = np.einsum("nkc,nkc->nk", p - q[sl, None, :], p - q[sl, None, :])

@@ -795,25 +795,88 @@ def _organ_score(mesh, scan, body, data, edges, margin, samples=10_000):
         idx = idx[np.random.default_rng(0).choice(len(idx), samples, replace=False)]
     points = idx * step + lo
     inside = own[tuple(idx.T)].astype(np.int64)
-    to_ijk = np.linalg.inv(np.asarray(scan.affine, float))
-    bounds = np.asarray(data.shape) - 1
     enough = inside.sum() >= 20
+    to_ijk = np.linalg.inv(np.asarray(scan.affine, float))
     centre = pts.mean(0)
+    # the samples as voxel indices, relative to the centroid's: scaled and moved by
+    # ``s * rel + at(t)``, one array per axis
+    rel = np.ascontiguousarray(((points - centre) @ to_ijk[:3, :3].T).T)
+    origin = centre @ to_ijk[:3, :3].T + to_ijk[:3, 3]
+    lookup = _Lookup(data, body)
 
     def score(t, s=1.0):
         if not enough:
             return -np.inf
-        at = points if s == 1.0 else centre + s * (points - centre)
-        ijk = (at + t) @ to_ijk[:3, :3].T + to_ijk[:3, 3]
-        r = np.rint(ijk).astype(np.int64)
-        ok = np.all((r >= 0) & (r <= bounds), axis=1)
-        ok[ok] = body[tuple(r[ok].T)]
-        if ok.sum() < 0.5 * len(points) or inside[ok].sum() < 0.3 * inside.sum():
+        ijk = s * rel + (origin + to_ijk[:3, :3] @ np.asarray(t, float))[:, None]
+        ok = lookup.in_body(ijk)
+        if ok.sum() < 0.5 * len(inside) or inside[ok].sum() < 0.3 * inside.sum():
             return -np.inf
-        values = ndimage.map_coordinates(data, ijk[ok].T, order=1)
-        return _nmi(np.searchsorted(edges, values), inside[ok], len(edges) + 1, 2)
+        values = lookup.linear(ijk)[ok].astype(np.float64)
+        # the bin: how many edges lie below (np.searchsorted's, twice as fast on 23 edges)
+        bins = np.count_nonzero(values[None, :] > edges[:, None], axis=0)
+        return _nmi(bins, inside[ok], len(edges) + 1, 2)
 
     return score
+
+
+class _Lookup:
+    """A scan's intensities (``data``) and body mask (``body``, on its grid) read at voxel
+    indices (3, N arrays, fractional), as the search's score reads them ten thousand points at
+    a time: by flat indices into the arrays, a few times faster than fancy indexing and
+    :func:`scipy.ndimage.map_coordinates` (whose values, order 1 and mode ``constant``,
+    :meth:`linear` gives to the bit)."""
+
+    def __init__(self, data: NDArray, body: NDArray[np.bool_]):
+        self.data, self.strides = _flat(data)
+        self.body, strides = _flat(body)
+        if not np.array_equal(strides, self.strides):          # one index for both
+            self.body = np.ascontiguousarray(body).ravel()
+            self.data = np.ascontiguousarray(data).ravel()
+            self.strides = _flat(self.data.reshape(data.shape))[1]
+        self.last = [int(n) - 1 for n in data.shape[:3]]
+        self.strides = [int(v) for v in self.strides]
+
+    def in_body(self, ijk: NDArray) -> NDArray[np.bool_]:
+        """Whether each point's nearest voxel is on the grid and in the body."""
+        r = np.rint(ijk).astype(np.int64)
+        ok = np.ones(ijk.shape[1], bool)
+        flat = np.zeros(ijk.shape[1], np.int64)
+        for k, (last, stride) in enumerate(zip(self.last, self.strides)):
+            ok &= (r[k] >= 0) & (r[k] <= last)
+            flat += np.clip(r[k], 0, last) * stride
+        return ok & self.body[flat]
+
+    def linear(self, ijk: NDArray) -> NDArray[np.float32]:
+        """Trilinear interpolation of ``data`` at each point, 0 where a point is off the grid
+        (between the last voxel's centre and its face, too)."""
+        on = np.ones(ijk.shape[1], bool)
+        for k, last in enumerate(self.last):
+            on &= (ijk[k] >= 0) & (ijk[k] <= last)
+        corners, weights = [], []                 # per axis: the two voxels, and their weights
+        for k, (last, stride) in enumerate(zip(self.last, self.strides)):
+            x = np.where(on, ijk[k], 0.0)
+            f = np.floor(x)
+            w = x - f
+            low = f.astype(np.int64)
+            corners.append((low * stride, np.minimum(low + 1, last) * stride))
+            weights.append((1 - w, w))
+        out = np.zeros(ijk.shape[1])
+        for a in (0, 1):
+            for b in (0, 1):
+                ab = corners[0][a] + corners[1][b]
+                wab = weights[0][a] * weights[1][b]
+                for c in (0, 1):
+                    out += wab * weights[2][c] * self.data[ab + corners[2][c]]
+        out[~on] = 0.0
+        return out.astype(np.float32)
+
+
+def _flat(a: NDArray) -> tuple[NDArray, NDArray[np.int64]]:
+    """``a`` as one dimension in its memory's order (a view where ``a`` is C or Fortran
+    contiguous, as a scan's array is, else a copy), and each axis's stride in elements."""
+    if not (a.flags.c_contiguous or a.flags.f_contiguous):
+        a = np.ascontiguousarray(a)
+    return a.ravel(order="K"), np.asarray(a.strides, np.int64) // a.itemsize
 
 
 def _search(score, reach: float, start=None,

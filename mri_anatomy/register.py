@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from .affines import apply_affine, fit_similarity
-from .mesh_ops import boundary_vertices, closest_points
+from .mesh_ops import boundary_vertices, closest_points, kd_workers
 from .surface import Surface
 
 __all__ = ["Correspondence", "RegisterParams", "SkinDeformation", "SkinRegistration",
@@ -180,7 +180,7 @@ class SkinDeformation:
     def _weights(self, y: NDArray, k: int = 24) -> tuple[NDArray, NDArray]:
         tree = cKDTree(self.centres)
         k = min(k, len(self.centres))
-        d, idx = tree.query(y, k=k, workers=-1)
+        d, idx = tree.query(y, k=k, workers=kd_workers(len(y)))
         d, idx = d.reshape(len(y), k), idx.reshape(len(y), k)
         w = np.clip(1.0 - (d / self.radius) ** 2, 0.0, None) ** 2
         none = w.sum(1) <= 0
@@ -309,7 +309,7 @@ class _Subject:
 def _pairs(subject: _Subject, p: NDArray, n: NDArray, params: RegisterParams, gate: float):
     """Point-to-plane correspondences both ways for current control points ``p`` with
     normals ``n``: (control index, target position, weight), and the forward distances."""
-    d, j = subject.tree.query(p, distance_upper_bound=gate, workers=-1)
+    d, j = subject.tree.query(p, distance_upper_bound=gate, workers=kd_workers(len(p)))
     found = np.isfinite(d)
     j = np.where(found, j, 0)
     s, ns = subject.points[j], subject.normals[j]
@@ -321,7 +321,7 @@ def _pairs(subject: _Subject, p: NDArray, n: NDArray, params: RegisterParams, ga
     q = subject.points[subject.samples]
     nq = subject.normals[subject.samples]
     tree = cKDTree(p)
-    d2, i2 = tree.query(q, distance_upper_bound=gate, workers=-1)
+    d2, i2 = tree.query(q, distance_upper_bound=gate, workers=kd_workers(len(q)))
     ok2 = np.isfinite(d2)
     i2 = np.where(ok2, i2, 0)
     ok2 &= np.einsum("nc,nc->n", n[i2], nq) > params.normal_cos
@@ -427,7 +427,7 @@ def _search(r: NDArray, s: NDArray, up: NDArray, params: RegisterParams) -> NDAr
                 off = rs[band].mean(0) - s_sub.mean(0)
                 off -= (off @ up) * up
                 shift = off + dz * up
-                d, _ = tree.query(s_sub + shift, workers=-1)
+                d, _ = tree.query(s_sub + shift, workers=kd_workers(len(s_sub)))
                 score = np.mean(np.sort(d)[: int(0.9 * len(d))])
                 if score < best[0]:
                     best = (score, (scale, dz, shift))
@@ -571,7 +571,7 @@ def register_skin(reference, subject: Surface, params: RegisterParams | None = N
     for radius in params.radii_mm:
         centres = y0[_grid_subsample(y0, radius / 2.0)]
         k = min(24, len(centres))
-        d, member = cKDTree(centres).query(y0, k=k, workers=-1)
+        d, member = cKDTree(centres).query(y0, k=k, workers=kd_workers(len(y0)))
         d, member = d.reshape(len(y0), k), member.reshape(len(y0), k)
         member_w = np.clip(1.0 - (d / radius) ** 2, 0.0, None) ** 2
         blend_w = member_w.copy()

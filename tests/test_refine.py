@@ -295,3 +295,29 @@ def test_muscles_are_rescaled_on_ct_by_default():
 def test_bad_parameters_are_refused(bad):
     with pytest.raises(ValueError):
         RefineParams(**bad)
+
+
+@pytest.mark.parametrize("order", ["C", "F"])
+def test_the_search_reads_the_scan_as_scipy_interpolates_it(order):
+    """The search's score reads the scan through flat indices (:class:`refine._Lookup`, a few
+    times faster than fancy indexing and ``map_coordinates``): the same values to the bit,
+    on a Fortran-ordered array (as nibabel gives) as on a C one, at the grid's faces and
+    beyond them, and the same nearest voxels in the body."""
+    from scipy import ndimage
+
+    from mri_anatomy.refine import _Lookup
+
+    rng = np.random.default_rng(7)
+    data = np.asarray(rng.normal(size=(13, 17, 11)).astype(np.float32), order=order)
+    body = np.asarray(rng.random(data.shape) < 0.6, order=order)
+    ijk = rng.uniform(-1.0, 1.0, (3, 5000)) + rng.uniform(0, 1, (3, 5000)) * \
+        (np.asarray(data.shape)[:, None] - 1)
+    ijk[:, :6] = [[0, 12, 12.5, -0.5, 0.2, 12.0], [0, 16, 3, 3, 16.4, 16.0], [0, 10, 5, 5, 5, 10]]
+    lookup = _Lookup(data, body)
+    assert np.array_equal(lookup.linear(ijk), ndimage.map_coordinates(data, ijk, order=1))
+    r = np.rint(ijk).astype(int)
+    on = np.all((r >= 0) & (r < np.asarray(data.shape)[:, None]), axis=0)
+    expected = np.zeros(ijk.shape[1], bool)
+    expected[on] = body[tuple(r[:, on])]
+    assert np.array_equal(lookup.in_body(ijk), expected)
+    assert lookup.in_body(ijk).any() and not lookup.in_body(ijk).all()
