@@ -270,8 +270,6 @@ def _outer(mesh: Surface, *, step_mm: float = 1.5, stored: bool = False) -> NDAr
     (BodyParts3D's liver is its segments), not the walls inside. With ``stored``, kept in
     the disk cache by the mesh's geometry (a reference's own mesh: the same in every run,
     0.3-3 s of winding numbers each for BodyParts3D's bones)."""
-    from scipy import ndimage
-
     from .transfer import Grid
 
     x = mesh.points_ras_mm
@@ -290,13 +288,34 @@ def _outer(mesh: Surface, *, step_mm: float = 1.5, stored: bool = False) -> NDAr
             return hit["outer"].astype(bool)
     grid = Grid.around(x, step_mm, 3 * step_mm)
     solid = voxelize(mesh, grid.affine, grid.shape)
-    depth = ndimage.distance_transform_edt(solid, sampling=step_mm)
     ijk = np.clip(grid.ijk(x), 0, np.asarray(grid.shape) - 1)
-    outer = depth[tuple(ijk.T)] <= 2.0 * step_mm
+    outer = _near_outside(solid, ijk, 2.0 * step_mm, step_mm)
     outer = outer if outer.sum() >= 4 else np.ones(len(x), bool)
     if key is not None:
         store_arrays("constraint_outer", key, {"outer": outer})
     return outer
+
+
+def _near_outside(solid: NDArray[np.bool_], ijk: NDArray, reach_mm: float, step_mm: float
+                  ) -> NDArray[np.bool_]:
+    """Whether each voxel ``ijk`` (N, 3) of ``solid`` (a grid of ``step_mm`` cubes) lies
+    within ``reach_mm`` of a voxel outside it: ``distance_transform_edt(solid,
+    sampling=step_mm)[ijk] <= reach_mm``, the same to the bit (the same offsets, their
+    lengths computed as the transform computes them), read at those voxels only: the whole
+    transform of a skeleton's box takes seconds."""
+    r = int(np.ceil(reach_mm / step_mm))
+    d = np.arange(-r, r + 1)
+    offsets = np.stack(np.meshgrid(d, d, d, indexing="ij"), -1).reshape(-1, 3)
+    length = np.sqrt(((offsets.astype(np.float64) * step_mm) ** 2).sum(axis=1))
+    offsets = offsets[length <= reach_mm]
+    ijk = np.asarray(ijk, np.int64)
+    near = ~solid[tuple(ijk.T)]
+    shape = np.asarray(solid.shape)
+    for o in offsets:
+        at = ijk + o
+        ok = np.all((at >= 0) & (at < shape), axis=1) & ~near
+        near[ok] = ~solid[tuple(at[ok].T)]
+    return near
 
 
 def _adjacency(mesh: Surface, use: NDArray, *, k: int = 6):

@@ -236,3 +236,21 @@ def test_the_overlap_share_is_counted_alike_for_disjoint_and_overlapping_labels(
         shares = {c: d["cube"] for c, d in report["by_constraint"].items()}
         assert shares == pytest.approx({"half": 0.5, "quarter": share}, abs=0.02), shares
         assert report["max_share"] == pytest.approx(0.5, abs=0.02)
+
+
+@pytest.mark.parametrize("step, reach", [(1.5, 3.0), (1.0, 2.0), (0.7, 1.4), (2.0, 3.3)])
+def test_the_outside_is_found_as_the_distance_transform_finds_it(step, reach):
+    """Which vertices lie near a solid's outside is read at the vertices' voxels alone
+    (constraints._near_outside), not from the distance transform of the whole box (seconds
+    for a skeleton's): the same answer at every voxel, at the grid's faces too."""
+    from scipy import ndimage
+
+    from mri_anatomy.constraints import _near_outside
+
+    rng = np.random.default_rng(11)
+    solid = ndimage.gaussian_filter(rng.random((40, 34, 28)), 2) > 0.5
+    solid[:, :, :3] = True                       # a solid that meets the grid's faces
+    ijk = np.argwhere(np.ones(solid.shape, bool))
+    expected = ndimage.distance_transform_edt(solid, sampling=step)[tuple(ijk.T)] <= reach
+    assert 0.05 < expected.mean() < 0.95
+    assert np.array_equal(_near_outside(solid, ijk, reach, step), expected)
