@@ -37,6 +37,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from ._cache import load_arrays, store_arrays
+from ._parallel import thread_imap
 from .affines import fit_similarity
 from .errors import InputError
 from .mesh_ops import (closest_points, is_closed, kd_workers, mask_surface, vertex_components,
@@ -511,10 +512,10 @@ def overlap_report(structures, targets: Mapping[str, ConstraintTarget], *,
         for i, name in enumerate(names, 1):
             index[held[name]] = i
         disjoint = int(np.count_nonzero(index)) == sum(int(m.sum()) for m in held.values())
-        for s in structures:
-            if s.name in targets:
-                continue
-            inside = np.flatnonzero(voxelize(s.mesh, affine, shape, centres=True))
+        others = [s for s in structures if s.name not in targets]
+        voxels = thread_imap(
+            lambda s: np.flatnonzero(voxelize(s.mesh, affine, shape, centres=True)), others)
+        for s, inside in zip(others, voxels):
             if not inside.size:
                 continue
             total = max(float(inside.size), abs(s.mesh.volume_mm3()) / voxel_mm3)
@@ -687,23 +688,31 @@ def _partition(bone: NDArray[np.bool_], affine: NDArray, starts: Mapping[str, Su
     names = list(starts)
     inv = np.linalg.inv(affine)
     order = sorted(range(len(names)), key=lambda n: first is not None and names[n] not in first)
-    claimed = None
-    for n in order:
-        name = names[n]
-        if claimed is None and first is not None and name not in first:
-            claimed = owner >= 0                   # what the first ones took is theirs
-        ijk = starts[name].points_ras_mm @ inv[:3, :3].T + inv[:3, 3]
+
+    def distance(n):
+        """The box around bone ``n`` and each voxel's distance to it there; None beyond the
+        grid."""
+        ijk = starts[names[n]].points_ras_mm @ inv[:3, :3].T + inv[:3, 3]
         lo = np.maximum(np.floor(ijk.min(0)).astype(int) - pad, 0)
         hi = np.minimum(np.ceil(ijk.max(0)).astype(int) + pad + 1, shape)
         if np.any(hi <= lo):
-            continue                                    # beyond the grid
-        box = tuple(slice(a, b) for a, b in zip(lo, hi))
+            return None
         corner = np.eye(4)
         corner[:3, 3] = lo
-        inside = voxelize(starts[name], affine @ corner, tuple(int(v) for v in hi - lo))
+        inside = voxelize(starts[names[n]], affine @ corner, tuple(int(v) for v in hi - lo))
         if not inside.any():
+            return None
+        return (tuple(slice(a, b) for a, b in zip(lo, hi)),
+                ndimage.distance_transform_edt(~inside, sampling=spacing).astype(np.float32))
+
+    claimed = None
+    # each bone's distances on every core; shared out one bone after another, in order
+    for n, got in zip(order, thread_imap(distance, order)):
+        if claimed is None and first is not None and names[n] not in first:
+            claimed = owner >= 0                   # what the first ones took is theirs
+        if got is None:
             continue
-        d = ndimage.distance_transform_edt(~inside, sampling=spacing).astype(np.float32)
+        box, d = got
         closer = (d < nearest[box]) & (d <= reach) & bone[box]
         if claimed is not None:
             closer &= ~claimed[box]

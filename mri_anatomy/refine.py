@@ -123,6 +123,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
+from ._parallel import thread_map
 from .anatomy import ReferenceAnatomy, Structure
 from .placement import _intensity_bins, _nmi
 from .volume import Volume
@@ -512,8 +513,9 @@ def _refine_organs(anatomy, scan, body, data, params, t0, held=frozenset()):
 
     affine = np.asarray(scan.affine, float)
     # each organ's voxels where it is now (name -> mask), kept up to date as organs move
-    masks = {s.name: voxelize(s.mesh, affine, body.shape, centres=True) & body
-             for s in anatomy.structures if s.tissue_class == "organ"}
+    organs = [s for s in anatomy.structures if s.tissue_class == "organ"]
+    masks = dict(zip([s.name for s in organs], thread_map(
+        lambda s: voxelize(s.mesh, affine, body.shape, centres=True) & body, organs)))
     wanted = [s.name for s in anatomy.structures if s.name in masks and s.name not in held
               and s.name not in params.hollow and masks[s.name].sum() >= 200]
     searched, taken_from, scores, edges = {}, {}, {}, None
@@ -549,8 +551,8 @@ def _refine_organs(anatomy, scan, body, data, params, t0, held=frozenset()):
             box = _world_box(scan)
             muscles = [s for s in anatomy.structures if s.tissue_class == "muscle"
                        and s.name not in held and _meets(s.mesh.bounds_ras_mm, box)]
-            for m in muscles:
-                masks[m.name] = voxelize(m.mesh, affine, body.shape, centres=True) & body
+            masks.update(zip([m.name for m in muscles], thread_map(
+                lambda m: voxelize(m.mesh, affine, body.shape, centres=True) & body, muscles)))
             names = [m.name for m in muscles if masks[m.name].sum() >= 200]
             moves.update({n: np.eye(4) for n in names})
             rescaled.update(_rescale_organs(anatomy, names, moves, masks, scan, body, data,

@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
+from ._parallel import thread_imap, thread_map
 from .affines import fit_affine, fit_similarity
 from .anatomy import Plane, ReferenceAnatomy, Structure
 from .constraints import (
@@ -927,12 +928,19 @@ def transfer(reference: ReferenceAnatomy, registration, fatmap, params: Transfer
         found_starts = {}
     if constraints:
         t0 = time.perf_counter()
-        for name, target in constraints.items():
-            mesh = reference.structure(name).mesh
-            own = bones[name].apply(mesh.points_ras_mm) if name in bones \
-                else first.field.warp(mesh.points_ras_mm)
-            start = found_starts.get(name, own)
-            fit = fit_constraint(mesh, start, target, constraint_params)
+        owns = {}
+        for name in constraints:
+            x = reference.structure(name).mesh.points_ras_mm
+            owns[name] = bones[name].apply(x) if name in bones else first.field.warp(x)
+
+        def fitted(name):
+            return fit_constraint(reference.structure(name).mesh,
+                                  found_starts.get(name, owns[name]), constraints[name],
+                                  constraint_params)
+
+        # each structure's fit is its own: on every core
+        for name, fit in zip(constraints, thread_map(fitted, constraints)):
+            own = owns[name]
             if fit.residual_mm > (constraint_params or ConstraintParams()).max_residual_mm:
                 refused[name] = (f"fit residual {fit.residual_mm:.1f} mm (coverage "
                                  f"{fit.coverage:.0%}): not held")
@@ -996,11 +1004,11 @@ def anatomy_labels(structures, affine, shape) -> LabelVolume:
     names = {0: "background"}
     used = {int(s.label) for s in structures if s.label}
     next_id = max(used, default=0) + 1
-    for s in order:
+    insides = thread_imap(lambda s: voxelize(s.mesh, affine, shape, centres=True), order)
+    for s, inside in zip(order, insides):
         sid = int(s.label) if s.label else next_id
         if not s.label:
             next_id += 1
-        inside = voxelize(s.mesh, affine, shape, centres=True)
         if inside.any():
             data[inside] = sid
             names[sid] = s.name
