@@ -41,7 +41,7 @@ from ._parallel import thread_imap
 from .affines import fit_similarity
 from .errors import InputError
 from .mesh_ops import (closest_points, is_closed, kd_workers, mask_surface, vertex_components,
-                       voxelize)
+                       voxelize, voxelize_at)
 from .surface import Surface
 from .volume import LabelVolume
 
@@ -288,9 +288,17 @@ def _outer(mesh: Surface, *, step_mm: float = 1.5, stored: bool = False) -> NDAr
         if hit is not None and hit.get("outer", np.zeros(0)).shape == (len(x),):
             return hit["outer"].astype(bool)
     grid = Grid.around(x, step_mm, 3 * step_mm)
-    solid = voxelize(mesh, grid.affine, grid.shape)
     ijk = np.clip(grid.ijk(x), 0, np.asarray(grid.shape) - 1)
-    outer = _near_outside(solid, ijk, 2.0 * step_mm, step_mm)
+    # the solid where the answer reads it alone: each vertex's voxel and those within reach
+    # of it (voxelize's voxels there, to the bit; a skeleton's band, not its whole box)
+    reach = 2.0 * step_mm
+    band = np.unique(np.concatenate([
+        np.ravel_multi_index(tuple((ijk + o).T), grid.shape, mode="clip")
+        for o in _ball(reach, step_mm)]))
+    solid = np.zeros(grid.shape, bool)
+    solid.flat[band] = voxelize_at(mesh, grid.affine, grid.shape,
+                                   np.column_stack(np.unravel_index(band, grid.shape)))
+    outer = _near_outside(solid, ijk, reach, step_mm)
     outer = outer if outer.sum() >= 4 else np.ones(len(x), bool)
     if key is not None:
         store_arrays("constraint_outer", key, {"outer": outer})
@@ -304,19 +312,25 @@ def _near_outside(solid: NDArray[np.bool_], ijk: NDArray, reach_mm: float, step_
     sampling=step_mm)[ijk] <= reach_mm``, the same to the bit (the same offsets, their
     lengths computed as the transform computes them), read at those voxels only: the whole
     transform of a skeleton's box takes seconds."""
-    r = int(np.ceil(reach_mm / step_mm))
-    d = np.arange(-r, r + 1)
-    offsets = np.stack(np.meshgrid(d, d, d, indexing="ij"), -1).reshape(-1, 3)
-    length = np.sqrt(((offsets.astype(np.float64) * step_mm) ** 2).sum(axis=1))
-    offsets = offsets[length <= reach_mm]
     ijk = np.asarray(ijk, np.int64)
     near = ~solid[tuple(ijk.T)]
     shape = np.asarray(solid.shape)
-    for o in offsets:
+    for o in _ball(reach_mm, step_mm):
         at = ijk + o
         ok = np.all((at >= 0) & (at < shape), axis=1) & ~near
         near[ok] = ~solid[tuple(at[ok].T)]
     return near
+
+
+def _ball(reach_mm: float, step_mm: float) -> NDArray[np.int64]:
+    """The voxel offsets (K, 3) within ``reach_mm`` of a voxel on a grid of ``step_mm``
+    cubes, their lengths computed as :func:`scipy.ndimage.distance_transform_edt` computes
+    its distances."""
+    r = int(np.ceil(reach_mm / step_mm))
+    d = np.arange(-r, r + 1)
+    offsets = np.stack(np.meshgrid(d, d, d, indexing="ij"), -1).reshape(-1, 3)
+    length = np.sqrt(((offsets.astype(np.float64) * step_mm) ** 2).sum(axis=1))
+    return offsets[length <= reach_mm]
 
 
 def _adjacency(mesh: Surface, use: NDArray, *, k: int = 6):
@@ -424,7 +438,7 @@ def fit_constraint(reference_mesh: Surface, start: NDArray, target: ConstraintTa
         med = np.median(np.concatenate([d_fwd, d_back])) if len(d_fwd) + len(d_back) else gate
         gate = float(np.clip(3.0 * med, 5.0, params.max_distance_mm))
     y = x @ m[:3, :3].T + m[:3, 3]
-    rigid = pairs.residual(reference_mesh.with_points(y), outer)
+    rigid = residual = pairs.residual(reference_mesh.with_points(y), outer)
     if params.nonrigid:
         fitted = _nonrigid(reference_mesh, y, outer, pairs, params, gate)
         rest = np.setdiff1d(np.arange(len(x)), outer)
@@ -433,11 +447,11 @@ def fit_constraint(reference_mesh: Surface, start: NDArray, target: ConstraintTa
         if len(rest):                       # the walls inside follow the outside
             moved[rest] += _idw(y[outer], fitted - y[outer], y[rest])
         y = moved
+        residual = pairs.residual(reference_mesh.with_points(y), outer)
     scale = float(np.cbrt(abs(np.linalg.det(m[:3, :3]))))
     coverage = float(target.inside_grid(y, margin_voxels=0.0).mean())
-    return ConstraintFit(target.name, y, m, pairs.residual(reference_mesh.with_points(y), outer),
-                         rigid, coverage, scale, target.label_ids, time.perf_counter() - t0,
-                         target.origin)
+    return ConstraintFit(target.name, y, m, residual, rigid, coverage, scale, target.label_ids,
+                         time.perf_counter() - t0, target.origin)
 
 
 def _nonrigid(mesh: Surface, y_all: NDArray, use: NDArray, pairs: _Pairs,

@@ -19,8 +19,8 @@ from .surface import Surface
 from .volume import Volume
 
 __all__ = ["ClosestPoints", "boundary_edges", "boundary_vertices", "closest_points", "is_closed",
-           "kd_workers", "mask_surface", "skin_surface", "voxelize", "weld", "winding_inside",
-           "winding_numbers"]
+           "kd_workers", "mask_surface", "skin_surface", "voxelize", "voxelize_at", "weld",
+           "winding_inside", "winding_numbers"]
 
 #: below this many queries a k-d tree answers in the calling thread: starting the threads of
 #: ``workers=-1`` costs about 0.3 ms a query, more than a thousand points take (measured on
@@ -412,6 +412,29 @@ def voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int], *,
     return out
 
 
+def voxelize_at(surface: Surface, affine: NDArray, shape: tuple[int, int, int],
+                voxels: NDArray) -> NDArray[np.bool_]:
+    """What :func:`voxelize` (``by="winding"``, without ``centres``) gives at ``voxels``
+    (M, 3 indices on the grid), to the bit, computed there alone where the surface is not
+    one closed piece: a thin band around a skeleton's surface costs its band, not its whole
+    box. ``False`` off the grid."""
+    affine = np.asarray(affine, float)
+    shape = tuple(int(n) for n in shape)
+    voxels = np.asarray(voxels, np.int64).reshape(-1, 3)
+    ijk = _sample_voxels(surface, affine)
+    ok = np.all((ijk >= 0) & (ijk < shape), axis=1)
+    if not ok.any() or not len(voxels):
+        return np.zeros(len(voxels), bool)
+    if is_closed(surface) and vertex_components(surface).max() == 0:
+        whole = voxelize(surface, affine, shape)
+        on = np.all((voxels >= 0) & (voxels < shape), axis=1)
+        out = np.zeros(len(voxels), bool)
+        out[on] = whole[tuple(voxels[on].T)]
+        return out
+    return _soup_inside(surface, affine, shape, ijk[ok], ijk.min(0) - 2, ijk.max(0) + 3,
+                        False, at=voxels)
+
+
 def _pack(mask: NDArray[np.bool_]):
     """A mask as its bounding box and the box's bits."""
     nz = [np.flatnonzero(mask.any(axis=tuple(a for a in range(mask.ndim) if a != ax)))
@@ -500,14 +523,19 @@ def winding_numbers(surface: Surface, points: NDArray) -> NDArray[np.float64]:
 
 
 def winding_inside(surface: Surface, affine: NDArray, lo, hi, *,
-                   exact: NDArray[np.bool_] | None = None) -> NDArray[np.bool_]:
+                   exact: NDArray[np.bool_] | None = None,
+                   at: NDArray | None = None) -> NDArray[np.bool_]:
     """The voxels of the box ``lo:hi`` (voxel indices on the grid of ``affine``) whose centres
     ``surface`` winds around at least half a turn (:func:`winding_numbers`).
 
     The winding number is evaluated on a lattice of every few voxels (about 3 mm), and again
     exactly in each cell whose corners disagree and at the voxels of ``exact`` (a mask on the
     box: those the surface touches, where a part thinner than a cell, or a cavity, may hide
-    between the corners)."""
+    between the corners).
+
+    With ``at`` (M, 3 indices on the box), the answer at those voxels alone, the same as the
+    whole box's there, from the lattice's nodes at the corners of their cells only (a band
+    around a skeleton's surface, not its whole box)."""
     affine = np.asarray(affine, float)
     lo, hi = np.asarray(lo, int), np.asarray(hi, int)
     box = tuple(int(v) for v in hi - lo)
@@ -518,11 +546,14 @@ def winding_inside(surface: Surface, affine: NDArray, lo, hi, *,
     def inside(ijk):
         return winding_numbers(surface, (ijk + lo) @ affine[:3, :3].T + affine[:3, 3]) >= 0.5
 
+    if at is not None:
+        return _winding_inside_at(inside, nodes, box, np.asarray(at, np.int64), exact)
     lattice = np.stack(np.meshgrid(*nodes, indexing="ij"), -1).reshape(-1, 3)
-    at = inside(lattice).reshape([len(n) for n in nodes])
-    if min(at.shape) > 1:           # each cell: all of its corners in, or all out
-        a, b, c = (n - 1 for n in at.shape)
-        corners = [at[i:a + i, j:b + j, k:c + k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]
+    node_in = inside(lattice).reshape([len(n) for n in nodes])
+    if min(node_in.shape) > 1:      # each cell: all of its corners in, or all out
+        a, b, c = (n - 1 for n in node_in.shape)
+        corners = [node_in[i:a + i, j:b + j, k:c + k] for i in (0, 1) for j in (0, 1)
+                   for k in (0, 1)]
         all_in = np.logical_and.reduce(corners)
         any_in = np.logical_or.reduce(corners)
         cell = [np.clip(np.searchsorted(n, np.arange(b), side="right") - 1, 0, len(n) - 2)
@@ -539,13 +570,48 @@ def winding_inside(surface: Surface, affine: NDArray, lo, hi, *,
     return out
 
 
-def _soup_inside(surface, affine, shape, ijk, lo, hi, centres):
+def _winding_inside_at(inside, nodes, box, voxels, exact):
+    """:func:`winding_inside` at ``voxels`` (M, 3 on the box) alone: the lattice's nodes
+    evaluated at the corners of their cells only."""
+    if min(len(n) for n in nodes) > 1:
+        cell = np.column_stack([
+            np.clip(np.searchsorted(n, voxels[:, k], side="right") - 1, 0, len(n) - 2)
+            for k, n in enumerate(nodes)])
+        dims = tuple(len(n) for n in nodes)
+        first = np.ravel_multi_index(tuple(cell.T), dims)
+        steps = [int(np.ravel_multi_index(d, dims)) for d in np.ndindex(2, 2, 2)]
+        corners = np.unique(np.concatenate([first + d for d in steps]))
+        node_in = np.zeros(dims, bool).ravel()
+        node_in[corners] = inside(np.column_stack(
+            [n[c] for n, c in zip(nodes, np.unravel_index(corners, dims))]))
+        corner_in = np.stack([node_in[first + d] for d in steps])
+        out = corner_in.all(axis=0)
+        unsure = out != corner_in.any(axis=0)
+    else:
+        out = np.zeros(len(voxels), bool)
+        unsure = np.ones(len(voxels), bool)
+    if exact is not None:
+        unsure |= exact[tuple(voxels.T)]
+    out[unsure] = inside(voxels[unsure])
+    return out
+
+
+def _soup_inside(surface, affine, shape, ijk, lo, hi, centres, at=None):
     """:func:`voxelize` for a surface that is not closed: the winding number on the grid's
     part of the box ``lo:hi``, plus the voxels the surface touches (``ijk``) unless
-    ``centres``."""
+    ``centres``. With ``at`` (M, 3 voxels of the grid), the answer at those alone."""
     g_lo, g_hi = np.maximum(lo, 0), np.minimum(hi, shape)
     touched = np.zeros(tuple(int(v) for v in g_hi - g_lo), bool)
     touched[tuple((ijk - g_lo).T)] = True
+    if at is not None:
+        at = np.asarray(at, np.int64)
+        on = np.all((at >= g_lo) & (at < g_hi), axis=1)
+        out = np.zeros(len(at), bool)
+        local = at[on] - g_lo
+        out[on] = winding_inside(surface, affine, g_lo, g_hi, exact=touched, at=local)
+        if not centres:
+            out[on] |= touched[tuple(local.T)]
+        return out
     filled = winding_inside(surface, affine, g_lo, g_hi, exact=touched)
     if not centres:
         filled |= touched

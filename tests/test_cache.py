@@ -135,7 +135,7 @@ def test_a_reference_meshs_outer_vertices_are_kept_by_its_geometry(cache, monkey
     def no_voxels(*args, **kwargs):
         raise AssertionError("voxelised again")
 
-    monkeypatch.setattr(constraints, "voxelize", no_voxels)
+    monkeypatch.setattr(constraints, "voxelize_at", no_voxels)
     assert np.array_equal(constraints._outer(two_boxes(), stored=True), outer)
     with pytest.raises(AssertionError, match="voxelised again"):
         constraints._outer(two_boxes(shift=1.0), stored=True)

@@ -8,6 +8,7 @@ import json
 import numpy as np
 import pytest
 import trimesh
+from scipy import ndimage
 
 from mri_anatomy.io import save_labels, save_volume
 from mri_anatomy.mesh_ops import voxelize
@@ -196,6 +197,37 @@ def test_a_soup_on_a_coarse_grid_and_again_from_the_cache(spacing):
     np.testing.assert_array_equal(voxelize(soup, affine, shape, centres=True), inside)
     assert voxelize(soup, affine, shape).sum() > inside.sum()   # other options, another entry
 
+
+
+@pytest.mark.parametrize("spacing", [(1.5, 1.5, 1.5), (1.25, 1.25, 4.0)])
+def test_a_soup_read_at_some_voxels_is_its_voxelisation_there(spacing):
+    """``voxelize_at`` answers at the voxels asked for alone (a band around a skeleton's
+    surface, not its whole box): what ``voxelize`` gives there, to the bit, off the surface's
+    box and off the grid too; a closed piece the same way."""
+    from mri_anatomy.mesh_ops import voxelize_at
+
+    rng = np.random.default_rng(5)
+    affine = oblique_affine(spacing=spacing)
+    shape = tuple(int(100 / h) for h in spacing)
+    pieces = []
+    for centre, radius in [((0.0, 5.0, 8.0), 20.0), ((18.0, 5.0, 12.0), 14.0)]:
+        s = sphere(centre, radius)
+        keep = rng.random(len(s.faces)) > 0.05
+        pieces.append(s.points_ras_mm[s.faces[keep]].reshape(-1, 3))
+    points = np.vstack(pieces)
+    soup = Surface(points, np.arange(len(points)).reshape(-1, 3))
+    closed = sphere((0.0, 5.0, 8.0), 20.0)
+    for mesh in (soup, closed):
+        whole = voxelize(mesh, affine, shape)
+        near = np.argwhere(ndimage.binary_dilation(whole, iterations=2)
+                           & ~ndimage.binary_erosion(whole, iterations=2))
+        asked = np.vstack([near, rng.integers(0, shape, (3000, 3)),
+                           [[-1, 0, 0], [0, shape[1], 0], [5, 5, 10 ** 6]]])
+        on = np.all((asked >= 0) & (asked < shape), axis=1)
+        expected = np.zeros(len(asked), bool)
+        expected[on] = whole[tuple(asked[on].T)]
+        assert 0.2 < expected.mean() < 0.8
+        assert np.array_equal(voxelize_at(mesh, affine, shape, asked), expected)
 
 def test_per_slice_metrics_find_the_drifting_slices():
     affine = np.diag([1.0, 1.0, 2.0, 1.0])
