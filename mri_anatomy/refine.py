@@ -832,9 +832,8 @@ class _Lookup:
         self.data, self.strides = _flat(data)
         self.body, strides = _flat(body)
         if not np.array_equal(strides, self.strides):          # one index for both
-            self.body = np.ascontiguousarray(body).ravel()
-            self.data = np.ascontiguousarray(data).ravel()
-            self.strides = _flat(self.data.reshape(data.shape))[1]
+            self.data, self.strides = _flat(np.ascontiguousarray(data))
+            self.body = _flat(np.ascontiguousarray(body))[0]
         self.last = [int(n) - 1 for n in data.shape[:3]]
         self.strides = [int(v) for v in self.strides]
 

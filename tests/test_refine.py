@@ -297,19 +297,20 @@ def test_bad_parameters_are_refused(bad):
         RefineParams(**bad)
 
 
-@pytest.mark.parametrize("order", ["C", "F"])
-def test_the_search_reads_the_scan_as_scipy_interpolates_it(order):
+@pytest.mark.parametrize("order, body_order", [("C", "C"), ("F", "F"), ("F", "C")])
+def test_the_search_reads_the_scan_as_scipy_interpolates_it(order, body_order):
     """The search's score reads the scan through flat indices (:class:`refine._Lookup`, a few
     times faster than fancy indexing and ``map_coordinates``): the same values to the bit,
     on a Fortran-ordered array (as nibabel gives) as on a C one, at the grid's faces and
-    beyond them, and the same nearest voxels in the body."""
+    beyond them, and the same nearest voxels in the body (a mask in another order than the
+    scan's, too)."""
     from scipy import ndimage
 
     from mri_anatomy.refine import _Lookup
 
     rng = np.random.default_rng(7)
     data = np.asarray(rng.normal(size=(13, 17, 11)).astype(np.float32), order=order)
-    body = np.asarray(rng.random(data.shape) < 0.6, order=order)
+    body = np.asarray(rng.random(data.shape) < 0.6, order=body_order)
     ijk = rng.uniform(-1.0, 1.0, (3, 5000)) + rng.uniform(0, 1, (3, 5000)) * \
         (np.asarray(data.shape)[:, None] - 1)
     ijk[:, :6] = [[0, 12, 12.5, -0.5, 0.2, 12.0], [0, 16, 3, 3, 16.4, 16.0], [0, 10, 5, 5, 5, 10]]
