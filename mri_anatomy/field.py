@@ -17,7 +17,25 @@ from numpy.typing import NDArray
 
 from .volume import Volume
 
-__all__ = ["DisplacementField", "domain_jacobian"]
+__all__ = ["DisplacementField", "domain_jacobian", "trilinear"]
+
+
+def trilinear(data: NDArray, ijk: NDArray) -> NDArray[np.float64]:
+    """Trilinear interpolation of the vectors of ``data`` (I, J, K, C) at voxel indices
+    ``ijk`` (N, 3; beyond the grid, the nearest edge value): (N, C) in float64.
+
+    A float32 or float64 field is read as it is, each value taken to float64 as it is
+    interpolated (the values of the field converted whole first, to the bit, without the
+    copy of the field that conversion costs at every call)."""
+    from scipy import ndimage
+
+    data = np.asarray(data)
+    if data.dtype not in (np.float32, np.float64):
+        data = data.astype(np.float64)
+    coords = np.asarray(ijk, float).T
+    return np.stack([ndimage.map_coordinates(data[..., c], coords, order=1, mode="nearest",
+                                             output=np.float64)
+                     for c in range(data.shape[3])], axis=1)
 
 
 def domain_jacobian(displacement: NDArray, domain: NDArray[np.bool_], affine: NDArray
@@ -98,13 +116,9 @@ class DisplacementField:
     def at(self, points_ras_mm: NDArray) -> NDArray:
         """The displacement at world points (N, 3), trilinear; beyond the grid, the nearest
         edge value."""
-        from scipy import ndimage
-
         pts = np.asarray(points_ras_mm, dtype=float).reshape(-1, 3)
         ijk = (pts - self.affine[:3, 3]) @ np.linalg.inv(self.affine[:3, :3]).T
-        data = np.asarray(self.displacement.data, dtype=np.float64)
-        return np.stack([ndimage.map_coordinates(data[..., c], ijk.T, order=1, mode="nearest")
-                         for c in range(3)], axis=1)
+        return trilinear(self.displacement.data, ijk)
 
     def warp(self, points_ras_mm: NDArray) -> NDArray:
         """Points moved by the field."""

@@ -125,6 +125,7 @@ from scipy import ndimage
 
 from ._parallel import thread_map
 from .anatomy import ReferenceAnatomy, Structure
+from .field import trilinear
 from .placement import _intensity_bins, _nmi
 from .volume import Volume
 
@@ -348,9 +349,7 @@ class Refinement:
             return np.zeros_like(pts)
         d = self.displacement
         ijk = (pts - d.affine[:3, 3]) @ np.linalg.inv(d.affine[:3, :3]).T
-        data = np.asarray(d.data, float)
-        out = np.stack([ndimage.map_coordinates(data[..., c], ijk.T, order=1, mode="nearest")
-                        for c in range(3)], axis=1)
+        out = trilinear(d.data, ijk)
         n = np.asarray(d.shape[:3]) - 1
         beyond = (np.clip(ijk, 0, n) - ijk) * np.asarray(d.spacing)[:3]
         fade = np.clip(1.0 - np.linalg.norm(beyond, axis=1) / self.fade_mm, 0.0, 1.0)

@@ -107,3 +107,31 @@ def test_the_domain_jacobian_is_its_definition_on_a_ragged_domain(rng):
     np.testing.assert_allclose(domain_jacobian(noisy, inner, affine),
                                _jacobian_voxel_by_voxel(disp.astype(np.float64), inner, affine),
                                rtol=1e-10, atol=1e-10)
+
+
+def test_a_float32_field_is_read_as_its_float64_conversion_to_the_bit(rng):
+    """:func:`trilinear` reads a float32 field as it is, without converting the whole field at
+    every call; the values are those of the float64 field, on the grid, off it (the nearest
+    edge value) and at its nodes, as :meth:`DisplacementField.at` gave them before."""
+    from scipy import ndimage
+
+    from mri_anatomy.field import trilinear
+
+    shape = (17, 11, 9)
+    disp = (rng.normal(size=shape + (3,)) * 20.0).astype(np.float32)
+    ijk = np.vstack([rng.uniform(-3.0, np.array(shape) + 2.0, size=(500, 3)),
+                     np.indices(shape).reshape(3, -1).T[::7].astype(float)])
+    wide = disp.astype(np.float64)
+    expected = np.stack([ndimage.map_coordinates(wide[..., c], ijk.T, order=1, mode="nearest")
+                         for c in range(3)], axis=1)
+    for data in (disp, wide, np.asfortranarray(disp)):
+        got = trilinear(data, ijk)
+        assert got.dtype == np.float64
+        np.testing.assert_array_equal(got, expected)
+    field = DisplacementField(Volume(disp, _oblique_affine()), np.ones(shape, bool))
+    world = apply_affine(field.affine, ijk)
+    back = (world - field.affine[:3, 3]) @ np.linalg.inv(field.affine[:3, :3]).T
+    np.testing.assert_array_equal(field.at(world), trilinear(disp, back))
+    # an integer field is interpolated in float64, as a float one
+    ints = np.round(wide).astype(np.int32)
+    np.testing.assert_array_equal(trilinear(ints, ijk), trilinear(ints.astype(np.float64), ijk))
