@@ -39,19 +39,18 @@ def pytest_unconfigure(config):
         os.environ.pop("MRI_ANATOMY_CACHE", None)
 
 
-#: Seconds each of the slowest modules took, all its tests together (``--durations`` of
-#: ``.ci/run`` on 2 cores, 2026-12-21; ``test_notebooks_real`` at 74154bb). The modules run
-#: heaviest first, so that on several workers (``--dist loadscope``: a module on one worker)
-#: no long one starts last while the other workers idle; the others follow in their usual
-#: order. Only the wall time depends on it: refresh it when a module grows or shrinks by a
-#: minute.
+#: Seconds each of the slowest modules took, all its tests together (``--durations`` and the
+#: JUnit report of the suite on 2 cores, 2026-12-23, at e491dbc). The modules run heaviest
+#: first, so that on several workers (``--dist loadscope``: a module on one worker) no long
+#: one starts last while the other workers idle; the others follow in their usual order. Only
+#: the wall time depends on it: refresh it when a module grows or shrinks by a minute.
 MODULE_SECONDS = {
-    "test_notebooks_real": 491, "test_placement": 242, "test_notebooks": 221, "test_cli": 215,
-    "test_segment": 212, "test_batch": 206, "test_transfer": 183, "test_chaos_real": 165,
-    "test_register": 164, "test_transfer_real": 157, "test_constraints_real": 143,
-    "test_constraints": 117, "test_fat_editor": 107, "test_subvoxel": 101, "test_phantom": 84,
-    "test_refine": 73, "test_bad_inputs": 65, "test_fat_editor_transfer": 63,
-    "test_transfer_thighs": 59, "test_results": 40, "test_side_effects": 39,
+    "test_notebooks_real": 423, "test_placement": 192, "test_batch": 157,
+    "test_transfer_real": 142, "test_segment": 136, "test_notebooks": 135,
+    "test_chaos_real": 127, "test_register": 120, "test_subvoxel": 100, "test_transfer": 98,
+    "test_cli": 94, "test_constraints_real": 92, "test_fat_editor": 69, "test_phantom": 53,
+    "test_refine": 53, "test_constraints": 49, "test_results": 46, "test_bad_inputs": 37,
+    "test_transfer_thighs": 35, "test_fat_editor_transfer": 34, "test_side_effects": 15,
 }
 
 
