@@ -90,6 +90,34 @@ def run_notebook(path: Path, env: dict | None = None):
         assert output_kinds(new) == output_kinds(old), \
             f"{path.name}, code cell {n} shows {output_kinds(new)} where its stored outputs " \
             f"show {output_kinds(old)}: run `python notebooks/regenerate.py {path.stem}`"
+    return stored, executed
+
+
+def printed(notebook, pattern: str) -> dict[str, tuple[float, ...]]:
+    """The figures a notebook printed on the lines ``pattern`` matches (a regular expression
+    whose first group names the line and whose other groups are numbers), by name."""
+    import re
+
+    text = "".join(out.get("text", "") for cell in notebook.cells if cell.cell_type == "code"
+                   for out in cell.get("outputs", [])
+                   if out["output_type"] == "stream" and out["name"] == "stdout")
+    return {m.group(1): tuple(float(v) for v in m.groups()[1:])
+            for m in re.finditer(pattern, text, re.MULTILINE)}
+
+
+def assert_same_figures(stored, executed, pattern: str, tolerance: tuple[float, ...], what: str,
+                        *, name: str):
+    """Each line ``pattern`` matches in the run notebook prints, within ``tolerance`` (one
+    per number), the figures its stored outputs print for the same name: the notebook's
+    figures are the code's (a change that moves them regenerates it, and says so)."""
+    old, new = printed(stored, pattern), printed(executed, pattern)
+    assert new, f"{name}: the run printed no {what}"
+    for key, values in new.items():
+        assert key in old, f"{name}: {key}'s {what} is not among the stored outputs"
+        for value, was, tol in zip(values, old[key], tolerance):
+            assert abs(value - was) <= tol, \
+                f"{name}: {key}'s {what} {value} where the stored outputs print {was} (more " \
+                f"than {tol} apart): run `python notebooks/regenerate.py {name}` and say why"
 
 
 @pytest.mark.slow
@@ -114,3 +142,28 @@ def test_a_progress_bar_is_stored_as_a_reader_sees_it():
         ("stream", "stderr", "segmenting 1/4"),
         ("stream", "stdout", "median 6.1 mm\nmedian 8.6 mm\n"),
         ("display_data", None, None)]
+
+
+def test_a_notebook_printing_other_figures_is_told_apart():
+    """The figures a run prints are checked against the stored ones, line by line: the same
+    pass, a figure moved beyond its tolerance fails naming the line, and a line the stored
+    outputs lack fails too."""
+    import copy
+
+    new = nbformat.v4.new_output
+    notebook = nbformat.v4.new_notebook()
+    cell = nbformat.v4.new_code_cell("print(...)")
+    cell.outputs = [new("stream", name="stdout",
+                        text="case_1  mean Dice 0.711  12 s\ncase_2  mean Dice 0.540  9 s\n")]
+    notebook.cells = [cell]
+    pattern = r"^(case_\d+) +mean Dice ([\d.]+)"
+    assert printed(notebook, pattern) == {"case_1": (0.711,), "case_2": (0.54,)}
+    assert_same_figures(notebook, copy.deepcopy(notebook), pattern, (0.03,), "Dice", name="nb")
+    moved = copy.deepcopy(notebook)
+    moved.cells[0].outputs[0].text = "case_1  mean Dice 0.671  12 s\ncase_2  mean Dice 0.560\n"
+    with pytest.raises(AssertionError, match="case_1's Dice 0.671 where the stored outputs"):
+        assert_same_figures(notebook, moved, pattern, (0.03,), "Dice", name="nb")
+    other = copy.deepcopy(notebook)
+    other.cells[0].outputs[0].text = "case_3  mean Dice 0.711\n"
+    with pytest.raises(AssertionError, match="case_3's Dice is not among the stored outputs"):
+        assert_same_figures(notebook, other, pattern, (0.03,), "Dice", name="nb")
