@@ -73,14 +73,17 @@ def scan():
             result = ma.run(image, reference=ref, contrast="ct", progress=False)
             return result, result.transfer
         # from landmarks: the skin, fat and bone fits alone (the CT's own bone is not held,
-        # found: none; tests/test_constraints_real.py measures that)
+        # found: none; tests/test_constraints_real.py measures that), and the transfer's
+        # anatomy is what is scored, so the scan's refinement of it is not run
         from mri_anatomy.constraints import ConstraintParams
         from mri_anatomy.placement import PlaceParams
+        from mri_anatomy.refine import RefineParams
 
         result = ma.run(image, reference=ref, contrast="ct", progress=False,
                         params=ma.PipelineParams(register=register[init],
                                                  place=PlaceParams(method="skin"),
-                                                 constrain=ConstraintParams(found="none")))
+                                                 constrain=ConstraintParams(found="none"),
+                                                 refine=RefineParams(method="none")))
         return result, result.transfer
 
     return ref, image, truth, run
