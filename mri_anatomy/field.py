@@ -24,9 +24,9 @@ def trilinear(data: NDArray, ijk: NDArray) -> NDArray[np.float64]:
     """Trilinear interpolation of the vectors of ``data`` (I, J, K, C) at voxel indices
     ``ijk`` (N, 3; beyond the grid, the nearest edge value): (N, C) in float64.
 
-    A float32 or float64 field is read as it is, each value taken to float64 as it is
-    interpolated (the values of the field converted whole first, to the bit, without the
-    copy of the field that conversion costs at every call)."""
+    A float32 or float64 field is read as it is: each value is widened to float64 as it is
+    interpolated, which gives, to the bit, what converting the whole field first gives,
+    without that conversion's copy of the field at every call."""
     from scipy import ndimage
 
     data = np.asarray(data)
