@@ -114,6 +114,9 @@ def assert_same_figures(stored, executed, pattern: str, tolerance: tuple[float, 
     assert new, f"{name}: the run printed no {what}"
     for key, values in new.items():
         assert key in old, f"{name}: {key}'s {what} is not among the stored outputs"
+        assert len(values) == len(old[key]) == len(tolerance), \
+            f"{name}: {key}'s {what}: {len(values)} figures, {len(old[key])} stored, " \
+            f"{len(tolerance)} tolerances"
         for value, was, tol in zip(values, old[key], tolerance):
             assert abs(value - was) <= tol, \
                 f"{name}: {key}'s {what} {value} where the stored outputs print {was} (more " \
@@ -167,3 +170,5 @@ def test_a_notebook_printing_other_figures_is_told_apart():
     other.cells[0].outputs[0].text = "case_3  mean Dice 0.711\n"
     with pytest.raises(AssertionError, match="case_3's Dice is not among the stored outputs"):
         assert_same_figures(notebook, other, pattern, (0.03,), "Dice", name="nb")
+    with pytest.raises(AssertionError, match="1 figures, 1 stored, 2 tolerances"):
+        assert_same_figures(notebook, notebook, pattern, (0.03, 0.03), "Dice", name="nb")
