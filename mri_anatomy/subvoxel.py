@@ -169,9 +169,10 @@ def _pure_fat(signal: NDArray, sat: NDArray[np.bool_], under: NDArray[np.bool_],
     core = ndimage.binary_erosion(sat)
     if core.sum() > 100:
         return core
-    fat, tissue = (float(np.median(signal[m])) for m in (sat, under))
-    bright = inside & (np.sign(fat - tissue) * (signal - fat) > 0)
-    core |= ndimage.binary_erosion(bright)
+    if under.any():             # which side of the fat's level the fat lies: the tissue's
+        fat, tissue = (float(np.median(signal[m])) for m in (sat, under))
+        bright = inside & (np.sign(fat - tissue) * (signal - fat) > 0)
+        core |= ndimage.binary_erosion(bright)
     return core if core.sum() > 100 else sat
 
 

@@ -395,6 +395,11 @@ def test_huge_intensities_segment_without_overflow(contrast):
          contrast=None, bias=False, skin=None, seed=0)
 @example(kind="body", value=0.0, depth=1, signs=(-1.0, -1.0, -1.0), spacing=(4.25, 2.0, 2.0),
          contrast=None, bias=False, skin=None, seed=1)
+# a body all skin and fat (no tissue under the fat to tell the fat's level from): a median of
+# no voxels warned from deep inside NumPy
+@example(kind="huge", value=0.0, depth=4, signs=(1.0, -1.0, -1.0),
+         spacing=(5.0228177011671775, 2.1003369298122623, 4.961429359660377), contrast="t1",
+         bias=True, skin=None, seed=63674)
 def test_any_small_volume_and_options_give_a_result_or_one_line(
         tmp_path, capsys, kind, value, depth, signs, spacing, contrast, bias, skin, seed):
     """Whatever the volume (a body, constant, noise, a speck, one slice, huge values, integer
