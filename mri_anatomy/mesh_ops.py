@@ -6,6 +6,7 @@ Everything is in RAS mm and works on :class:`~mri_anatomy.surface.Surface`.
 
 from __future__ import annotations
 
+import hashlib
 import threading
 import weakref
 from dataclasses import dataclass
@@ -368,12 +369,39 @@ def _sample_voxels(surface: Surface, affine: NDArray, step: float = 0.5) -> NDAr
     return np.argwhere(marked) + lo
 
 
-#: voxelisations already made, per surface (weakly: an entry goes with its surface), per grid
-#: and options: the bounding box's bits. A surface is frozen, so its voxels on a grid do not
-#: change; the transfer's labels and its overlap report voxelize the same structures on the
-#: same grid (on a CT at 0.8 mm, 38 s of winding numbers each)
-_VOXELIZED: "weakref.WeakKeyDictionary[Surface, dict]" = weakref.WeakKeyDictionary()
+class _Voxelized(dict):
+    """The voxelisations made of one surface's geometry: (grid, options) -> the bounding
+    box's bits (a dict that can be weakly referenced)."""
+
+
+#: voxelisations already made, per geometry (its vertices and triangles: a surface is frozen,
+#: so its voxels on a grid do not change), shared by every surface of that geometry that is
+#: alive and gone with the last of them. The transfer's labels and its overlap report
+#: voxelize the same structures on the same grid (on a CT at 0.8 mm, 38 s of winding numbers
+#: each); a structure that the refinement rescaled is voxelized there, then rebuilt by its
+#: whole move into another surface of the same vertices (the CT torso's muscles: 3.5 s).
+_VOXELIZED: "weakref.WeakKeyDictionary[Surface, _Voxelized]" = weakref.WeakKeyDictionary()
+_GEOMETRIES: "weakref.WeakValueDictionary[bytes, _Voxelized]" = weakref.WeakValueDictionary()
 _VOXELIZED_LOCK = threading.Lock()
+
+
+def _voxelized(surface: Surface) -> _Voxelized:
+    """The voxelisations of ``surface``'s geometry (found by the digest of its vertices and
+    triangles, computed once per surface)."""
+    with _VOXELIZED_LOCK:
+        made = _VOXELIZED.get(surface)
+    if made is not None:
+        return made
+    digest = hashlib.blake2b(digest_size=20)
+    for a in (surface.points_ras_mm, surface.faces):
+        digest.update(repr((a.dtype.str, a.shape)).encode())
+        digest.update(np.ascontiguousarray(a).data)
+    key = digest.digest()
+    with _VOXELIZED_LOCK:
+        made = _GEOMETRIES.get(key)
+        if made is None:
+            made = _GEOMETRIES[key] = _Voxelized()
+        return _VOXELIZED.setdefault(surface, made)
 
 
 def voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int], *,
@@ -395,20 +423,21 @@ def voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int], *,
     the voxelisation a label map or an overlap measure wants, with the mesh's volume; without
     it the result is conservative (every touched voxel), as a solver's domain wants.
 
-    A surface voxelized again on the same grid with the same options gets a copy of the first
-    result."""
+    A surface voxelized again on the same grid with the same options, or another surface of
+    the same vertices and triangles, gets a copy of the first result."""
     affine = np.asarray(affine, float)
     shape = tuple(int(n) for n in shape)
     if by not in ("fill", "winding"):
         raise ValueError(f"by must be fill or winding, got {by!r}")
     key = (affine.tobytes(), shape, bool(centres), by)
+    made = _voxelized(surface)
     with _VOXELIZED_LOCK:
-        hit = _VOXELIZED.get(surface, {}).get(key)
+        hit = made.get(key)
     if hit is not None:
         return _unpack(hit, shape)
     out = _voxelize(surface, affine, shape, centres, by)
     with _VOXELIZED_LOCK:
-        _VOXELIZED.setdefault(surface, {})[key] = _pack(out)
+        made[key] = _pack(out)
     return out
 
 

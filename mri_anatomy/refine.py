@@ -127,6 +127,7 @@ from ._parallel import thread_map
 from .anatomy import ReferenceAnatomy, Structure
 from .field import trilinear
 from .placement import _intensity_bins, _nmi
+from .surface import Surface
 from .volume import Volume
 
 __all__ = ["AUTO", "RESCALE", "RESCALE_CLASSES", "SEARCH", "RefineParams", "Refinement",
@@ -539,12 +540,12 @@ def _refine_organs(anatomy, scan, body, data, params, t0, held=frozenset()):
         for name in better:
             why.pop(name, None)
         why.update(why_again)
-    rescaled = {}
+    rescaled, surfaces = {}, {}
     if params.rescale is not None:
         if edges is None:
             edges = _intensity_bins(data[body])
         rescaled = _rescale_organs(anatomy, wanted, moves, masks, scan, body, data, edges,
-                                   params, why)
+                                   params, why, surfaces)
         if "muscle" in params.rescale_classes:
             # then the muscles the scan covers; the organs stay where their rescale left them
             box = _world_box(scan)
@@ -555,10 +556,10 @@ def _refine_organs(anatomy, scan, body, data, params, t0, held=frozenset()):
             names = [m.name for m in muscles if masks[m.name].sum() >= 200]
             moves.update({n: np.eye(4) for n in names})
             rescaled.update(_rescale_organs(anatomy, names, moves, masks, scan, body, data,
-                                            edges, params, why))
+                                            edges, params, why, surfaces))
     moves = {n: None if np.allclose(m, np.eye(4)) else m for n, m in moves.items()}
-    out = tuple(_moved(s, moves[s.name]) if moves.get(s.name) is not None else s
-                for s in anatomy.structures)
+    out = tuple(_moved(s, moves[s.name], surfaces.get(s.name))
+                if moves.get(s.name) is not None else s for s in anatomy.structures)
     translations = {n: None if m is None else _centroid_shift(anatomy.structure(n), m)
                     for n, m in moves.items()}
     applied = any(v is not None for v in moves.values())
@@ -584,13 +585,15 @@ def _meets(a, b) -> bool:
     return bool(np.all(a[0] <= b[1]) and np.all(a[1] >= b[0]))
 
 
-def _rescale_organs(anatomy, names, moves, masks, scan, body, data, edges, params, why):
+def _rescale_organs(anatomy, names, moves, masks, scan, body, data, edges, params, why,
+                    surfaces=None):
     """Each structure of ``names`` (organs, or muscles), where its registration left it
     (``moves``: name -> 4 x 4 map from ``anatomy``), scaled about its centroid and translated
     where the search's score (:func:`_organ_score`) prefers (:func:`_rescale`: the scales of
     ``params.rescale`` every 0.05, translations up to 10 mm), unless that moves it into the
     others of ``masks`` (the share of its voxels inside them grows by more than
-    ``params.max_overlap``; ``why`` records the refusal). ``moves`` and ``masks`` are updated.
+    ``params.max_overlap``; ``why`` records the refusal). ``moves`` and ``masks`` are updated,
+    and ``surfaces`` (when given) with each rescaled structure's mesh.
 
     Returns name -> {"scale", "shift_mm", "score_gain"} of the structures rescaled."""
     from .mesh_ops import voxelize
@@ -613,8 +616,8 @@ def _rescale_organs(anatomy, names, moves, masks, scan, body, data, edges, param
         m = np.eye(4)
         m[:3, :3] *= scale
         m[:3, 3] = (1.0 - scale) * centre + t
-        moved = voxelize(at.mesh.with_points(at.mesh.points_ras_mm * scale + m[:3, 3]),
-                         affine, body.shape, centres=True) & body
+        surface = at.mesh.with_points(at.mesh.points_ras_mm * scale + m[:3, 3])
+        moved = voxelize(surface, affine, body.shape, centres=True) & body
         own = masks[name]
         others = (taken - own) > 0
         before = float((own & others).sum()) / max(int(own.sum()), 1)
@@ -626,6 +629,8 @@ def _rescale_organs(anatomy, names, moves, masks, scan, body, data, edges, param
         moves[name] = m @ moves[name]
         taken += moved.astype(np.int16) - own
         masks[name] = moved
+        if surfaces is not None:
+            surfaces[name] = surface
         out[name] = {"scale": scale, "shift_mm": np.round(t, 2).tolist(),
                      "score_gain": round(float(gain), 5)}
     return out
@@ -922,11 +927,16 @@ def _translation(t) -> NDArray:
     return out
 
 
-def _moved(s: Structure, m: NDArray) -> Structure:
-    """``s`` with its mesh mapped by ``m`` (4 x 4, RAS mm)."""
-    return Structure(s.name, s.tissue_class, s.mesh.with_points(
-        s.mesh.points_ras_mm @ m[:3, :3].T + m[:3, 3]), side=s.side, mirror=s.mirror,
-        axial=s.axial, label=s.label)
+def _moved(s: Structure, m: NDArray, made: Surface | None = None) -> Structure:
+    """``s`` with its mesh mapped by ``m`` (4 x 4, RAS mm); the mesh is ``made`` (a surface
+    already made of ``s``'s mesh) where that has the same vertices: a muscle rescaled from
+    where it was has (its scale and translation applied alike), and what was voxelized of it
+    is not voxelized again (the CT torso's labels: 3.5 s)."""
+    points = s.mesh.points_ras_mm @ m[:3, :3].T + m[:3, 3]
+    same = made is not None and np.array_equal(made.faces, s.mesh.faces) and np.array_equal(
+        made.points_ras_mm, points)
+    return Structure(s.name, s.tissue_class, made if same else s.mesh.with_points(points),
+                     side=s.side, mirror=s.mirror, axial=s.axial, label=s.label)
 
 
 def _organ_images(sitk, own, body, data, affine, spacing, params):

@@ -198,6 +198,36 @@ def test_a_soup_on_a_coarse_grid_and_again_from_the_cache(spacing):
     assert voxelize(soup, affine, shape).sum() > inside.sum()   # other options, another entry
 
 
+def test_a_surface_of_the_same_geometry_is_voxelized_once_while_one_lives(monkeypatch):
+    """Another surface of the same vertices and triangles (a structure rebuilt by a move that
+    left its vertices where they were) gets the first one's voxels, not a second voxelisation;
+    a surface moved by a hair does not; the voxels go with the last surface of their
+    geometry."""
+    import gc
+
+    from mri_anatomy import mesh_ops
+
+    made = []
+    voxelize_now = mesh_ops._voxelize
+    monkeypatch.setattr(mesh_ops, "_voxelize", lambda *a: made.append(1) or voxelize_now(*a))
+    ball = sphere((1.0, 2.0, 3.0), 12.0)
+    affine, shape = tilted(spacing=(2.0, 2.0, 3.0), origin=(-30.0, -30.0, -30.0)), (32, 32, 22)
+    first = voxelize(ball, affine, shape, centres=True)
+    same = Surface(ball.points_ras_mm.copy(), ball.faces.copy())
+    again = voxelize(same, affine, shape, centres=True)
+    assert len(made) == 1 and again is not first and np.array_equal(again, first)
+    moved = voxelize(ball.with_points(ball.points_ras_mm + 1e-9), affine, shape, centres=True)
+    assert len(made) == 2 and np.array_equal(moved, first)
+    held = len(mesh_ops._GEOMETRIES)
+    del ball
+    gc.collect()
+    voxelize(same, affine, shape, centres=True)             # still alive in ``same``
+    assert len(made) == 2 and len(mesh_ops._GEOMETRIES) == held
+    del same
+    gc.collect()
+    assert len(mesh_ops._GEOMETRIES) == held - 1
+
+
 
 @pytest.mark.parametrize("spacing", [(1.5, 1.5, 1.5), (1.25, 1.25, 4.0)])
 def test_a_soup_read_at_some_voxels_is_its_voxelisation_there(spacing):
