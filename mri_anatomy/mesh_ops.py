@@ -594,6 +594,9 @@ def winding_inside(surface: Surface, affine: NDArray, lo, hi, *,
         unsure = np.ones(box, bool)
     if exact is not None:
         unsure |= exact
+    # the nodes are known (an eighth of the voxels where the cells disagree, at every other)
+    out[np.ix_(*nodes)] = node_in
+    unsure[np.ix_(*nodes)] = False
     idx = np.argwhere(unsure)
     out[tuple(idx.T)] = inside(idx)
     return out
