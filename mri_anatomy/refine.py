@@ -933,8 +933,7 @@ def _moved(s: Structure, m: NDArray, made: Surface | None = None) -> Structure:
     where it was has (its scale and translation applied alike), and what was voxelized of it
     is not voxelized again (the CT torso's labels: 3.5 s)."""
     points = s.mesh.points_ras_mm @ m[:3, :3].T + m[:3, 3]
-    same = made is not None and np.array_equal(made.faces, s.mesh.faces) and np.array_equal(
-        made.points_ras_mm, points)
+    same = made is not None and np.array_equal(made.points_ras_mm, points)
     return Structure(s.name, s.tissue_class, made if same else s.mesh.with_points(points),
                      side=s.side, mirror=s.mirror, axial=s.axial, label=s.label)
 
