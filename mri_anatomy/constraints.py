@@ -43,7 +43,7 @@ from .errors import InputError
 from .mesh_ops import (closest_points, is_closed, kd_workers, mask_surface, vertex_components,
                        voxelize, voxelize_at)
 from .surface import Surface
-from .volume import LabelVolume
+from .volume import LabelVolume, mask_box
 
 __all__ = ["FOUND", "ConstraintFit", "ConstraintParams", "ConstraintTarget", "bone_targets",
            "constraint_targets", "ct_bone_mask", "displacement_inside", "fit_constraint",
@@ -576,13 +576,25 @@ def keep_out(structures, targets: Mapping[str, ConstraintTarget], *,
     return structures, moved
 
 
+_KEEP_OUT_PAD = 8
+
+
 def _keep_out(structures, names, held, affine, margin_voxels):
     from dataclasses import replace
 
     from scipy import ndimage
 
-    shape = held.shape
     spacing = np.linalg.norm(affine[:3, :3], axis=0)
+    # Everything below is computed on the labels' bounding box grown by _KEEP_OUT_PAD voxels,
+    # and is the same there as on the whole grid: the nearest voxel out of the labels is
+    # within the box (its border is out of them), the smoothing and the gradient reach 4
+    # voxels, and beyond the box the distance is positive, so that no vertex there is inside.
+    box = mask_box(held, _KEEP_OUT_PAD)
+    if box is None:
+        return tuple(structures), {}
+    lo = np.array([b.start for b in box])
+    held = held[box]
+    shape = held.shape
     sdf = (ndimage.distance_transform_edt(~held, sampling=spacing)
            - ndimage.distance_transform_edt(held, sampling=spacing)).astype(np.float32)
     sdf = ndimage.gaussian_filter(sdf, 0.7)
@@ -597,7 +609,7 @@ def _keep_out(structures, names, held, affine, margin_voxels):
             out.append(s)
             continue
         p = s.mesh.points_ras_mm
-        ijk = p @ a_inv[:3, :3].T + a_inv[:3, 3]
+        ijk = p @ a_inv[:3, :3].T + a_inv[:3, 3] - lo
         on = np.all((ijk >= 0) & (ijk <= np.asarray(shape) - 1), axis=1)
         if not on.any():
             out.append(s)

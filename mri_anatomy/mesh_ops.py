@@ -17,7 +17,7 @@ from scipy.spatial import cKDTree
 
 from .errors import InputError
 from .surface import Surface
-from .volume import Volume
+from .volume import Volume, mask_box
 
 __all__ = ["ClosestPoints", "boundary_edges", "boundary_vertices", "closest_points", "is_closed",
            "kd_workers", "mask_surface", "skin_surface", "voxelize", "voxelize_at", "weld",
@@ -466,11 +466,9 @@ def voxelize_at(surface: Surface, affine: NDArray, shape: tuple[int, int, int],
 
 def _pack(mask: NDArray[np.bool_]):
     """A mask as its bounding box and the box's bits."""
-    nz = [np.flatnonzero(mask.any(axis=tuple(a for a in range(mask.ndim) if a != ax)))
-          for ax in range(mask.ndim)]
-    if not all(len(n) for n in nz):
+    box = mask_box(mask)
+    if box is None:
         return ((), None, ())
-    box = tuple(slice(int(n[0]), int(n[-1]) + 1) for n in nz)
     part = mask[box]
     return box, np.packbits(part, axis=None), part.shape
 

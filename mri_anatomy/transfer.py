@@ -50,7 +50,7 @@ from .field import DisplacementField, domain_jacobian
 from .interpolate import HarmonicParams, harmonic_fill
 from .mesh_ops import closest_points, surface_samples, voxelize
 from .surface import Surface
-from .volume import LabelVolume, Volume
+from .volume import LabelVolume, Volume, mask_box
 
 if TYPE_CHECKING:
     from .fatmap import FatMap
@@ -703,7 +703,10 @@ def final_field(reference: ReferenceAnatomy, skin: SkinField, bones: dict[str, B
         # a fold), unless that leaves too little of a thin one
         mesh = reference.structure(name).mesh
         inside = voxelize(mesh, grid.affine, grid.shape, centres=True)
-        core = ndimage.binary_erosion(inside)
+        core = np.zeros_like(inside)
+        box = mask_box(inside, 1)           # the erosion of the whole grid, on the box
+        if box is not None:
+            core[box] = ndimage.binary_erosion(inside[box])
         flat = np.flatnonzero(core if core.sum() >= 0.3 * inside.sum() else inside)
         c = grid.centres(flat)
         values.reshape(-1, 3)[flat] = displacement_inside(mesh, fit.points, c)

@@ -165,6 +165,21 @@ class Volume:
                 f"spacing={sp} mm, axcodes={''.join(self.axcodes)})")
 
 
+def mask_box(mask: NDArray[np.bool_], pad: int = 0) -> tuple[slice, ...] | None:
+    """The smallest box that holds every true voxel of ``mask``, grown by ``pad`` voxels on
+    each side and clipped to the array: one slice per axis, or ``None`` where none is true.
+    (Work confined to a structure's box instead of the whole grid.)"""
+    mask = np.asarray(mask, bool)
+    box = []
+    for axis in range(mask.ndim):
+        hit = np.flatnonzero(mask.any(axis=tuple(a for a in range(mask.ndim) if a != axis)))
+        if not len(hit):
+            return None
+        box.append(slice(max(int(hit[0]) - pad, 0), min(int(hit[-1]) + 1 + pad,
+                                                        mask.shape[axis])))
+    return tuple(box)
+
+
 def _normalise_slices(index, shape) -> list[slice]:
     if not isinstance(index, tuple):
         index = (index,)

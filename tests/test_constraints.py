@@ -238,6 +238,42 @@ def test_the_overlap_share_is_counted_alike_for_disjoint_and_overlapping_labels(
         assert report["max_share"] == pytest.approx(0.5, abs=0.02)
 
 
+def test_vertices_inside_a_label_are_moved_out_alike_on_a_grid_and_on_a_larger_one():
+    """keep_out works on the labels' bounding box: a sphere half inside a ball label (an
+    oblique, anisotropic grid) has the same vertices moved by the same amounts whether the
+    grid ends 9 voxels from the label or 30, and every moved vertex ends outside the label."""
+    import trimesh
+
+    from mri_anatomy.anatomy import Structure
+    from mri_anatomy.constraints import ConstraintTarget, keep_out
+
+    rotation, _ = np.linalg.qr(np.random.default_rng(3).normal(size=(3, 3)))
+    spacing = np.array([1.2, 0.9, 2.1])
+
+    def moved_on(pad):
+        shape = (24 + 2 * pad, 24 + 2 * pad, 14 + 2 * pad)
+        affine = np.eye(4)
+        affine[:3, :3] = rotation * spacing
+        affine[:3, 3] = -affine[:3, :3] @ ((np.array(shape) - 1) / 2)   # the centre at 0
+        ijk = np.indices(shape).reshape(3, -1).T
+        ball = (np.linalg.norm((ijk - (np.array(shape) - 1) / 2) * spacing, axis=1)
+                < 10.0).reshape(shape)
+        target = ConstraintTarget("ball", ball, affine, mask_surface(ball, affine), (1,))
+        sphere = trimesh.creation.icosphere(3, radius=8.0)
+        mesh = type(target.surface)(sphere.vertices + [9.0, 0.0, 0.0], sphere.faces)
+        structure = Structure("sphere", "muscle", mesh)
+        (out,), moved = keep_out([structure], {"ball": target})
+        return mesh.points_ras_mm, out.mesh.points_ras_mm, moved, target
+
+    before, near, moved_near, _ = moved_on(9)
+    _, far, moved_far, target = moved_on(30)
+    assert moved_near == moved_far and moved_far["sphere"] > 50, moved_far
+    np.testing.assert_allclose(near, far, atol=1e-5)   # mm: the distance is float32
+    shifted = np.linalg.norm(far - before, axis=1) > 0
+    assert shifted.sum() == moved_far["sphere"]
+    assert np.linalg.norm(far[shifted], axis=1).min() > 9.0, "moved, but not out of the ball"
+
+
 @pytest.mark.parametrize("step, reach", [(1.5, 3.0), (1.0, 2.0), (0.7, 1.4), (2.0, 3.3)])
 def test_the_outside_is_found_as_the_distance_transform_finds_it(step, reach):
     """Which vertices lie near a solid's outside is read at the vertices' voxels alone

@@ -62,6 +62,18 @@ def test_crop_keeps_world_positions():
         vol[3]
 
 
+def test_a_mask_box_holds_every_true_voxel_grown_and_clipped_to_the_array():
+    from mri_anatomy.volume import mask_box
+
+    mask = np.zeros((10, 12, 14), bool)
+    assert mask_box(mask, 3) is None
+    mask[2, 5, 13] = mask[4, 9, 6] = True
+    assert mask_box(mask) == (slice(2, 5), slice(5, 10), slice(6, 14))
+    assert mask_box(mask, 3) == (slice(0, 8), slice(2, 12), slice(3, 14))
+    box = mask_box(mask, 1)
+    assert mask[box].sum() == mask.sum()
+
+
 @pytest.mark.parametrize("target", ["RAS", "LPS", "SAL", "IRP"])
 def test_reorient_moves_indices_never_world_positions(target):
     rng = np.random.default_rng(0)
