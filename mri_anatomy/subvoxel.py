@@ -14,12 +14,14 @@ step is the step):
   the skin on the way in (the levels are local: smooth maps of the segmented fat and of the
   tissue just under it, so a bias field moves them with it).
 
-The fat thickness is ``p - o`` less the skin's thickness, which is what the layer lacks of the
-fat's signal near the edge over the fat's level less the skin's; the skin's level is read where
-rows resolve the skin, else from the moments of the profile's slope (:func:`_skin_share`),
-which hold whatever the point spread. The thickness is read under every skin voxel, as deep as
-the trees near it reach; those whose profile shows no fat (a layer thinner than the voxel,
-where the image cannot tell the two interfaces apart) keep the forest's value.
+The fat thickness is ``p - o`` less the skin's thickness, which is what the layer lacks of the fat's
+signal near the edge over the fat's level less the skin's; the skin's level is read where rows
+resolve the skin, else from the moments of the profile's slope (:func:`_skin_share`), which hold
+whatever the point spread. On CT, whose skin is bright against the fat and whose air is a thousand
+HU darker, the halfway crossing at the edge is too unsure for that: the skin's inner face is read
+from the slope's moments alone (:func:`_lengths_from_moments`). The thickness is read under every
+skin voxel, as deep as the trees near it reach; those whose profile shows no fat (a layer thinner
+than the voxel, where the image cannot tell the two interfaces apart) keep the forest's value.
 """
 
 from __future__ import annotations
@@ -40,7 +42,9 @@ __all__ = ["profile_thickness", "read_on_image", "scan_signal", "skin_read_label
 
 #: the contrasts whose interfaces are read on the image by default, and those whose skin is
 _IMAGE_CONTRASTS = ("t1", "dixon")
-_SKIN_CONTRASTS = ("t1", "dixon", "t2fs")
+_SKIN_CONTRASTS = ("t1", "dixon", "t2fs", "ct")
+#: the contrasts whose skin reads about as the tissue under the fat (CT's dermis and muscle)
+_LEAN_SKIN_CONTRASTS = ("ct",)
 
 #: the thickest skin looked for (and measured)
 _SKIN_MAX_MM = 5.0
@@ -261,6 +265,7 @@ def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, 
         np.maximum.at(depth, pos, forest.straight_mm)
     # past the body's edge by the margin the skin's integral takes there (one image only)
     single = signal is edge_signal
+    lean_skin = measure_skin and single and contrast in _LEAN_SKIN_CONTRASTS
     margin = 3.0 if single else 0.0
     air_prof = air if single else 0.0
     lo = -(2.0 + margin) * float(spacing.max())
@@ -297,13 +302,16 @@ def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, 
             edge_signal, coords, order=1, mode="nearest").reshape(pts.shape[:2])
         for key, values in _interfaces(
                 s, prof, eprof, lv["fat"][sl], lv["under"][sl], lv["edge_fat"][sl],
-                lv["edge_under"][sl], air, reach[sl], voxel[sl], margin, air_prof).items():
+                lv["edge_under"][sl], air, reach[sl], voxel[sl], margin, air_prof,
+                lean_skin=lean_skin).items():
             read[key][sl] = values
-    level = None
-    if measure_skin and single:
-        level = _skin_share(read, lv["fat"])
-    out, skin_read = _lengths(read["po"], read["deficit"], lv["fat"], lv["under"], skin_mm,
-                              level, measure_skin)
+    if lean_skin:
+        out, skin_read = _lengths_from_moments(read, air, lv["fat"], lv["under"], centre,
+                                               skin_mm)
+    else:
+        level = _skin_share(read, lv["fat"]) if measure_skin and single else None
+        out, skin_read = _lengths(read["po"], read["deficit"], lv["fat"], lv["under"], skin_mm,
+                                  level, measure_skin)
     o = read["o"]
     good = np.isfinite(out)
     thickness[roots[good]] = out[good]
@@ -411,6 +419,71 @@ def _skin_share(read: dict, fat: NDArray) -> float | None:
     return float(np.median(shares[good])) if good.sum() >= 50 else None
 
 
+def _lengths_from_moments(read: dict, air: float, fat: NDArray, under: NDArray,
+                          centre: NDArray, skin_mm: float, neighbours: int = 96):
+    """The fat's and the skin's thickness per row from the moments of the profile's slope over
+    the layer from the air into the fat (:func:`_interfaces` with ``lean_skin``), for a skin
+    whose level lies near the tissue's under the fat (CT's dermis and muscle).
+
+    The layer is two steps, air ``A`` to skin ``S`` at the edge ``e`` and skin to fat ``F`` at
+    ``u = e + s``, blurred by a point spread of variance ``v`` (the fascia's, as in
+    :func:`_skin_share`): its slope has mass ``m0 = a + b`` (``a = S - A``, ``b = F - S``),
+    first moment ``m1 = a e + b u`` and second ``m2 = a (e^2 + v) + b (u^2 + v)``. With
+    ``Q = m2 - m0 v`` and ``e = (m1 - b u) / a``, ``u`` is the root of
+    ``b m0 u^2 - 2 b m1 u + m1^2 - a Q = 0`` that leaves a skin ``u - e`` of 0.3 mm or more,
+    and the fat runs from ``u`` to the fascia. The halfway crossing at the edge, and the
+    signal the layer lacks (:func:`_lengths`), do not serve where the skin is bright against
+    the fat and the air far darker (CT: a step of 1000 HU up, one of 130 down): a tenth of a
+    millimetre of error in the edge moves the skin read so six times as far (on the layered
+    trunk, CT at 3 mm: median and 90th percentile of the fat's error 2.02/3.8 mm with the skin
+    read so, 0.74/1.76 with a constant 2 mm skin, 0.34/0.80 read here).
+
+    ``S`` is the profile's level mid-skin where enough rows resolve the skin (as
+    :func:`_skin_share` reads it: 19 HU on the layered trunk at 1 mm, whose dermis is 30 and
+    muscle 50), else the tissue's under the fat (the skin then reads 7 % thin). One row's
+    moments carry the noise of the whole layer, which varies slowly: the depth of the skin's
+    inner face under the edge's halfway crossing (``u - o``) and the skin are the medians of
+    the ``neighbours`` nearest rows solved (``centre``: the rows' points, mm); rows not solved
+    take them too. Where fewer than 50 rows are solved, the skin is ``skin_mm``.
+    """
+    po, o = read["po"], read["o"]
+    m0, m1, m2, f0, f1, f2 = (read[key] for key in ("edge_m0", "edge_m1", "edge_m2",
+                                                     "fascia_m0", "fascia_m1", "fascia_m2"))
+    constant = _lengths(po, None, None, None, skin_mm, None, False)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ok = np.isfinite(f0) & (np.abs(f0) > 1e-6)
+        if ok.sum() < 50:
+            return constant
+        variance = float(np.median(f2[ok] / f0[ok] - (f1[ok] / f0[ok]) ** 2))
+        share = read["share"]
+        resolved = np.isfinite(share).sum() >= max(50, 0.05 * len(share))
+        level = float(np.nanmedian(share)) * fat if resolved else under
+        a = level - air
+        b = m0 - a
+        c2, c1, c0 = b * m0, -2.0 * b * m1, m1 ** 2 - a * (m2 - m0 * variance)
+        disc = np.sqrt(c1 ** 2 - 4.0 * c2 * c0)
+        roots = np.stack([(-c1 - disc) / (2.0 * c2), (-c1 + disc) / (2.0 * c2)])
+        edges = (m1 - b * roots) / a
+        skins = roots - edges
+        fit = np.isfinite(skins) & (skins >= 0.3) & (skins <= _SKIN_MAX_MM + 1.0)
+    # of two roots that fit, the one whose edge lies nearer the halfway crossing
+    pick = np.where(fit[0] & fit[1], np.abs(edges[1] - o) < np.abs(edges[0] - o),
+                    fit[1]).astype(int)
+    rows = np.arange(len(po))
+    solved = np.flatnonzero(fit[pick, rows] & np.isfinite(po))
+    if len(solved) < 50:
+        return constant
+    inner = (roots[pick, rows] - o)[solved]
+    skin = skins[pick, rows][solved]
+    k = min(neighbours, len(solved))
+    _, near = cKDTree(centre[solved]).query(centre, k=k, workers=-1)
+    near = near.reshape(len(po), k)
+    t = po - np.median(inner[near], axis=1)
+    good = np.isfinite(t)
+    return (np.where(good, np.maximum(t, 0.0), np.nan),
+            np.where(good, np.median(skin[near], axis=1), np.nan))
+
+
 def _lengths(po, deficit, fat, under, skin_mm, share, measure_skin):
     """The fat's and the skin's thickness per row from the edge-to-fascia length ``po`` and
     the signal the layer lacks of the fat's (``deficit``, mm times the fat's level).
@@ -433,7 +506,7 @@ def _lengths(po, deficit, fat, under, skin_mm, share, measure_skin):
 
 
 def _interfaces(s, prof, eprof, fat, under, edge_fat, edge_under, air, reach, voxel,
-                margin=0.0, air_prof=0.0):
+                margin=0.0, air_prof=0.0, lean_skin=False):
     """Along each row's profile (:data:`_READINGS`): the length from the body's edge to the
     fascia (``po``; see the module notes), the signal the layer lacks of the fat's
     (``deficit``, :func:`_lengths`), the skin's share of the fat's level where the profile
@@ -511,8 +584,12 @@ def _interfaces(s, prof, eprof, fat, under, edge_fat, edge_under, air, reach, vo
     # first moment h a and second h (a^2 + v)): over the layer from before the edge to ``q``,
     # and over the fascia's step, 2 voxels either side of it, on rows where the two do not
     # meet; on every fourth row (a median over the body's: on 256x256x200 they took 0.4 s
-    # of 3.9 on all)
-    every = slice(None, None, 4)
+    # of 3.9 on all). With ``lean_skin`` (:func:`_lengths_from_moments`), on every row, the
+    # layer's to 4 voxels past ``q`` (where the fat allows: the blur of the skin's step into
+    # the fat is all counted) and the fascia's 3 voxels either side (a variance of the slope
+    # cut at 2 voxels read the skin 0.2-0.5 mm thin at 2-3 mm voxels, CT)
+    every = slice(None, None, 1 if lean_skin else 4)
+    half_fascia = (3.0 if lean_skin else 2.0) * voxel
     mid = 0.5 * (s[1:] + s[:-1])
     slope = np.diff(prof[every], axis=1)
     p0 = np.nan_to_num(p)
@@ -523,9 +600,10 @@ def _interfaces(s, prof, eprof, fat, under, edge_fat, edge_under, air, reach, vo
         out[:, every] = [((mid[None, :] ** k) * slope * inside).sum(1) for k in range(3)]
         return out
 
-    e0, e1, e2 = moments(o0 - w, q)
-    f0, f1, f2 = moments(p0 - 2.0 * voxel, p0 + 2.0 * voxel)
-    clean = near_edge & ~bad & (q + 2.0 * voxel <= p0)
+    hi = np.maximum(q, np.minimum(p0 - half_fascia, q + 4.0 * voxel)) if lean_skin else q
+    e0, e1, e2 = moments(o0 - w, hi)
+    f0, f1, f2 = moments(p0 - half_fascia, p0 + half_fascia)
+    clean = near_edge & ~bad & (q + half_fascia <= p0)
     return {"po": np.where(bad, np.nan, po), "deficit": np.where(bad, np.nan, deficit),
             "share": share, "o": np.where(bad, np.nan, o),
             **{key: np.where(clean, value, np.nan) for key, value in

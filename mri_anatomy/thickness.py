@@ -60,29 +60,33 @@ class ForestParams:
         (``benchmarks/bench_thickness.py --accuracy``; skin 1.2-3.5 mm, fat 6.7-29 mm) at 3 mm
         voxels, median and 90th percentile of the absolute error: T1 2.30/3.49 mm with the labels,
         0.24/0.57 with the image (at 1 mm 0.10/0.28, at 2 mm 0.18/0.43, at 4 mm 0.33/0.81); Dixon
-        0.89/2.22 and 0.17/0.42; CT 1.03/2.79 and 0.71/1.76, but on the real CT torso (3 mm) the
-        BodyParts3D transfer's mean Dice over 21 structures was 0.502 with the image against 0.512
-        with the labels, so CT keeps the labels. On the phantom of :mod:`mri_anatomy.phantom` (a
-        constant 2 mm skin), T1: lean at 3.5 x 3.5 x 6 mm (2.9 mm of fat) 0.88/2.34 with the labels,
-        0.82/2.67 with the image; obese at 3 mm 2.21/11.3 and 0.91/2.11; android at 3.5 x 3.5 x 6 mm
-        2.59/4.60 and 0.87/2.36. T2-FS (fat darker than the edge's level, halfway from the air to
-        the bright skin), read on the image with its skin: 1.00/2.28 at 3 mm, 0.65/2.08 at 2 mm,
-        against 0.93/5.66 and 0.92/23.7 with the labels (the layered trunk 30 mm long); but on the
-        ten CHAOS scans (``benchmarks/bench_real.py``) the four organs' mean Dice was 0.553 with the
-        image against 0.612 with the labels (case 02 0.346 against 0.703), so T2-FS keeps the
-        labels.
+        0.89/2.22 and 0.17/0.42; CT 1.03/2.79 and 0.34/0.80 (its skin read too: 1 mm 0.12/0.33, 2 mm
+        0.25/0.58), but on the real CT torso (3 mm) the BodyParts3D transfer's mean Dice over 21
+        structures was 0.544 with the image against 0.562 with the labels (the liver 0.79 against
+        0.73, the glutei 0.26-0.48 against 0.38-0.54), so CT keeps the labels. On the phantom of
+        :mod:`mri_anatomy.phantom` (a constant 2 mm skin), T1: lean at 3.5 x 3.5 x 6 mm (2.9 mm of
+        fat) 0.88/2.34 with the labels, 0.82/2.67 with the image; obese at 3 mm 2.21/11.3 and
+        0.91/2.11; android at 3.5 x 3.5 x 6 mm 2.59/4.60 and 0.87/2.36. T2-FS (fat darker than the
+        edge's level, halfway from the air to the bright skin), read on the image with its skin:
+        1.00/2.28 at 3 mm, 0.65/2.08 at 2 mm, against 0.93/5.66 and 0.92/23.7 with the labels (the
+        layered trunk 30 mm long); but on the ten CHAOS scans (``benchmarks/bench_real.py``) the
+        four organs' mean Dice was 0.553 with the image against 0.612 with the labels (case 02 0.346
+        against 0.703), so T2-FS keeps the labels.
     skin_from : {"auto", "image", "constant"}
         With ``interfaces: image``, the skin's thickness (taken off the edge-to-fascia length):
         ``image``, what the layer lacks of the fat's signal, the skin's level read where the image
         resolves the skin (T1 at about 2 mm and finer), else from the moments of the profile's slope
         on one image (:mod:`mri_anatomy.subvoxel`), and on Dixon's fat fraction taken as the tissue
-        under the fat's; ``constant``, the segmentation's ``skin_mm``; ``auto``: ``image`` for
-        ``t1``, ``dixon`` and ``t2fs`` (3 mm: 1.00/2.28 mm with the skin read, 1.71/3.61 with 2 mm;
-        on T2-FS it corrects the edge rather than measures the skin, which reads about 5 mm: a
-        fat-suppressed skin is brighter than the tissue under the fat, whose level it is taken at),
-        ``constant`` for CT, where an error in the edge with air outweighs the skin. At 3 mm voxels:
-        T1 0.24/0.57 mm with the skin read (0.47/0.90 with its level taken as the tissue's under the
-        fat), 0.51/1.10 with 2 mm; Dixon 0.17/0.42 and 0.53/1.40; CT 2.34/3.38 and 0.71/1.76.
+        under the fat's; on CT, whose bright skin and dark air make the signal the layer lacks
+        six times as sensitive to the edge as to the skin, the skin's inner face is read from the
+        slope's moments alone (:func:`mri_anatomy.subvoxel._lengths_from_moments`); ``constant``,
+        the segmentation's ``skin_mm``; ``auto``: ``image`` (3 mm on T2-FS: 1.00/2.28 mm with the
+        skin read, 1.71/3.61 with 2 mm; on T2-FS it corrects the edge rather than measures the
+        skin, which reads about 5 mm: a fat-suppressed skin is brighter than the tissue under the
+        fat, whose level it is taken at). At 3 mm voxels: T1 0.24/0.57 mm with the skin read
+        (0.47/0.90 with its level taken as the tissue's under the fat), 0.51/1.10 with 2 mm;
+        Dixon 0.17/0.42 and 0.53/1.40; CT 0.34/0.80 and 0.74/1.76 (read from what the layer
+        lacks, 2.02/3.8).
     """
 
     thickness_from: str = "fascia"

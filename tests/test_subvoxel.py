@@ -60,12 +60,12 @@ def test_the_grid_is_oblique_and_flipped_and_the_labels_agree(trunk):
 
 
 @pytest.mark.parametrize("contrast, median, p90", [("dixon", 0.5, 1.0), ("t1", 0.5, 1.0),
-                                                   ("ct", 0.9, 2.0)])
+                                                   ("ct", 0.5, 1.0)])
 def test_3mm_voxels_read_on_the_image(trunk, contrast, median, p90):
     """At 3 mm voxels the labels' lengths are 1-2.3 mm short (the interfaces fall inside
-    voxels); read on the image the error is within the limits (Dixon and T1 meet the issue's
-    0.5 and 1.0 mm; CT, read so when asked, takes a constant 2 mm skin where the true one is
-    1.2-3.5 mm)."""
+    voxels); read on the image the error is within the issue's 0.5 and 1.0 mm (CT, read so
+    when asked, with its skin from the slope's moments: measured 0.35 / 0.83 mm; with a
+    constant 2 mm skin, where the true one is 1.2-3.5 mm, 0.75 / 1.87)."""
     body, truth = trunk
     scan = body.scan(spacing_mm=(3.0, 3.0, 3.0), rotation_deg=(4, -3, 10), flip=(1,),
                      length_mm=40, truth=truth, seed=3)
@@ -204,6 +204,36 @@ def test_a_layer_thinner_than_two_voxels_is_read_where_the_labels_miss_it(contra
     assert np.median(np.abs(after)) < 0.5 * np.median(np.abs(before))
 
 
+@pytest.mark.parametrize("spacing, median, p90", [((1.0, 1.0, 1.0), 0.3, 0.6),
+                                                   ((1.0, 1.0, 5.0), 0.5, 1.0)])
+def test_ct_reads_its_skin_from_the_slope_of_the_layer(trunk, spacing, median, p90):
+    """CT's skin is bright against the fat and the air a thousand HU darker: read from what
+    the layer lacks of the fat's signal, an edge a tenth of a millimetre off moves the skin six
+    times as far (at 3 mm 2.02 mm of median error), and a constant 2 mm skin misses the true
+    1.2-3.5 mm (1 mm voxels: 0.59 / 1.47 mm). Read from the moments of the profile's slope,
+    the skin's inner face needs no halfway crossing: the issue's fine-voxel target at 1 mm and
+    its thick-slice one at 1 x 1 x 5 mm (measured 0.13 / 0.37 and 0.30 / 0.69 mm), and the
+    skin itself within half a millimetre (0.12 and 0.43 mm median)."""
+    body, truth = trunk
+    scan = body.scan(spacing_mm=spacing, rotation_deg=(4, -3, 10), flip=(1,), length_mm=24,
+                     truth=truth, seed=1)
+    image = scan.image("ct")
+    labels = segment(image, params=SegmentParams(contrast="ct"))
+    errors = {}
+    for skin in ("constant", "image"):
+        forest = thickness_forest(labels, params=ForestParams(interfaces="image",
+                                                              skin_from=skin))
+        read, _, record = subvoxel_forest(forest, labels, image, "ct")
+        points = forest.skin_points_ras()
+        errors[skin] = np.abs(read.thickness_mm - truth.at(points))
+    assert record["skin"] == "image" and 1.5 < record["skin_mm"]["median"] < 3.2
+    assert np.median(errors["image"]) <= median
+    assert np.percentile(errors["image"], 90) <= p90
+    assert np.median(errors["image"]) < 0.7 * np.median(errors["constant"])
+    skin_error = np.abs(read.skin_mm - truth.at(points, "skin"))
+    assert np.nanmedian(skin_error) <= 0.5
+
+
 def test_labels_only_keeps_the_forest():
     assert read_on_image(ForestParams(interfaces="labels"), "t1") == (False, False)
     auto = ForestParams()                                              # the default: auto
@@ -214,7 +244,9 @@ def test_labels_only_keeps_the_forest():
     assert read_on_image(ForestParams(interfaces="auto", skin_from="constant"), "dixon") == \
         (True, False)
     assert read_on_image(auto, "ct") == (False, False)
-    assert read_on_image(ForestParams(interfaces="image"), "ct") == (True, False)
+    assert read_on_image(ForestParams(interfaces="image"), "ct") == (True, True)
+    assert read_on_image(ForestParams(interfaces="image", skin_from="constant"), "ct") == \
+        (True, False)
     with pytest.raises(ValueError, match="interfaces"):
         ForestParams(interfaces="sub-voxel")
 
