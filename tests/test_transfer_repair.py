@@ -96,3 +96,54 @@ def test_a_field_without_folds_is_returned_as_it_is():
     assert out is calm
     assert report == {"folded_voxels_before": 0, "released_voxels": 0, "rounds": 0,
                       "folded_voxels_after": 0}
+
+
+def test_rounds_solved_near_what_they_free_end_on_the_whole_domains_harmonic_field(
+        monkeypatch):
+    """On a domain much larger than the folds, the rounds solve again only near the voxels
+    they free (``transfer._REPAIR_MARGIN``, here 6 voxels), then the whole domain once: the
+    field returned is the harmonic fill of the constraints it kept (those fixed voxels where
+    it still holds the given values), it has no fold left, and the rounds freed about what
+    the rounds over the whole domain free."""
+    import mri_anatomy.transfer as transfer
+
+    filled, values, fixed, domain, grid, params = _folded_case(shape=(88, 84, 44))
+    solved = []
+
+    def counted(values, fixed, domain, *args, **kwargs):
+        res = harmonic_fill(values, fixed, domain, *args, **kwargs)
+        solved.append(res.unknowns)
+        return res
+
+    monkeypatch.setattr(transfer, "_REPAIR_MARGIN", 6)
+    monkeypatch.setattr(transfer, "harmonic_fill", counted)
+    out, report = _release_folds(filled, values, fixed, domain, grid, params)
+    monkeypatch.undo()
+    _, _, released, used, after = _rounds_written_out(filled, values, fixed, domain, grid,
+                                                      params)
+    whole = int((domain & ~fixed).sum())
+    assert min(solved) < 0.1 * whole and max(solved) >= whole      # near, then the whole
+    assert report["folded_voxels_before"] > 0 and after == 0
+    assert report["folded_voxels_after"] == 0
+    assert report["rounds"] == used
+    assert abs(report["released_voxels"] - released) <= 0.1 * released
+    kept = fixed & np.all(out == values, axis=-1)
+    assert fixed.sum() - kept.sum() == report["released_voxels"]
+    tight = HarmonicParams(tol=1e-5, max_iterations=500)
+    exact = harmonic_fill(values, kept, domain, (params.grid_mm,) * 3, params=tight).values
+    assert np.abs(out - exact)[domain].max() < params.harmonic.tol
+
+
+def test_many_folds_are_repaired_over_the_whole_domain_each_round(monkeypatch):
+    """Where what a round frees, and the margin about it, are no small part of the domain,
+    every round solves the whole domain: the rounds written out, to the solver's tolerance."""
+    import mri_anatomy.transfer as transfer
+
+    filled, values, fixed, domain, grid, params = _folded_case()
+    monkeypatch.setattr(transfer, "_REPAIR_LOCAL_SHARE", 0.0)
+    out, report = _release_folds(filled, values, fixed, domain, grid, params)
+    want, _, released, used, after = _rounds_written_out(filled, values, fixed, domain, grid,
+                                                         params)
+    assert (report["released_voxels"], report["rounds"], report["folded_voxels_after"]) == \
+        (released, used, after)
+    assert np.abs(out - want)[domain].max() < params.harmonic.tol
