@@ -204,19 +204,21 @@ def test_a_layer_thinner_than_two_voxels_is_read_where_the_labels_miss_it(contra
     assert np.median(np.abs(after)) < 0.5 * np.median(np.abs(before))
 
 
-@pytest.mark.parametrize("spacing, median, p90", [((1.0, 1.0, 1.0), 0.3, 0.6),
-                                                   ((1.0, 1.0, 5.0), 0.5, 1.0)])
-def test_ct_reads_its_skin_from_the_slope_of_the_layer(trunk, spacing, median, p90):
+@pytest.mark.parametrize("spacing, length, supersample, median, p90",
+                         [((1.0, 1.0, 1.0), 16, 2, 0.3, 0.6), ((1.0, 1.0, 5.0), 24, 3, 0.5, 1.0)])
+def test_ct_reads_its_skin_from_the_slope_of_the_layer(trunk, spacing, length, supersample,
+                                                        median, p90):
     """CT's skin is bright against the fat and the air a thousand HU darker: read from what
     the layer lacks of the fat's signal, an edge a tenth of a millimetre off moves the skin six
     times as far (at 3 mm 2.02 mm of median error), and a constant 2 mm skin misses the true
     1.2-3.5 mm (1 mm voxels: 0.59 / 1.47 mm). Read from the moments of the profile's slope,
     the skin's inner face needs no halfway crossing: the issue's fine-voxel target at 1 mm and
-    its thick-slice one at 1 x 1 x 5 mm (measured 0.13 / 0.37 and 0.30 / 0.69 mm), and the
-    skin itself within half a millimetre (0.12 and 0.43 mm median)."""
+    its thick-slice one at 1 x 1 x 5 mm (measured 0.13 / 0.44 and 0.30 / 0.69 mm), and the
+    skin itself within half a millimetre (0.12 and 0.43 mm median). The 1 mm grid is 16 mm
+    long and rendered at 2 samples a voxel (24 mm at 3 took a minute to render)."""
     body, truth = trunk
-    scan = body.scan(spacing_mm=spacing, rotation_deg=(4, -3, 10), flip=(1,), length_mm=24,
-                     truth=truth, seed=1)
+    scan = body.scan(spacing_mm=spacing, rotation_deg=(4, -3, 10), flip=(1,),
+                     length_mm=length, supersample=supersample, truth=truth, seed=1)
     image = scan.image("ct")
     labels = segment(image, params=SegmentParams(contrast="ct"))
     errors = {}
