@@ -435,7 +435,7 @@ def _lengths_from_moments(read: dict, air: float, fat: NDArray, under: NDArray,
     signal the layer lacks (:func:`_lengths`), do not serve where the skin is bright against
     the fat and the air far darker (CT: a step of 1000 HU up, one of 130 down): a tenth of a
     millimetre of error in the edge moves the skin read so six times as far (on the layered
-    trunk, CT at 3 mm: median and 90th percentile of the fat's error 2.02/3.8 mm with the skin
+    trunk, CT at 3 mm: median and 90th percentile of the fat's error 2.02/3.09 mm with the skin
     read so, 0.74/1.76 with a constant 2 mm skin, 0.34/0.80 read here).
 
     ``S`` is the profile's level mid-skin where enough rows resolve the skin (as

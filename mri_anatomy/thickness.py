@@ -86,7 +86,7 @@ class ForestParams:
         fat, whose level it is taken at). At 3 mm voxels: T1 0.24/0.57 mm with the skin read
         (0.47/0.90 with its level taken as the tissue's under the fat), 0.51/1.10 with 2 mm;
         Dixon 0.17/0.42 and 0.53/1.40; CT 0.34/0.80 and 0.74/1.76 (read from what the layer
-        lacks, 2.02/3.8).
+        lacks, 2.02/3.09).
     """
 
     thickness_from: str = "fascia"
