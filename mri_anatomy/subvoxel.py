@@ -384,6 +384,22 @@ def _integral(s: NDArray, prof: NDArray, ends: NDArray) -> NDArray[np.float64]:
     return cum[rows, j] + (s[j + 1] - s[j]) * (v0 * frac + 0.5 * (v1 - v0) * frac ** 2)
 
 
+def _resolved_share(read: dict) -> float | None:
+    """The median skin-to-fat share of the rows that resolve the skin (``read["share"]``),
+    where 5 % of them (and 50) do; else None."""
+    share = read["share"]
+    if np.isfinite(share).sum() >= max(50, 0.05 * len(share)):
+        return float(np.nanmedian(share))
+    return None
+
+
+def _fascia_variance(read: dict, rows: NDArray[np.bool_]) -> float:
+    """The point spread's variance along the rows: the median variance of the fascia's slope
+    over ``rows``."""
+    f0, f1, f2 = (read[key][rows] for key in ("fascia_m0", "fascia_m1", "fascia_m2"))
+    return float(np.median(f2 / f0 - (f1 / f0) ** 2))
+
+
 def _skin_share(read: dict, fat: NDArray) -> float | None:
     """The skin's level as a share of the fat's, on one image; None where it cannot be read.
 
@@ -401,16 +417,15 @@ def _skin_share(read: dict, fat: NDArray) -> float | None:
     the skin read 0.4-0.6 mm thin. The moments are taken on the slope, not against the
     tissues' local levels: a level 2 % off moved the fascia's variance by a fifth.
     """
-    share = read["share"]
-    if np.isfinite(share).sum() >= max(50, 0.05 * len(share)):
-        return float(np.nanmedian(share))
+    resolved = _resolved_share(read)
+    if resolved is not None:
+        return resolved
     ok = np.isfinite(read["edge_m0"]) & np.isfinite(read["fascia_m0"]) & \
         (np.abs(read["fascia_m0"]) > 1e-6) & np.isfinite(read["o"])
     if ok.sum() < 50:
         return None
-    m0, m1, m2, f0, f1, f2, o = (read[key][ok] for key in (
-        "edge_m0", "edge_m1", "edge_m2", "fascia_m0", "fascia_m1", "fascia_m2", "o"))
-    variance = float(np.median(f2 / f0 - (f1 / f0) ** 2))
+    m0, m1, m2, o = (read[key][ok] for key in ("edge_m0", "edge_m1", "edge_m2", "o"))
+    variance = _fascia_variance(read, ok)
     with np.errstate(divide="ignore", invalid="ignore"):
         lack = m1 - m0 * o                                          # (F - S) s
         skin = (m2 - m0 * (o ** 2 + variance) - 2.0 * o * lack) / lack
@@ -447,17 +462,15 @@ def _lengths_from_moments(read: dict, air: float, fat: NDArray, under: NDArray,
     take them too. Where fewer than 50 rows are solved, the skin is ``skin_mm``.
     """
     po, o = read["po"], read["o"]
-    m0, m1, m2, f0, f1, f2 = (read[key] for key in ("edge_m0", "edge_m1", "edge_m2",
-                                                     "fascia_m0", "fascia_m1", "fascia_m2"))
+    m0, m1, m2, f0 = (read[key] for key in ("edge_m0", "edge_m1", "edge_m2", "fascia_m0"))
     constant = _lengths(po, None, None, None, skin_mm, None, False)
     with np.errstate(divide="ignore", invalid="ignore"):
         ok = np.isfinite(f0) & (np.abs(f0) > 1e-6)
         if ok.sum() < 50:
             return constant
-        variance = float(np.median(f2[ok] / f0[ok] - (f1[ok] / f0[ok]) ** 2))
-        share = read["share"]
-        resolved = np.isfinite(share).sum() >= max(50, 0.05 * len(share))
-        level = float(np.nanmedian(share)) * fat if resolved else under
+        variance = _fascia_variance(read, ok)
+        share = _resolved_share(read)
+        level = under if share is None else share * fat
         a = level - air
         b = m0 - a
         c2, c1, c0 = b * m0, -2.0 * b * m1, m1 ** 2 - a * (m2 - m0 * variance)
