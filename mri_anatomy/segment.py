@@ -700,8 +700,31 @@ def _segment_t2fs(vol: Volume, params: SegmentParams) -> np.ndarray:
     under = ndimage.binary_dilation(skin) & body & ~skin
     skin_level = float(np.percentile(signal[skin], 90)) if skin.any() else t_fat
     fat |= under & (signal < 0.5 * (fat_level + max(skin_level, t_fat))) & (signal > floor)
+    fat |= _between_skin_and_fat(skin, fat, body & (signal > floor))
     soft = body & ~fat
     return _assemble(body, skin, fat, soft, vol.affine, params)
+
+
+def _between_skin_and_fat(skin: np.ndarray, fat: np.ndarray, tissue: np.ndarray,
+                          layers: int = 2) -> np.ndarray:
+    """The voxels of ``tissue`` in the ``layers`` voxels under ``skin`` that have fat beside
+    them deeper than themselves: what lies between the skin and the subcutaneous fat.
+
+    On a fat-suppressed image such a voxel holds part of the bright skin with the dark fat,
+    or is skin where the skin is thicker than its shell, and reads as bright as muscle. The
+    muscle lies under the fat, never between the fat and the skin, so it is the fat's. On the
+    layered trunk (skin 1.2-3.5 mm) at 3 mm, 1874 fat voxels under the skin read as muscle,
+    5.8 % of the fat, and the trees of the skin voxels above them had no fat to start in (at
+    1 mm, 22 % of the skin voxels over more than 2 mm of fat read 0 mm); taken so, 229, and
+    the fat's Dice went 0.950 to 0.965 (1 mm 0.957 to 0.981). Taken from the deepest layer
+    up, so that a voxel is fat when the one under it became fat."""
+    depth = ndimage.distance_transform_cdt(~skin, metric="chessboard")
+    fat = fat & ~skin
+    out = np.zeros_like(fat)
+    for d in range(layers, 0, -1):
+        deeper = ndimage.binary_dilation((fat | out) & (depth > d), structure=np.ones((3,) * 3))
+        out |= (depth == d) & tissue & ~fat & deeper
+    return out
 
 
 def _segment_dixon(fat_img: Volume, water_img: Volume, params: SegmentParams) -> np.ndarray:

@@ -45,6 +45,10 @@ _IMAGE_CONTRASTS = ("t1", "dixon")
 _SKIN_CONTRASTS = ("t1", "dixon", "t2fs", "ct")
 #: the contrasts whose skin reads about as the tissue under the fat (CT's dermis and muscle)
 _LEAN_SKIN_CONTRASTS = ("ct",)
+#: the contrasts whose skin is a bright ridge between two darker tissues (the air, the
+#: suppressed fat): a row that seems to resolve it reads the blurred ridge's top, below the
+#: skin's level, so its level is read from the slope's moments alone (:func:`_skin_share`)
+_RIDGE_SKIN_CONTRASTS = ("t2fs",)
 
 #: the thickest skin looked for (and measured)
 _SKIN_MAX_MM = 5.0
@@ -309,7 +313,8 @@ def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, 
         out, skin_read = _lengths_from_moments(read, air, lv["fat"], lv["under"], centre,
                                                skin_mm)
     else:
-        level = _skin_share(read, lv["fat"]) if measure_skin and single else None
+        level = _skin_share(read, lv["fat"], resolved=contrast not in _RIDGE_SKIN_CONTRASTS) \
+            if measure_skin and single else None
         out, skin_read = _lengths(read["po"], read["deficit"], lv["fat"], lv["under"], skin_mm,
                                   level, measure_skin)
     o = read["o"]
@@ -400,11 +405,14 @@ def _fascia_variance(read: dict, rows: NDArray[np.bool_]) -> float:
     return float(np.median(f2 / f0 - (f1 / f0) ** 2))
 
 
-def _skin_share(read: dict, fat: NDArray) -> float | None:
+def _skin_share(read: dict, fat: NDArray, resolved: bool = True) -> float | None:
     """The skin's level as a share of the fat's, on one image; None where it cannot be read.
 
     Where 5 % of the rows (and 50) resolve the skin (``read["share"]``; on the layered
-    trunk 12-17 % at 0.8-2 mm voxels, 1.5 % at 3 mm), their median. Elsewhere the skin is
+    trunk 12-17 % at 0.8-2 mm voxels, 1.5 % at 3 mm), their median, unless not ``resolved``
+    (:data:`_RIDGE_SKIN_CONTRASTS`: on T2-FS at 2 mm, the skin so read was 1.74 mm too
+    thick at the median, 1.46 from the moments, and the fat 0.92 / 1.74 mm off against 0.73
+    / 1.51; neither is a measure of the skin). Elsewhere the skin is
     thinner than the blur, and its level is read from the moments of the profile's slope
     (:func:`_interfaces`): a step of height ``h`` at ``a``, blurred by any symmetric point
     spread of variance ``v``, has mass ``h``, first moment ``h a`` and second ``h (a^2 +
@@ -417,9 +425,9 @@ def _skin_share(read: dict, fat: NDArray) -> float | None:
     the skin read 0.4-0.6 mm thin. The moments are taken on the slope, not against the
     tissues' local levels: a level 2 % off moved the fascia's variance by a fifth.
     """
-    resolved = _resolved_share(read)
-    if resolved is not None:
-        return resolved
+    share = _resolved_share(read) if resolved else None
+    if share is not None:
+        return share
     ok = np.isfinite(read["edge_m0"]) & np.isfinite(read["fascia_m0"]) & \
         (np.abs(read["fascia_m0"]) > 1e-6) & np.isfinite(read["o"])
     if ok.sum() < 50:

@@ -185,6 +185,36 @@ def test_the_deepest_fat_is_the_contrasts_own_unless_given():
     assert kept.thickness_mm.max() >= deep - 2 * 4.0, (kept.thickness_mm.max(), deep)
 
 
+def test_what_lies_between_a_fat_suppressed_skin_and_its_fat_is_not_muscle():
+    """On a fat-suppressed T2 the voxels under the skin hold part of the bright skin and of
+    the dark fat, and read as bright as muscle. The layered trunk (skin 1.2-3.5 mm, 2 mm
+    voxels, oblique and flipped): 4.8 % of its subcutaneous fat was labelled muscle there and
+    the fat's Dice was 0.957; measured now 0.4 % and 0.974. Where no fat lies under it, the
+    tissue under the skin stays muscle."""
+    from mri_anatomy.phantom.layers import LayeredTrunk
+    from mri_anatomy.segment import _between_skin_and_fat
+    from mri_anatomy.tissue_classes import MUSCLE, SUBCUTANEOUS_FAT
+
+    body = LayeredTrunk()
+    scan = body.scan(spacing_mm=(2.0, 2.0, 2.0), rotation_deg=(4, -3, 10), flip=(1,),
+                     length_mm=40, truth=body.truth(step_mm=1.0), seed=3)
+    labels = segment(scan.image("t2fs"), params=SegmentParams(contrast="t2fs"))
+    true = scan.labels.mask("subcutaneous_fat")
+    assert ((labels.data == MUSCLE) & true).sum() < 0.01 * true.sum()
+    assert dice(labels.data == SUBCUTANEOUS_FAT, true) >= 0.97
+    # the rule alone: a skin over muscle, over fat only on one side
+    skin = np.zeros((12, 12, 4), bool)
+    skin[0] = True
+    fat = np.zeros_like(skin)
+    fat[3:6, :6] = True
+    tissue = ~skin
+    between = _between_skin_and_fat(skin, fat, tissue)
+    assert between[1:3, :6].all()                 # over the fat: its own, both layers
+    assert not between[:, 8:].any()               # over the muscle alone: muscle (past
+                                                  # the fat's side by a voxel a layer)
+    assert not between[3:].any()                  # nothing under the fat's top
+
+
 @pytest.mark.parametrize("spacing, radius", [((1.0, 1.0, 1.0), 3.0), ((0.9, 0.9, 4.4), 3.0),
                                              ((3.0, 3.0, 3.0), 3.0), ((1.25, 1.25, 7.7), 5.0),
                                              ((0.4, 0.4, 0.4), 3.0)])

@@ -104,10 +104,11 @@ def test_fat_suppressed_t2_read_on_the_image_finds_the_fascia(trunk):
     """T2-FS, fat darker than the edge's own level (halfway from the air to the bright skin):
     the fat is told from the air by its place inside the edge, not by its level (taken by
     level, the fat ended where it read below the edge's, and the thickness read 14.7 mm
-    short: 13.95 / 21.03 mm). At 3 mm read on the image with its skin: measured 0.86 / 2.08
-    mm (bias -0.48), the labels' lengths 0.89 / 4.88; the issue's 0.5 / 1.0 is not met. The
-    skin so read is no measure of the skin (median 4.9 mm, the truth 1.2-3.5): its level is
-    taken as the tissue's under the fat, and a fat-suppressed skin reads brighter."""
+    short: 13.95 / 21.03 mm). At 3 mm read on the image with its skin: measured 0.83 / 1.93
+    mm (bias -0.34), the labels' lengths 0.93 / 4.13; the issue's 0.5 / 1.0 is not met. The
+    skin so read is no measure of the skin (1.5-1.7 mm too thick at 2-3 mm: its level,
+    from the slope's moments, reads low; a fat-suppressed skin is a ridge between two dark
+    tissues, :data:`mri_anatomy.subvoxel._RIDGE_SKIN_CONTRASTS`)."""
     body, truth = trunk
     scan = body.scan(spacing_mm=(3.0, 3.0, 3.0), rotation_deg=(4, -3, 10), flip=(1,),
                      length_mm=40, truth=truth, seed=3)
