@@ -713,7 +713,15 @@ def _register_organs(anatomy, names, starts, masks, scan, body, data, params):
     return moves, why
 
 
-def _neighbours_starts(anatomy, moves, sources, scores):
+#: How far apart (their centroids in the reference, mm) two organs may lie to share their
+#: moves (:func:`_neighbours_starts`): the two kidneys lie 122 mm apart in BodyParts3D, a
+#: kidney and the spleen 61-167, the heart 134-239 from the abdominal organs. On CHAOS
+#: case_19 the left kidney took the heart's move, 217 mm from it (the heart's top of the
+#: field of view had moved it 44 mm), and landed 47 mm off, Dice 0.
+_NEIGHBOURS_MM = 150.0
+
+
+def _neighbours_starts(anatomy, moves, sources, scores, reach_mm=_NEIGHBOURS_MM):
     """For each organ of ``scores`` (name -> its search's score, :func:`_organ_score`), the
     moves its neighbours of ``sources`` took (``moves``: name -> 4 x 4 map), as starts: each
     neighbour's centroid translation (and its mirror image across the sagittal plane for
@@ -727,16 +735,22 @@ def _neighbours_starts(anatomy, moves, sources, scores):
     subject's proportions, the breath). Measured on the ten CHAOS scans: a kidney that the
     transfer left 60 mm off, beyond the search's reach, is found again from the other's move.
 
+    A neighbour is an organ whose centroid lies within ``reach_mm`` of the organ's in the
+    reference (:data:`_NEIGHBOURS_MM`).
+
     Returns name -> (the new start, mm; the neighbour whose move it came from).
     """
     shifts = {n: _centroid_shift(anatomy.structure(n), m) for n, m in moves.items()}
+    centres = {n: anatomy.structure(n).mesh.points_ras_mm.mean(0) for n in shifts}
     normal = np.asarray(anatomy.sagittal_plane.normal, float)
     better = {}
     for name, score in scores.items():
         own = shifts.get(name, np.zeros(3))
         best = score(own)
         starts = []                                      # (start, neighbour)
-        for other in sorted(sources & set(shifts) - {name}):
+        near = [o for o in sorted(sources & set(shifts) - {name}) if name not in centres or
+                np.linalg.norm(centres[o] - centres[name]) <= reach_mm]
+        for other in near:
             shift = shifts[other]
             mirrored = shift - 2 * (shift @ normal) * normal
             for start in (shift, mirrored) if other == anatomy.structure(name).mirror \

@@ -208,6 +208,27 @@ def test_organs_beyond_the_search_are_found_from_their_neighbours_moves(case):
     assert record.to_dict()["taken_from"] == record.taken_from
 
 
+def test_only_organs_near_in_the_reference_share_their_moves(case):
+    """A neighbour's move is tried as a start only where the two organs' centroids lie within
+    the reach in the reference (on CHAOS case_19 the left kidney took the heart's move, 217
+    mm from it, and landed 47 mm off): the left kidney, whose score prefers the liver's move,
+    takes it when the liver is within the reach, and nothing when it lies just beyond."""
+    from mri_anatomy.refine import _NEIGHBOURS_MM, _neighbours_starts
+
+    _, truth, _ = case
+    centre = {s.name: s.mesh.points_ras_mm.mean(0) for s in truth.structures}
+    apart = float(np.linalg.norm(centre["liver"] - centre["kidney_left"]))
+    assert 0 < apart < _NEIGHBOURS_MM
+    target = np.array([30.0, 0.0, 0.0])
+    moves = {n: np.eye(4) for n in ORGANS}
+    moves["liver"][:3, 3] = target
+    scores = {"kidney_left": lambda t: -float(np.linalg.norm(np.asarray(t) - target))}
+    found = _neighbours_starts(truth, moves, set(ORGANS), scores, reach_mm=apart + 1.0)
+    start, other = found["kidney_left"]
+    assert other == "liver" and np.linalg.norm(start - target) < 1.0
+    assert not _neighbours_starts(truth, moves, set(ORGANS), scores, reach_mm=apart - 1.0)
+
+
 def test_organs_transferred_too_small_are_rescaled_by_the_scan(case):
     """Each organ shrunk to 80 % about its centroid and moved by ``SHIFT`` (the transfer
     leaves real organs smaller than they are: on the CT torso its kidneys at 69 and 61 % of
