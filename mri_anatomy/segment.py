@@ -708,11 +708,20 @@ def _segment_t2fs(vol: Volume, params: SegmentParams) -> np.ndarray:
 def _between_skin_and_fat(skin: np.ndarray, fat: np.ndarray, tissue: np.ndarray,
                           layers: int = 2) -> np.ndarray:
     """The voxels of ``tissue`` in the ``layers`` voxels under ``skin`` that have fat beside
-    them deeper than themselves: what lies between the skin and the subcutaneous fat.
+    them deeper than themselves: what lies between the skin and the subcutaneous fat. The
+    muscle lies under the fat, never between the fat and the skin, so such a voxel is the
+    fat's or the skin's.
+
+    On CT the skin (dermis) reads as the muscle does. Where it is thicker than the
+    segmentation's shell, its deeper part was labelled the tissue under the fat and stood
+    between the shell and the fat: on the layered trunk at 1 mm, 15 % of the true skin
+    (4424 of 29 276 voxels), and the trees of the skin voxels above it started late or not at
+    all (the default estimator's 90th percentile 17.7 mm on a 60 mm trunk). One layer taken
+    as skin: 192, and 1.20 mm.
 
     On a fat-suppressed image such a voxel holds part of the bright skin with the dark fat,
-    or is skin where the skin is thicker than its shell, and reads as bright as muscle. The
-    muscle lies under the fat, never between the fat and the skin, so it is the fat's. On the
+    or is skin where the skin is thicker than its shell, and reads as bright as muscle; it is
+    taken as fat. On the
     layered trunk (skin 1.2-3.5 mm) at 3 mm, 1874 fat voxels under the skin read as muscle,
     5.8 % of the fat, and the trees of the skin voxels above them had no fat to start in (at
     1 mm, 22 % of the skin voxels over more than 2 mm of fat read 0 mm); taken so, 229, and
@@ -755,6 +764,9 @@ def _segment_ct(ct: Volume, params: SegmentParams) -> np.ndarray:
     fat = (hu >= lo) & (hu <= hi)
     m_lo, m_hi = params.ct_muscle_hu
     soft = (hu >= m_lo) & (hu <= m_hi)
+    # CT's skin reads as the muscle does: where it is thicker than the shell, what lies
+    # between the shell and the fat is skin (see _between_skin_and_fat)
+    skin = skin | _between_skin_and_fat(skin, fat, body & soft, layers=1)
     return _assemble(body, skin, fat, soft, ct.affine, params)
 
 

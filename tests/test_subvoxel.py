@@ -13,6 +13,7 @@ from mri_anatomy.phantom.layers import LayeredTrunk
 from mri_anatomy.segment import SegmentParams, segment
 from mri_anatomy.subvoxel import read_on_image, subvoxel_forest
 from mri_anatomy.thickness import ForestParams, thickness_forest
+from mri_anatomy.tissue_classes import INNER_BODY
 
 
 @pytest.fixture(scope="module")
@@ -222,6 +223,10 @@ def test_ct_reads_its_skin_from_the_slope_of_the_layer(trunk, spacing, length, s
                      length_mm=length, supersample=supersample, truth=truth, seed=1)
     image = scan.image("ct")
     labels = segment(image, params=SegmentParams(contrast="ct"))
+    # the skin thicker than the segmentation's 2 mm shell is skin, not the tissue under the
+    # fat (measured 0.7 % at 1 mm, 0.5 % at 1 x 1 x 5; it was 15 % and 8.8 %)
+    true_skin = scan.labels.mask("skin")
+    assert ((labels.data >= INNER_BODY) & true_skin).sum() < 0.02 * true_skin.sum()
     errors = {}
     for skin in ("constant", "image"):
         forest = thickness_forest(labels, params=ForestParams(interfaces="image",
