@@ -762,6 +762,14 @@ def _segment_ct(ct: Volume, params: SegmentParams) -> np.ndarray:
     skin = _skin(body, ct.affine, params)
     lo, hi = params.ct_fat_hu
     fat = (hu >= lo) & (hu <= hi)
+    # under a skin thinner than the voxel, the smoothing spreads the air's thousand HU through
+    # it: the fat beneath reads below the fat's range (the layered trunk at 3 mm: 576 of its
+    # 22 455 fat voxels, -208 HU smoothed, -125 raw; fat Dice 0.968). Under the skin (not on
+    # the edge) the voxel's own value decides: 88 left, 0.975. A voxel under the skin darker
+    # than fat by its own value too is the air and the skin blurred (the real ct_abdomen_small,
+    # lying on a pad: TotalSegmentator's fat starts a voxel deeper), not fat.
+    under = ndimage.binary_dilation(skin) & body & ~skin & ~ndimage.binary_dilation(~body)
+    fat |= under & (hu < lo) & (raw >= lo) & (raw <= hi)
     m_lo, m_hi = params.ct_muscle_hu
     soft = (hu >= m_lo) & (hu <= m_hi)
     # CT's skin reads as the muscle does: where it is thicker than the shell, what lies

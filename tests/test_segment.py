@@ -215,6 +215,22 @@ def test_what_lies_between_a_fat_suppressed_skin_and_its_fat_is_not_muscle():
     assert not between[3:].any()                  # nothing under the fat's top
 
 
+def test_ct_fat_under_a_skin_thinner_than_the_voxel_is_fat():
+    """CT at 3 mm: under a skin thinner than the voxel the smoothing spreads the air's
+    thousand HU through it, and the fat beneath read below the fat's range (576 of the layered
+    trunk's 22 455 fat voxels labelled inner body; Dice 0.968). Measured now: 88, 0.975."""
+    from mri_anatomy.phantom.layers import LayeredTrunk
+    from mri_anatomy.tissue_classes import INNER_BODY, SUBCUTANEOUS_FAT
+
+    body = LayeredTrunk()
+    scan = body.scan(spacing_mm=(3.0, 3.0, 3.0), rotation_deg=(4, -3, 10), flip=(1,),
+                     length_mm=40, truth=body.truth(step_mm=1.0), seed=3)
+    labels = segment(scan.image("ct"), params=SegmentParams(contrast="ct"))
+    true = scan.labels.mask("subcutaneous_fat")
+    assert ((labels.data == INNER_BODY) & true).sum() < 0.01 * true.sum()
+    assert dice(labels.data == SUBCUTANEOUS_FAT, true) >= 0.97
+
+
 @pytest.mark.parametrize("spacing, radius", [((1.0, 1.0, 1.0), 3.0), ((0.9, 0.9, 4.4), 3.0),
                                              ((3.0, 3.0, 3.0), 3.0), ((1.25, 1.25, 7.7), 5.0),
                                              ((0.4, 0.4, 0.4), 3.0)])
