@@ -123,7 +123,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from ._parallel import thread_map
+from ._parallel import thread_imap, thread_map
 from .anatomy import ReferenceAnatomy, Structure
 from .field import trilinear
 from .placement import _intensity_bins, _nmi
@@ -604,12 +604,17 @@ def _rescale_organs(anatomy, names, moves, masks, scan, body, data, edges, param
     taken = np.zeros(body.shape, np.int16)
     for own in masks.values():
         taken += own
-    out = {}
-    for name in names:
+
+    def searched(name):
         at = _moved(anatomy.structure(name), moves[name])
         score = _organ_score(at.mesh, scan, body, data, edges, params.margin_mm)
         scale, t = _rescale(score, scales)
-        gain = score(t, scale) - score(np.zeros(3))
+        return at, scale, t, score(t, scale) - score(np.zeros(3))
+
+    # each structure's search reads its own move alone, so they run at once; what each
+    # search finds is then taken in order, where it does not move into those already taken
+    out = {}
+    for name, (at, scale, t, gain) in zip(names, thread_imap(searched, names)):
         if not np.isfinite(gain) or gain <= 0:
             continue
         centre = at.mesh.points_ras_mm.mean(0)
@@ -823,11 +828,21 @@ def _organ_score(mesh, scan, body, data, edges, margin, samples=10_000):
     rel = np.ascontiguousarray(((points - centre) @ to_ijk[:3, :3].T).T)
     origin = centre @ to_ijk[:3, :3].T + to_ijk[:3, 3]
     lookup = _Lookup(data, body)
+    # a search asks for many a candidate again (the rounds of :func:`_rescale` and the
+    # lattices of its levels overlap): each is computed once
+    known: dict[tuple[float, ...], float] = {}
 
     def score(t, s=1.0):
+        t = np.asarray(t, float)
+        key = (*t.tolist(), float(s))
+        if key not in known:
+            known[key] = _score(t, s)
+        return known[key]
+
+    def _score(t, s):
         if not enough:
             return -np.inf
-        ijk = s * rel + (origin + to_ijk[:3, :3] @ np.asarray(t, float))[:, None]
+        ijk = s * rel + (origin + to_ijk[:3, :3] @ t)[:, None]
         ok = lookup.in_body(ijk)
         if ok.sum() < 0.5 * len(inside) or inside[ok].sum() < 0.3 * inside.sum():
             return -np.inf
