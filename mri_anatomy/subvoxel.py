@@ -19,7 +19,9 @@ signal near the edge over the fat's level less the skin's; the skin's level is r
 resolve the skin, else from the moments of the profile's slope (:func:`_skin_share`), which hold
 whatever the point spread. On CT, whose skin is bright against the fat and whose air is a thousand
 HU darker, the halfway crossing at the edge is too unsure for that: the skin's inner face is read
-from the slope's moments alone (:func:`_lengths_from_moments`). The thickness is read under every
+from the slope's moments alone (:func:`_lengths_from_moments`). On a fat-suppressed T2, whose skin
+is a bright ridge between the air and the dark fat, the skin's level is solved for too, from four
+moments (:func:`_lengths_from_ridge`). The thickness is read under every
 skin voxel, as deep as the trees near it reach; those whose profile shows no fat (a layer thinner
 than the voxel, where the image cannot tell the two interfaces apart) keep the forest's value.
 """
@@ -53,8 +55,8 @@ _RIDGE_SKIN_CONTRASTS = ("t2fs",)
 #: the thickest skin looked for (and measured)
 _SKIN_MAX_MM = 5.0
 #: what :func:`_interfaces` reads along each row
-_READINGS = ("po", "deficit", "share", "o", "edge_m0", "edge_m1", "edge_m2", "fascia_m0",
-             "fascia_m1", "fascia_m2")
+_READINGS = ("po", "deficit", "share", "o", "edge_m0", "edge_m1", "edge_m2", "edge_m3",
+             "fascia_m0", "fascia_m1", "fascia_m2")
 
 
 def read_on_image(params, contrast: str) -> tuple[bool, bool]:
@@ -270,6 +272,7 @@ def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, 
     # past the body's edge by the margin the skin's integral takes there (one image only)
     single = signal is edge_signal
     lean_skin = measure_skin and single and contrast in _LEAN_SKIN_CONTRASTS
+    ridge_skin = measure_skin and single and contrast in _RIDGE_SKIN_CONTRASTS
     margin = 3.0 if single else 0.0
     air_prof = air if single else 0.0
     lo = -(2.0 + margin) * float(spacing.max())
@@ -307,17 +310,23 @@ def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, 
         for key, values in _interfaces(
                 s, prof, eprof, lv["fat"][sl], lv["under"][sl], lv["edge_fat"][sl],
                 lv["edge_under"][sl], air, reach[sl], voxel[sl], margin, air_prof,
-                lean_skin=lean_skin).items():
+                moments="lean" if lean_skin else "ridge" if ridge_skin else "sparse").items():
             read[key][sl] = values
+    o = read["o"]
     if lean_skin:
         out, skin_read = _lengths_from_moments(read, air, lv["fat"], lv["under"], centre,
                                                skin_mm)
+    elif ridge_skin and (ridged := _lengths_from_ridge(read, air, lv["fat"], lv["under"],
+                                                       centre, skin_mm)) is not None:
+        # the edge as the moments place it: the halfway crossing of a ridge's blur lies
+        # outside it
+        out, skin_read, edge = ridged
+        o = np.where(np.isfinite(edge), o + edge, o)
     else:
         level = _skin_share(read, lv["fat"], resolved=contrast not in _RIDGE_SKIN_CONTRASTS) \
             if measure_skin and single else None
         out, skin_read = _lengths(read["po"], read["deficit"], lv["fat"], lv["under"], skin_mm,
                                   level, measure_skin)
-    o = read["o"]
     good = np.isfinite(out)
     thickness[roots[good]] = out[good]
     measured[roots[good]] = True
@@ -443,9 +452,11 @@ def _skin_share(read: dict, fat: NDArray, resolved: bool = True) -> float | None
 
 
 def _lengths_from_moments(read: dict, air: float, fat: NDArray, under: NDArray,
-                          centre: NDArray, skin_mm: float, neighbours: int = 96):
+                          centre: NDArray, skin_mm: float, neighbours: int = 96,
+                          share: float | None = None, variance: float | None = None,
+                          edge_out: NDArray | None = None):
     """The fat's and the skin's thickness per row from the moments of the profile's slope over
-    the layer from the air into the fat (:func:`_interfaces` with ``lean_skin``), for a skin
+    the layer from the air into the fat (:func:`_interfaces` with ``moments="lean"``), for a skin
     whose level lies near the tissue's under the fat (CT's dermis and muscle).
 
     The layer is two steps, air ``A`` to skin ``S`` at the edge ``e`` and skin to fat ``F`` at
@@ -476,8 +487,10 @@ def _lengths_from_moments(read: dict, air: float, fat: NDArray, under: NDArray,
         ok = np.isfinite(f0) & (np.abs(f0) > 1e-6)
         if ok.sum() < 50:
             return constant
-        variance = _fascia_variance(read, ok)
-        share = _resolved_share(read)
+        if variance is None:
+            variance = _fascia_variance(read, ok)
+        if share is None:
+            share = _resolved_share(read)
         level = under if share is None else share * fat
         a = level - air
         b = m0 - a
@@ -501,8 +514,100 @@ def _lengths_from_moments(read: dict, air: float, fat: NDArray, under: NDArray,
     near = near.reshape(len(po), k)
     t = po - np.median(inner[near], axis=1)
     good = np.isfinite(t)
+    if edge_out is not None:
+        edge_out[good] = np.median((edges[pick, rows] - o)[solved][near], axis=1)[good]
     return (np.where(good, np.maximum(t, 0.0), np.nan),
             np.where(good, np.median(skin[near], axis=1), np.nan))
+
+
+def _lengths_from_ridge(read: dict, air: float, fat: NDArray, under: NDArray, centre: NDArray,
+                        skin_mm: float, neighbours: int = 96, smooth: int = 16):
+    """The fat's and the skin's thickness per row for a skin that is a bright ridge between
+    the air and a suppressed fat (:data:`_RIDGE_SKIN_CONTRASTS`): no row reads its level (the
+    blurred top lies below it), and the signal its layer lacks of the fat's is an excess. None
+    where the image does not resolve it (fewer than 50 rows solved: the layered trunk at 4 mm
+    voxels), and the caller reads it as on T1.
+
+    The skin's level is solved for, from the moments of the profile's slope over the layer
+    from the air into the fat (:func:`_interfaces` with ``moments="ridge"``): two steps, at
+    the edge ``e`` and the skin's inner face ``u``, blurred by a symmetric point spread of
+    variance ``v``, so the moments less the spread's terms are the power sums ``a e^k +
+    b u^k`` (k = 0..3; :func:`_two_steps`), which give ``e``, ``u`` and the step ``a`` from
+    the air to the skin. The solve is not linear in the moments, and one row's carry the noise
+    of the whole layer (the layered trunk, T2-FS at 1 mm: solved row by row, the skin read
+    1.3 mm too thick), so each row's moments, about its edge's halfway crossing, are the
+    medians of its ``neighbours`` nearest rows' (``centre``: the rows' points, mm) before the
+    solve, and the skin's level is their median share of the fat's (the layered trunk: 4.36,
+    4.33, 4.06 at 1, 2, 3 mm voxels; 0.45 over a fat of 0.10 and its noise). With that level
+    the lengths are read as for CT (:func:`_lengths_from_moments`). ``v`` is pooled over the
+    rows' fascia steps about their halfway crossings (each row's variance about its own
+    centroid is biased low by the centroid's noise: 0.35 mm^2 at 1 mm, where a nearly
+    noiseless image reads 0.43; pooled 0.42). The fascia of a suppressed fat is a step of
+    about a sixth of T1's against the same noise: the thickness is the median of the
+    ``smooth`` nearest rows' (at 2 mm voxels, a radius of about 4 mm; the median error 0.33 ->
+    0.20 mm, the 90th percentile 0.79 -> 0.48; at 3 mm 0.49 / 1.19 -> 0.26 / 0.66).
+    """
+    po, o = read["po"], read["o"]
+    m0, m1, m2, m3, f0, f1, f2 = (read[key] for key in (
+        "edge_m0", "edge_m1", "edge_m2", "edge_m3", "fascia_m0", "fascia_m1", "fascia_m2"))
+    rows = np.flatnonzero(np.isfinite(m0) & np.isfinite(f0) & np.isfinite(po) &
+                          (np.abs(f0) > 1e-6))
+    if len(rows) < 50:
+        return None
+    p = (po + o)[rows]
+    f0, f1, f2 = f0[rows], f1[rows] - p * f0[rows], \
+        f2[rows] - 2.0 * p * f1[rows] + p ** 2 * f0[rows]
+    variance = float(f2.sum() / f0.sum() - (f1.sum() / f0.sum()) ** 2)
+    x = o[rows]
+    mu = np.stack([m0[rows], m1[rows] - x * m0[rows],
+                   m2[rows] - 2.0 * x * m1[rows] + x ** 2 * m0[rows],
+                   m3[rows] - 3.0 * x * m2[rows] + 3.0 * x ** 2 * m1[rows] - x ** 3 * m0[rows]])
+    mu = _neighbour_median(mu, centre[rows], neighbours)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e, u = _two_steps(*mu, variance)
+        shares = (air + (mu[1] - mu[0] * u) / (e - u)) / fat[rows]
+    good = np.isfinite(shares) & (u - e >= 0.3) & (u - e <= _SKIN_MAX_MM + 1.0)
+    if good.sum() < 50:
+        return None
+    edge = np.full(len(po), np.nan)
+    t, skin = _lengths_from_moments(read, air, fat, under, centre, skin_mm, neighbours,
+                                    share=float(np.median(shares[good])), variance=variance,
+                                    edge_out=edge)
+    read_ = np.flatnonzero(np.isfinite(t))
+    if smooth > 1 and len(read_) >= smooth:
+        t[read_] = _neighbour_median(t[read_][None], centre[read_], smooth)[0]
+    return t, skin, edge
+
+
+def _neighbour_median(values: NDArray, points: NDArray, k: int, chunk: int = 32768
+                      ) -> NDArray[np.float64]:
+    """Per row of ``values`` (m, n), the median over each of the ``n`` ``points``' ``k``
+    nearest (itself among them), in chunks of points (m x chunk x k at a time)."""
+    k = min(k, len(points))
+    tree = cKDTree(points)
+    out = np.empty(values.shape)
+    for start in range(0, len(points), chunk):
+        sl = slice(start, start + chunk)
+        _, near = tree.query(points[sl], k=k, workers=-1)
+        near = near.reshape(-1, k)
+        for i, row in enumerate(values):
+            out[i, sl] = np.median(row[near], axis=1)
+    return out
+
+
+def _two_steps(m0, mu1, mu2, mu3, variance):
+    """The two positions ``e < u`` of two blurred steps whose slope has the moments ``m0``,
+    ``mu1..mu3`` (about any origin, the positions then about it too) under a symmetric point
+    spread of ``variance``: with ``q_k = a e^k + b u^k`` (``q_0 = m0``, ``q_1 = mu1``,
+    ``q_2 = mu2 - m0 variance``, ``q_3 = mu3 - 3 variance mu1``), ``e`` and ``u`` are the roots
+    of ``x^2 = c_1 x + c_0``, where ``[[q_0, q_1], [q_1, q_2]] (c_0, c_1) = (q_2, q_3)``."""
+    q2 = mu2 - m0 * variance
+    q3 = mu3 - 3.0 * variance * mu1
+    det = m0 * q2 - mu1 ** 2
+    c0 = (q2 ** 2 - mu1 * q3) / det
+    c1 = (m0 * q3 - mu1 * q2) / det
+    disc = np.sqrt(c1 ** 2 + 4.0 * c0)
+    return 0.5 * (c1 - disc), 0.5 * (c1 + disc)
 
 
 def _lengths(po, deficit, fat, under, skin_mm, share, measure_skin):
@@ -527,13 +632,15 @@ def _lengths(po, deficit, fat, under, skin_mm, share, measure_skin):
 
 
 def _interfaces(s, prof, eprof, fat, under, edge_fat, edge_under, air, reach, voxel,
-                margin=0.0, air_prof=0.0, lean_skin=False):
+                margin=0.0, air_prof=0.0, moments="sparse"):
     """Along each row's profile (:data:`_READINGS`): the length from the body's edge to the
     fascia (``po``; see the module notes), the signal the layer lacks of the fat's
     (``deficit``, :func:`_lengths`), the skin's share of the fat's level where the profile
     resolves the skin (``share``), the edge's position on the profile (``o``, its ``s``), and
-    the moments the skin's level is read from where none does (:func:`_skin_share`); NaN
-    where the profile shows no fat (the share: where it does not resolve the skin)."""
+    the moments the skin's level is read from where none does (:func:`_skin_share`, or with
+    ``moments`` ``"lean"`` :func:`_lengths_from_moments`, ``"ridge"``
+    :func:`_lengths_from_ridge`); NaN where the profile shows no fat (the share: where it does
+    not resolve the skin)."""
     n = len(prof)
     # the body's edge: going in, the first crossing of halfway from air to the tissue that
     # reads nearest air
@@ -605,28 +712,38 @@ def _interfaces(s, prof, eprof, fat, under, edge_fat, edge_under, air, reach, vo
     # first moment h a and second h (a^2 + v)): over the layer from before the edge to ``q``,
     # and over the fascia's step, 2 voxels either side of it, on rows where the two do not
     # meet; on every fourth row (a median over the body's: on 256x256x200 they took 0.4 s
-    # of 3.9 on all). With ``lean_skin`` (:func:`_lengths_from_moments`), on every row, the
-    # layer's to 4 voxels past ``q`` (where the fat allows: the blur of the skin's step into
-    # the fat is all counted) and the fascia's 3 voxels either side (a variance of the slope
-    # cut at 2 voxels read the skin 0.2-0.5 mm thin at 2-3 mm voxels, CT)
-    every = slice(None, None, 1 if lean_skin else 4)
-    half_fascia = (3.0 if lean_skin else 2.0) * voxel
+    # of 3.9 on all). With ``moments="lean"`` (:func:`_lengths_from_moments`), on every row,
+    # the layer's to 4 voxels past ``q`` (where the fat allows: the blur of the skin's step
+    # into the fat is all counted) and the fascia's 3 voxels either side (a variance of the
+    # slope cut at 2 voxels read the skin 0.2-0.5 mm thin at 2-3 mm voxels, CT). With
+    # ``"ridge"`` (:func:`_lengths_from_ridge`) the layer's third moment too, to 1.5 voxels
+    # past ``q``: the higher moments weigh the far end of the window, where the fat's own
+    # slope (a bias field's) and the tail of the skin's step pull the other way (the layered
+    # trunk, T2-FS at 3 mm: the skin's level solved at 5.24, 4.70, 4.06 and 3.62 times the
+    # fat's to 0, 1, 1.5 and 2 voxels past ``q``; 4.3 is true)
+    full = moments != "sparse"
+    every = slice(None, None, 1 if full else 4)
+    half_fascia = (3.0 if full else 2.0) * voxel
     mid = 0.5 * (s[1:] + s[:-1])
     slope = np.diff(prof[every], axis=1)
     p0 = np.nan_to_num(p)
 
-    def moments(lo_, hi_):
+    def slope_moments(lo_, hi_, orders):
         inside = (mid[None, :] >= lo_[every, None]) & (mid[None, :] <= hi_[every, None])
-        out = np.full((3, n), np.nan)
-        out[:, every] = [((mid[None, :] ** k) * slope * inside).sum(1) for k in range(3)]
+        out = np.full((orders, n), np.nan)
+        out[:, every] = [((mid[None, :] ** k) * slope * inside).sum(1) for k in range(orders)]
         return out
 
-    hi = np.maximum(q, np.minimum(p0 - half_fascia, q + 4.0 * voxel)) if lean_skin else q
-    e0, e1, e2 = moments(o0 - w, hi)
-    f0, f1, f2 = moments(p0 - half_fascia, p0 + half_fascia)
+    past_q = {"sparse": 0.0, "lean": 4.0, "ridge": 1.5}[moments]
+    hi = np.maximum(q, np.minimum(p0 - half_fascia, q + past_q * voxel))
+    edge = slope_moments(o0 - w, hi, 4 if moments == "ridge" else 3)
+    e0, e1, e2 = edge[:3]
+    e3 = edge[3] if moments == "ridge" else np.full(n, np.nan)
+    f0, f1, f2 = slope_moments(p0 - half_fascia, p0 + half_fascia, 3)
     clean = near_edge & ~bad & (q + half_fascia <= p0)
     return {"po": np.where(bad, np.nan, po), "deficit": np.where(bad, np.nan, deficit),
             "share": share, "o": np.where(bad, np.nan, o),
             **{key: np.where(clean, value, np.nan) for key, value in
-               (("edge_m0", e0), ("edge_m1", e1), ("edge_m2", e2), ("fascia_m0", f0),
+               (("edge_m0", e0), ("edge_m1", e1), ("edge_m2", e2), ("edge_m3", e3),
+                ("fascia_m0", f0),
                 ("fascia_m1", f1), ("fascia_m2", f2))}}

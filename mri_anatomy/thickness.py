@@ -67,11 +67,15 @@ class ForestParams:
         :mod:`mri_anatomy.phantom` (a constant 2 mm skin), T1: lean at 3.5 x 3.5 x 6 mm (2.9 mm of
         fat) 0.88/2.34 with the labels, 0.82/2.67 with the image; obese at 3 mm 2.21/11.3 and
         0.91/2.11; android at 3.5 x 3.5 x 6 mm 2.59/4.60 and 0.87/2.36. T2-FS (fat darker than the
-        edge's level, halfway from the air to the bright skin), read on the image with its skin:
-        1.00/2.28 at 3 mm, 0.65/2.08 at 2 mm, against 0.93/5.66 and 0.92/23.7 with the labels (the
-        layered trunk 30 mm long); but on the ten CHAOS scans (``benchmarks/bench_real.py``) the
-        four organs' mean Dice was 0.553 with the image against 0.612 with the labels (case 02 0.346
-        against 0.703), so T2-FS keeps the labels.
+        edge's level, halfway from the air to the bright skin), read on the image with its skin
+        solved from four moments of the slope (:func:`mri_anatomy.subvoxel._lengths_from_ridge`):
+        1 mm 0.14/0.37, 2 mm 0.20/0.48, 3 mm 0.26/0.66, 1 x 1 x 5 mm 0.24/0.57, 0.8 x 0.8 x 6 mm
+        0.36/0.82, against 0.60/1.26, 0.62/1.59, 0.87/4.05, 0.56/1.42 and 0.72/13.8 with the
+        labels (2026-12-24); but on the ten CHAOS scans (``benchmarks/bench_real.py``, 1.25 x 1.25
+        x 7.7 mm) the reading ran past the labels' 30 mm cap (median 9-14 mm against 6) and the
+        four organs' mean Dice was 0.626 with the image against 0.648 with the labels (earlier,
+        with the skin's level from three moments, 0.553 against 0.612), so T2-FS keeps the
+        labels.
     skin_from : {"auto", "image", "constant"}
         With ``interfaces: image``, the skin's thickness (taken off the edge-to-fascia length):
         ``image``, what the layer lacks of the fat's signal, the skin's level read where the image
@@ -80,10 +84,10 @@ class ForestParams:
         under the fat's; on CT, whose bright skin and dark air make the signal the layer lacks
         six times as sensitive to the edge as to the skin, the skin's inner face is read from the
         slope's moments alone (:func:`mri_anatomy.subvoxel._lengths_from_moments`); ``constant``,
-        the segmentation's ``skin_mm``; ``auto``: ``image`` (3 mm on T2-FS: 1.00/2.28 mm with the
-        skin read, 1.71/3.61 with 2 mm; on T2-FS it corrects the edge rather than measures the
-        skin, which reads about 5 mm: a fat-suppressed skin is brighter than the tissue under the
-        fat, whose level it is taken at). At 3 mm voxels: T1 0.24/0.57 mm with the skin read
+        the segmentation's ``skin_mm``; ``auto``: ``image`` (on T2-FS, whose skin is a bright
+        ridge between the air and the suppressed fat, its level is solved for with its place: at
+        3 mm the skin reads 0.11/0.32 mm off, where from three moments it read 1.5-1.7 mm too
+        thick). At 3 mm voxels: T1 0.24/0.57 mm with the skin read
         (0.47/0.90 with its level taken as the tissue's under the fat), 0.51/1.10 with 2 mm;
         Dixon 0.17/0.42 and 0.53/1.40; CT 0.34/0.80 and 0.74/1.76 (read from what the layer
         lacks, 2.02/3.09).
