@@ -265,6 +265,8 @@ def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, 
     step_mm = step_voxels * float(spacing.min())
     # a voxel's extent along each normal
     voxel = np.max(np.abs(inward @ (m / spacing)) * spacing, axis=1)
+    # the variance of a voxel's box along each normal (a cube's is the same along any)
+    box_variance = np.sum((inward @ (m / spacing) * spacing) ** 2, axis=1) / 12.0
     depth = np.zeros(forest.n_skin)
     if forest.n_fat:
         pos = np.searchsorted(forest.skin_index, forest.root)
@@ -317,7 +319,7 @@ def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, 
         out, skin_read = _lengths_from_moments(read, air, lv["fat"], lv["under"], centre,
                                                skin_mm)
     elif ridge_skin and (ridged := _lengths_from_ridge(read, air, lv["fat"], lv["under"],
-                                                       centre, skin_mm)) is not None:
+                                                       centre, skin_mm, box_variance)) is not None:
         # the edge as the moments place it: the halfway crossing of a ridge's blur lies
         # outside it
         out, skin_read, edge = ridged
@@ -521,7 +523,8 @@ def _lengths_from_moments(read: dict, air: float, fat: NDArray, under: NDArray,
 
 
 def _lengths_from_ridge(read: dict, air: float, fat: NDArray, under: NDArray, centre: NDArray,
-                        skin_mm: float, neighbours: int = 96, smooth: int = 16):
+                        skin_mm: float, box_variance: NDArray | None = None,
+                        neighbours: int = 96, smooth: int = 16):
     """The fat's and the skin's thickness per row for a skin that is a bright ridge between
     the air and a suppressed fat (:data:`_RIDGE_SKIN_CONTRASTS`): no row reads its level (the
     blurred top lies below it), and the signal its layer lacks of the fat's is an excess. None
@@ -542,7 +545,10 @@ def _lengths_from_ridge(read: dict, air: float, fat: NDArray, under: NDArray, ce
     the lengths are read as for CT (:func:`_lengths_from_moments`). ``v`` is pooled over the
     rows' fascia steps about their halfway crossings (each row's variance about its own
     centroid is biased low by the centroid's noise: 0.35 mm^2 at 1 mm, where a nearly
-    noiseless image reads 0.43; pooled 0.42). The fascia of a suppressed fat is a step of
+    noiseless image reads 0.43; pooled 0.42), over rows whose voxel box is about as long along
+    their normal (``box_variance``, :func:`_pooled_variance`: one pool on a cubic grid; by
+    groups, at 0.8 x 0.8 x 6 mm the fat read 0.36 / 0.82 -> 0.26 / 0.68 mm off, at 1 x 1 x 5
+    0.24 / 0.57 -> 0.20 / 0.51). The fascia of a suppressed fat is a step of
     about a sixth of T1's against the same noise: the thickness is the median of the
     ``smooth`` nearest rows' (at 2 mm voxels, a radius of about 4 mm; the median error 0.33 ->
     0.20 mm, the 90th percentile 0.79 -> 0.48; at 3 mm 0.49 / 1.19 -> 0.26 / 0.66).
@@ -557,14 +563,16 @@ def _lengths_from_ridge(read: dict, air: float, fat: NDArray, under: NDArray, ce
     p = (po + o)[rows]
     f0, f1, f2 = f0[rows], f1[rows] - p * f0[rows], \
         f2[rows] - 2.0 * p * f1[rows] + p ** 2 * f0[rows]
-    variance = float(f2.sum() / f0.sum() - (f1.sum() / f0.sum()) ** 2)
+    variance = _pooled_variance(f0, f1, f2, None if box_variance is None else
+                                box_variance[rows], box_variance)
+    row_variance = variance[rows] if np.ndim(variance) else variance
     x = o[rows]
     mu = np.stack([m0[rows], m1[rows] - x * m0[rows],
                    m2[rows] - 2.0 * x * m1[rows] + x ** 2 * m0[rows],
                    m3[rows] - 3.0 * x * m2[rows] + 3.0 * x ** 2 * m1[rows] - x ** 3 * m0[rows]])
     mu = _neighbour_median(mu, centre[rows], neighbours)
     with np.errstate(divide="ignore", invalid="ignore"):
-        e, u = _two_steps(*mu, variance)
+        e, u = _two_steps(*mu, row_variance)
         shares = (air + (mu[1] - mu[0] * u) / (e - u)) / fat[rows]
     good = np.isfinite(shares) & (u - e >= 0.3) & (u - e <= _SKIN_MAX_MM + 1.0)
     if good.sum() < 50:
@@ -577,6 +585,29 @@ def _lengths_from_ridge(read: dict, air: float, fat: NDArray, under: NDArray, ce
     if smooth > 1 and len(read_) >= smooth:
         t[read_] = _neighbour_median(t[read_][None], centre[read_], smooth)[0]
     return t, skin, edge
+
+
+def _pooled_variance(f0, f1, f2, box=None, box_of=None, groups: int = 8, least: int = 500):
+    """The point spread's variance along the rows: the fascia steps' slope moments ``f0..f2``
+    (each row's about its halfway crossing) pooled over rows whose voxel box is about as long
+    along their normal (``box``: its variance there; up to ``groups`` quantile groups of
+    ``least`` rows or more), and given at the rows ``box_of`` (their boxes' variance) by
+    theirs, linearly between the groups' medians; a float where the box is the same along
+    every normal (a cubic grid) or ``box`` is None."""
+    def pooled(sel):
+        a, b, c = f0[sel].sum(), f1[sel].sum(), f2[sel].sum()
+        return float(c / a - (b / a) ** 2)
+
+    k = 0 if box is None or np.ptp(box) <= 1e-3 * np.max(box) else \
+        int(min(groups, len(box) // least))
+    if k < 2:
+        return pooled(slice(None))
+    edges = np.quantile(box, np.linspace(0.0, 1.0, k + 1))
+    which = np.clip(np.searchsorted(edges, box, side="right") - 1, 0, k - 1)
+    kept = [g for g in range(k) if np.any(which == g)]
+    values = np.array([pooled(which == g) for g in kept])
+    mid = np.array([np.median(box[which == g]) for g in kept])
+    return np.interp(box_of, mid, values)
 
 
 def _neighbour_median(values: NDArray, points: NDArray, k: int, chunk: int = 32768

@@ -103,7 +103,8 @@ def test_coarse_and_thick_slice_voxels_read_on_the_image(trunk, spacing, median,
 
 
 @pytest.mark.parametrize("spacing, length, median, p90",
-                         [((3.0, 3.0, 3.0), 40, 0.5, 1.0), ((2.0, 2.0, 2.0), 40, 0.3, 0.6)])
+                         [((3.0, 3.0, 3.0), 40, 0.5, 1.0), ((2.0, 2.0, 2.0), 40, 0.3, 0.6),
+                          ((1.0, 1.0, 5.0), 30, 0.5, 1.0)])
 def test_fat_suppressed_t2_read_on_the_image_with_its_skin_solved(trunk, spacing, length,
                                                                   median, p90):
     """T2-FS read on the image (not its default: on the CHAOS scans, 1.25 x 1.25 x 7.7 mm, the
@@ -115,7 +116,9 @@ def test_fat_suppressed_t2_read_on_the_image_with_its_skin_solved(trunk, spacing
     the slope (:func:`mri_anatomy.subvoxel._lengths_from_ridge`), the issue's targets hold at 3 and
     2 mm (measured 0.26 / 0.66 and 0.20 / 0.48 mm on the bench's grid; read with the skin's
     level from three moments, 0.86 / 1.98 and 0.73 / 1.51, the skin 1.5-1.7 mm too thick),
-    and the skin itself within half a millimetre. The 2 mm target is near: over five seeds of
+    and the skin itself within half a millimetre; at 1 x 1 x 5 mm the thick slices' (0.20 /
+    0.51, the point spread pooled by the voxel's length along the normal). The 2 mm target is
+    near: over five seeds of
     this grid's noise and bias field the 90th percentile read 0.48-0.61 mm (0.57 here)."""
     body, truth = trunk
     scan = body.scan(spacing_mm=spacing, rotation_deg=(4, -3, 10), flip=(1,),
