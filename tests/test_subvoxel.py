@@ -154,6 +154,28 @@ def test_two_steps_are_solved_from_four_moments():
         assert b > 0 or prof.max() < a           # a ridge's top reads below its level
 
 
+def test_the_point_spread_is_pooled_by_the_voxels_length_along_the_normal():
+    """Rows whose voxel box is longer along their normal blur more: pooled by the box, each
+    row gets its own group's variance; on a cubic grid (one box) one pool."""
+    from mri_anatomy.subvoxel import _pooled_variance
+
+    rng = np.random.default_rng(0)
+    box = np.repeat([1.0 / 12, 25.0 / 12], 2000)             # 1 mm and 5 mm along the normal
+    true = 0.3 + box
+    x = np.linspace(-12.0, 12.0, 481)
+    mid = 0.5 * (x[1:] + x[:-1])
+    moments = []
+    for v in true:
+        slope = np.diff(0.5 * (1 + erf(x / np.sqrt(2 * v))))
+        slope = slope * rng.uniform(0.8, 1.2) + rng.normal(0, 2e-5, len(slope))
+        moments.append([np.sum(mid ** k * slope) for k in range(3)])
+    f0, f1, f2 = np.array(moments).T
+    by_box = _pooled_variance(f0, f1, f2, box, box)
+    np.testing.assert_allclose(by_box, true, rtol=0.02)
+    one = _pooled_variance(f0, f1, f2, np.full_like(box, 1.0), None)
+    assert np.isscalar(one) and np.mean(true) * 0.97 < one < np.mean(true) * 1.03
+
+
 @pytest.mark.parametrize("contrast, p90", [("dixon", 0.6), ("t1", 0.5)])
 def test_2mm_voxels_meet_the_fine_voxel_target(trunk, contrast, p90):
     """At 2 mm the image's reading meets the issue's 0.3 and 0.6 mm. On T1 the skin is read
