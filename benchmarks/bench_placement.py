@@ -14,7 +14,8 @@ CHAOS MRI (liver, kidneys, spleen); the median over those structures of the plac
 structure's centroid minus the label's. Printed per case: the error of the image placement
 (refined by the affine image registration), of its search alone (before the refinement) and
 of the skin-only search (``register.init: search``), the placement's confidence and seconds;
-then the share within 10 mm and the median. Asserts nothing.
+then the share within 10 mm and the median, and how many of those placed more than 10 mm off
+(and of those within) the placement calls ambiguous. Asserts nothing.
 """
 
 from __future__ import annotations
@@ -88,10 +89,13 @@ def _row(case, reference, labels, placement, search, seconds, pairs=None, error=
            "search_mm": error(placement.search_transform),
            "skin_mm": error(search),
            "refined": placement.refined, "confidence": placement.confidence,
+           "spread_mm": placement.spread_mm, "ambiguous": placement.ambiguous,
            "seconds": seconds}
     print(f"{case:36s} image {row['image_mm']:7.1f} mm (search {row['search_mm']:7.1f}, "
           f"{'refined' if row['refined'] == 'affine' else 'not refined'})  skin "
-          f"{row['skin_mm']:7.1f} mm  confidence {row['confidence']:.2f}  {seconds:.1f} s",
+          f"{row['skin_mm']:7.1f} mm  confidence {row['confidence']:.2f}  spread "
+          f"{row['spread_mm']:5.0f} mm{' ambiguous' if row['ambiguous'] else ''}  "
+          f"{seconds:.1f} s",
           flush=True)
     return row
 
@@ -226,6 +230,14 @@ def main(argv=None):
         if e.size:
             print(f"{key[:-3]:6s}: within 10 mm {np.mean(e <= 10):.0%} of {e.size}, median "
                   f"{np.median(e):.1f} mm, 95th percentile {np.percentile(e, 95):.1f} mm")
+    # what the ambiguity flag says: of the placements 10 mm or more off, how many it names;
+    # of those within, how many it names needlessly
+    e = np.abs([r["image_mm"] for r in rows])
+    flag = np.array([r["ambiguous"] for r in rows], bool)
+    off = np.isfinite(e) & (e > 10)
+    if len(rows):
+        print(f"ambiguous: {int((flag & off).sum())} of the {int(off.sum())} placed more than "
+              f"10 mm off, {int((flag & ~off).sum())} of the {int((~off).sum())} within")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
     return 0

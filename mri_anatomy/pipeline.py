@@ -439,7 +439,8 @@ def _fatmap(image, params: PipelineParams, reference: ReferenceAnatomy | None,
             diagnostics.setdefault("notes", []).append(
                 f"the placement along the body is ambiguous (confidence "
                 f"{placement.confidence:.2f}: {placement.height_mm:.0f} mm, runner-up "
-                f"{placement.runner_up_height_mm:.0f} mm of the reference's height); check "
+                f"{placement.runner_up_height_mm:.0f} mm of the reference's height; heights "
+                f"as good over {placement.spread_mm:.0f} mm); check "
                 f"placement.png, or give register: init: landmarks")
     return parts, diagnostics
 

@@ -15,7 +15,9 @@ the band's centre on the body's centre across the axis (:func:`place_reference`)
    the body axis, by the same score;
 3. the best and the runner-up (a placement more than 40 mm away along the axis) are recorded
    with their scores and a confidence (the best's margin over the runner-up, in units of the
-   score's spread over the heights); an ambiguous placement is said so.
+   score's spread over the heights), and the spread along the body of the heights that score
+   as well within the score's own sampling noise (:func:`_axis_spread`); a placement whose
+   confidence is low or whose spread is wide is said to be ambiguous.
 
 The result is a similarity with separate in-plane and axial scales (reference RAS mm -> scan RAS
 mm), the registration's initial alignment (:mod:`.register`).
@@ -235,6 +237,13 @@ class PlaceParams:
         too low (a trunk band's outline prefers the lower abdomen); hence 0.
     ambiguous : float
         A confidence below this is said to be ambiguous.
+    ambiguous_spread_mm : float
+        So is a placement whose heights that score as well as the best, within the score's
+        sampling noise, spread over more than this along the body (subject mm). Measured
+        (``benchmarks/bench_placement.py``): of the 40 phantom bands, 2 of the 8 placed more
+        than 10 mm off are so named (the obese pelvis on Dixon, 104 and 39 mm off), 3 of the 32
+        within; of the CT torso and the ten CHAOS scans, 3 of the 7 off (CHAOS 05, 08, 15) and 1
+        of the 4 within; with the confidence alone, none.
     partial : float
         ``auto`` places from the image a scan whose body spans less than this share of the
         reference's height.
@@ -260,6 +269,7 @@ class PlaceParams:
     similarity: str = "nmi"
     skin_weight: float = 0.0
     ambiguous: float = 0.25
+    ambiguous_spread_mm: float = 30.0
     partial: float = 0.85
     samples: int = 30_000
     refine: str = "auto"
@@ -297,6 +307,8 @@ class Placement:
     confidence : float
         (best - runner-up) over the spread of the best scores per height.
     ambiguous : bool
+        The confidence under ``PlaceParams.ambiguous`` or the spread over
+        ``ambiguous_spread_mm``.
     candidates : (N, 3) array
         Coarse heights, best scale's score at each, and that scale: for a figure.
     refined : str
@@ -307,6 +319,9 @@ class Placement:
     seconds : float
     reference : ReferenceAnatomy
         The reference placed (in memory only, for the figure).
+    spread_mm : float
+        How far apart along the body the coarse heights lie that score within the score's
+        sampling noise of the best (:func:`_axis_spread`).
     """
 
     transform: NDArray[np.float64]
@@ -322,12 +337,14 @@ class Placement:
     search_transform: NDArray[np.float64] | None = field(repr=False, default=None)
     seconds: float = 0.0
     reference: ReferenceAnatomy | None = field(repr=False, default=None, compare=False)
+    spread_mm: float = 0.0
 
     def to_dict(self) -> dict:
         return {"transform": np.asarray(self.transform).tolist(), "height_mm": self.height_mm,
                 "score": self.score, "runner_up_height_mm": self.runner_up_height_mm,
                 "runner_up_score": self.runner_up_score, "confidence": self.confidence,
-                "ambiguous": self.ambiguous, "contrast": self.contrast,
+                "ambiguous": self.ambiguous, "spread_mm": round(self.spread_mm, 1),
+                "contrast": self.contrast,
                 "refined": self.refined,
                 "search_transform": None if self.search_transform is None else
                 np.asarray(self.search_transform).tolist(),
@@ -587,16 +604,16 @@ def place_reference(reference: ReferenceAnatomy, scan: Volume, contrast: str, *,
         c = np.array([np.mean(drawing.cx[sel]), np.mean(drawing.cy[sel]), h])
         return c, depth_subj / max(float(np.mean(drawing.depth[sel])), 1.0)
 
-    def score(h, sz, angle=0.0, shift=(0.0, 0.0), sxy_factor=1.0):
+    def score(h, sz, angle=0.0, shift=(0.0, 0.0), sxy_factor=1.0, part=slice(None)):
         rb = ref_band(h, sz)
         if rb is None:
             return -np.inf, None
         c, sxy = rb
         m = _similarity(sxy * sxy_factor, sz, angle, c,
                         centre_subj + np.array([shift[0], shift[1], 0.0]))
-        cls = drawing.sample(apply_affine(np.linalg.inv(m), pts))
-        value = _nmi(a_bins, cls, na, nb) if params.similarity == "nmi" else \
-            _correlation_ratio(a_bins, cls, nb)
+        cls = drawing.sample(apply_affine(np.linalg.inv(m), pts[part]))
+        value = _nmi(a_bins[part], cls, na, nb) if params.similarity == "nmi" else \
+            _correlation_ratio(a_bins[part], cls, nb)
         if params.skin_weight:
             # the outline: scan body voxels the reference calls air
             value -= params.skin_weight * 10.0 * np.mean(cls == 0)
@@ -641,13 +658,31 @@ def place_reference(reference: ReferenceAnatomy, scan: Volume, contrast: str, *,
         float("inf")
     candidates = np.column_stack([coarse_h, per_h,
                                   np.asarray(params.scales)[np.argmax(table, 1)]])
+    spread_mm = _axis_spread(score, coarse_h, per_h, table, params.scales, len(pts))
     transform, refined = best[1], "none"
     if params.refine == "affine" or (params.refine == "auto" and contrast == "ct"):
         transform, refined = _refine_affine(drawing, scan, data, body, best[1], contrast,
                                             params.refine_limit_mm)
+    ambiguous = conf < params.ambiguous or spread_mm > params.ambiguous_spread_mm
     return Placement(transform, float(best[2]), float(best[0]), float(coarse_h[runner_i]),
-                     float(per_h[runner_i]), conf, bool(conf < params.ambiguous), contrast,
-                     candidates, refined, best[1], time.perf_counter() - t0, reference)
+                     float(per_h[runner_i]), conf, bool(ambiguous), contrast,
+                     candidates, refined, best[1], time.perf_counter() - t0, reference,
+                     spread_mm)
+
+
+def _axis_spread(score, heights, per_h, table, scales, n: int, parts: int = 4) -> float:
+    """How far apart along the body (subject mm) the coarse heights lie that score within
+    the score's own sampling noise of the best: the best coarse candidate scored on ``parts``
+    disjoint subsets of the ``n`` samples gives that noise (the subsets' spread over the
+    square root of ``parts``: the whole set's), and the heights within two of it of the best
+    are as likely. A band whose content changes little along the body (a thigh between the
+    hip and the knee) scores much the same over centimetres, and its confidence (the margin
+    over the runner-up, in units of the scores' spread over every height) does not say so."""
+    i, j = np.unravel_index(int(np.argmax(table)), table.shape)
+    values = [score(heights[i], scales[j], part=slice(q, None, parts))[0] for q in range(parts)]
+    noise = float(np.std(values, ddof=1)) / np.sqrt(parts)
+    near = np.isfinite(per_h) & (per_h >= per_h[i] - 2.0 * noise)
+    return float((heights[near].max() - heights[near].min()) * scales[j])
 
 
 def _refine_affine(drawing: _Drawing, scan: Volume, data: NDArray, body: NDArray[np.bool_],

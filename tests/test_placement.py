@@ -168,6 +168,26 @@ def test_the_affine_refinement_is_recorded_and_refused_beyond_its_limit(referenc
     assert unknown.refined == "none (no intensity model for 'pd')"
 
 
+def test_heights_that_score_as_well_within_the_noise_spread_the_placement():
+    """A score that changes along the body no more than its own sampling noise (a band whose
+    content is the same at every height) spreads the placement over those heights; one with a
+    clear peak does not. The spread is in the subject's millimetres (times the axial scale)."""
+    from mri_anatomy.placement import _axis_spread
+
+    heights = np.arange(0.0, 200.0, 10.0)
+    rng = np.random.default_rng(0)
+    for peak, expected in ((0.001, (60.0, 200.0)), (0.2, (0.0, 0.0))):
+        truth = 1.0 - peak * np.abs(heights - 100.0) / 10.0
+
+        def score(h, sz, part=slice(None), truth=truth):
+            noise = rng.normal(0.0, 0.01) if part != slice(None) else 0.0
+            return float(np.interp(h, heights, truth) + noise), None
+
+        table = truth[:, None] + np.zeros((1, 2))
+        spread = _axis_spread(score, heights, truth, table, (1.0, 1.1), 1000)
+        assert expected[0] <= spread <= expected[1], (peak, spread)
+
+
 def test_bad_place_parameters_are_refused():
     with pytest.raises(ValueError, match="method"):
         PlaceParams(method="landmarks")
