@@ -290,6 +290,9 @@ class PlaceParams:
             raise ValueError(f"scales must be positive, got {self.scales}")
         if not self.skin_weight >= 0:
             raise ValueError(f"skin_weight must be >= 0, got {self.skin_weight!r}")
+        if not self.ambiguous_spread_mm >= 0:
+            raise ValueError(f"ambiguous_spread_mm must be >= 0 (inf: never), got "
+                             f"{self.ambiguous_spread_mm!r}")
 
 
 @dataclass(frozen=True)

@@ -199,6 +199,8 @@ def test_bad_place_parameters_are_refused():
         PlaceParams(refine="bspline")
     with pytest.raises(ValueError, match="refine_limit_mm"):
         PlaceParams(refine_limit_mm=0.0)
+    with pytest.raises(ValueError, match="ambiguous_spread_mm"):
+        PlaceParams(ambiguous_spread_mm=-1.0)
 
 
 # --------------------------------------------------------------------------------------------
