@@ -455,7 +455,8 @@ def _skin_share(read: dict, fat: NDArray, resolved: bool = True) -> float | None
 
 def _lengths_from_moments(read: dict, air: float, fat: NDArray, under: NDArray,
                           centre: NDArray, skin_mm: float, neighbours: int = 96,
-                          share: float | None = None, variance: float | None = None,
+                          share: float | None = None,
+                          variance: float | NDArray | None = None,
                           edge_out: NDArray | None = None):
     """The fat's and the skin's thickness per row from the moments of the profile's slope over
     the layer from the air into the fat (:func:`_interfaces` with ``moments="lean"``), for a skin
@@ -481,6 +482,11 @@ def _lengths_from_moments(read: dict, air: float, fat: NDArray, under: NDArray,
     inner face under the edge's halfway crossing (``u - o``) and the skin are the medians of
     the ``neighbours`` nearest rows solved (``centre``: the rows' points, mm); rows not solved
     take them too. Where fewer than 50 rows are solved, the skin is ``skin_mm``.
+
+    ``share`` and ``variance`` (one, or one per row), where given, stand for the level read as
+    above and the fascia's variance (:func:`_lengths_from_ridge` solves its own); ``edge_out``
+    is filled with the edge's offset from the halfway crossing (``e - o``, the same medians)
+    where the lengths are read.
     """
     po, o = read["po"], read["o"]
     m0, m1, m2, f0 = (read[key] for key in ("edge_m0", "edge_m1", "edge_m2", "fascia_m0"))
