@@ -377,13 +377,19 @@ def skin_shell(body: np.ndarray, affine, skin_mm: float,
     outside = ~padded & ndimage.binary_dilation(padded, structure=cube)
     shell = np.zeros(body.shape, dtype=bool)
     if band.any() and outside.any():
-        tree = cKDTree(np.argwhere(outside) * spacing)
+        # a lattice's points: a tree split at the middle of each box, not at the median, is
+        # built and searched faster (measured 3x on CHAOS's 1.25 x 1.25 x 7.7 mm voxels)
+        tree = cKDTree(np.argwhere(outside) * spacing, balanced_tree=False, compact_nodes=False)
         del outside
         # the distance map on the band and its neighbours (0 outside the body), enough for
-        # the same central differences as a full map's gradient
+        # the same central differences as a full map's gradient. A voxel deeper than `reach`
+        # is dropped below, and a neighbour of one kept is at most a voxel's spacing deeper
+        # (the distance to a set changes by no more than the step): the search stops there
+        # (inf beyond), every value used the same as a full map's
         wanted = ndimage.binary_dilation(band, structure=cube) & padded
         distance = np.zeros(padded.shape)
-        distance[wanted] = tree.query(np.argwhere(wanted) * spacing, workers=-1)[0]
+        distance[wanted] = tree.query(np.argwhere(wanted) * spacing, workers=-1,
+                                      distance_upper_bound=reach + 1.01 * spacing.max())[0]
         del wanted
         flat = np.flatnonzero(band)
         depth = distance.ravel()[flat]

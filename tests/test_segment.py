@@ -267,3 +267,38 @@ def test_holes_are_filled_as_binary_fill_holes_does():
         per_slice = np.stack([ndimage.binary_fill_holes(m) for m in mask])
         np.testing.assert_array_equal(fill_holes(mask, axes=(1, 2)), per_slice)
         assert (per_slice & ~mask).sum() > (ndimage.binary_fill_holes(mask) & ~mask).sum()
+
+
+@pytest.mark.parametrize("spacing, skin_mm", [((1.0, 1.0, 1.0), 2.0), ((1.25, 1.25, 7.7), 2.0),
+                                              ((0.9, 0.9, 4.4), 3.5), ((3.0, 3.0, 3.0), 1.2)])
+def test_the_skin_shell_is_that_of_the_whole_distance_map(spacing, skin_mm):
+    """The skin read from the distance map on the skin's band alone (a bounded nearest-voxel
+    search) is the skin of the whole map: each body voxel whose depth (the Euclidean distance
+    map through the spacing), less half the lattice step along the map's gradient (central
+    differences), is within the skin, with the outermost voxels; on an oblique, anisotropic
+    grid, the body cut by the image's border."""
+    from scipy import ndimage
+
+    from mri_anatomy.segment import skin_shell
+    from mri_anatomy.volume import voxel_sizes
+
+    from .conftest import oblique_affine
+
+    rng = np.random.default_rng(11)
+    body = ndimage.gaussian_filter(rng.random((56, 48, 20)), 3.0) > 0.5
+    body[:, :, :2] = True                                   # cut by the border: no skin there
+    body = ndimage.binary_fill_holes(body)
+    affine = oblique_affine(spacing=spacing)
+    got = skin_shell(body, affine, skin_mm)
+
+    sizes = voxel_sizes(affine)
+    padded = np.pad(body, 1, mode="edge")
+    depth = ndimage.distance_transform_edt(padded, sampling=sizes)
+    grad = np.stack(np.gradient(depth, *sizes), axis=-1)[1:-1, 1:-1, 1:-1][body]
+    unit = grad / np.maximum(np.linalg.norm(grad, axis=1, keepdims=True), 1e-9)
+    step = np.max(np.abs(unit @ (affine[:3, :3] / sizes)) * sizes, axis=1)
+    expected = np.zeros(body.shape, bool)
+    expected[body] = depth[1:-1, 1:-1, 1:-1][body] - 0.5 * step <= skin_mm
+    expected |= body & ~ndimage.binary_erosion(padded)[1:-1, 1:-1, 1:-1]
+    np.testing.assert_array_equal(got, expected)
+    assert 0.05 * body.sum() < got.sum() < 0.8 * body.sum()
