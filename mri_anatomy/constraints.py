@@ -292,9 +292,11 @@ def _outer(mesh: Surface, *, step_mm: float = 1.5, stored: bool = False) -> NDAr
     # the solid where the answer reads it alone: each vertex's voxel and those within reach
     # of it (voxelize's voxels there, to the bit; a skeleton's band, not its whole box)
     reach = 2.0 * step_mm
-    band = np.unique(np.concatenate([
-        np.ravel_multi_index(tuple((ijk + o).T), grid.shape, mode="clip")
-        for o in _ball(reach, step_mm)]))
+    marked = np.zeros(int(np.prod(grid.shape)), bool)       # np.unique's, marking the grid
+    for o in _ball(reach, step_mm):
+        marked[np.ravel_multi_index(tuple((ijk + o).T), grid.shape, mode="clip")] = True
+    band = np.flatnonzero(marked)
+    del marked
     solid = np.zeros(grid.shape, bool)
     solid.flat[band] = voxelize_at(mesh, grid.affine, grid.shape,
                                    np.column_stack(np.unravel_index(band, grid.shape)))
@@ -372,12 +374,27 @@ class _Pairs:
 
     def __call__(self, y: NDArray, gate: float, use: NDArray):
         """Pairs of the vertices ``use`` (indices) only."""
+        d_back, i = cKDTree(y[use]).query(self.points,
+                                          workers=kd_workers(len(self.points)))
+        return self._pairs(y, gate, use, d_back, i)
+
+    def mapped(self, x: NDArray, m: NDArray, gate: float, use: NDArray, tree: cKDTree):
+        """The pairs at ``y = m(x)`` for a similarity ``m`` (4 x 4: a rotation times one
+        scale, and a translation), ``tree`` holding ``x[use]``: a similarity keeps which
+        vertex is nearest to a point, so each surface point's is found among the unmoved
+        vertices from the point mapped back (one tree for every round of a rigid fit, not one
+        a round), its distance scaled by the similarity's."""
+        a = m[:3, :3]
+        y = x @ a.T + m[:3, 3]
+        back = np.linalg.solve(a, (self.points - m[:3, 3]).T).T
+        d, i = tree.query(back, workers=kd_workers(len(back)))
+        return self._pairs(y, gate, use, d * np.cbrt(abs(np.linalg.det(a))), i)
+
+    def _pairs(self, y, gate, use, d_back, i):
         inside = use[self.target.inside_grid(y[use])]
         d_fwd, j = self.tree.query(y[inside], workers=kd_workers(len(inside)))
         keep = d_fwd <= gate
         fwd_v, fwd_p = inside[keep], self.points[j[keep]]
-        d_back, i = cKDTree(y[use]).query(self.points,
-                                          workers=kd_workers(len(self.points)))
         keep = d_back <= gate
         back_v, back_p = use[i[keep]], self.points[keep]
         return fwd_v, fwd_p, back_v, back_p, d_fwd, d_back
@@ -417,11 +434,12 @@ def fit_constraint(reference_mesh: Surface, start: NDArray, target: ConstraintTa
     outer = np.flatnonzero(_outer(reference_mesh, stored=store_outer))
     m = fit_similarity(x, start)
     gate = params.max_distance_mm
+    tree = cKDTree(x[outer])
     for it in range(params.rigid_iterations):
-        y = x @ m[:3, :3].T + m[:3, 3]
-        fwd_v, fwd_p, back_v, back_p, d_fwd, d_back = pairs(y, gate, outer)
+        fwd_v, fwd_p, back_v, back_p, d_fwd, d_back = pairs.mapped(x, m, gate, outer, tree)
         if len(fwd_v) + len(back_v) < 4:
             break
+        before = m, gate
         src = np.vstack([x[fwd_v], x[back_v]])
         dst = np.vstack([fwd_p, back_p])
         # each direction weighs as much as the other, whatever their counts
@@ -437,6 +455,8 @@ def fit_constraint(reference_mesh: Surface, start: NDArray, target: ConstraintTa
         # no tighter than 5 mm
         med = np.median(np.concatenate([d_fwd, d_back])) if len(d_fwd) + len(d_back) else gate
         gate = float(np.clip(3.0 * med, 5.0, params.max_distance_mm))
+        if gate == before[1] and np.array_equal(m, before[0]):
+            break           # every later round would find the same pairs and fit the same
     y = x @ m[:3, :3].T + m[:3, 3]
     rigid = residual = pairs.residual(reference_mesh.with_points(y), outer)
     if params.nonrigid:
@@ -478,9 +498,10 @@ def _nonrigid(mesh: Surface, y_all: NDArray, use: NDArray, pairs: _Pairs,
         np.add.at(weight, row[back_v], 1.0)
         # averaged over the mesh: the weighted mean pull of each vertex's neighbourhood
         # (vertices with no pair take their neighbours')
+        both = np.column_stack([pull, weight])      # one product a pass for the two
         for _ in range(passes):
-            pull = (pull + adj @ pull) / degree[:, None]
-            weight = (weight + adj @ weight) / degree
+            both = (both + adj @ both) / degree[:, None]
+        pull, weight = both[:, :3], both[:, 3]
         step = pull / np.maximum(weight, 1e-9)[:, None]
         step[weight < 1e-9] = 0.0
         y_all[use] = y + step

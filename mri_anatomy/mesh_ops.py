@@ -610,7 +610,10 @@ def _winding_inside_at(inside, nodes, box, voxels, exact):
         dims = tuple(len(n) for n in nodes)
         first = np.ravel_multi_index(tuple(cell.T), dims)
         steps = [int(np.ravel_multi_index(d, dims)) for d in np.ndindex(2, 2, 2)]
-        corners = np.unique(np.concatenate([first + d for d in steps]))
+        marked = np.zeros(int(np.prod(dims)), bool)     # np.unique's, marking the lattice
+        for d in steps:
+            marked[first + d] = True
+        corners = np.flatnonzero(marked)
         node_in = np.zeros(dims, bool).ravel()
         node_in[corners] = inside(np.column_stack(
             [n[c] for n, c in zip(nodes, np.unravel_index(corners, dims))]))

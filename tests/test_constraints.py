@@ -290,3 +290,36 @@ def test_the_outside_is_found_as_the_distance_transform_finds_it(step, reach):
     expected = ndimage.distance_transform_edt(solid, sampling=step)[tuple(ijk.T)] <= reach
     assert 0.05 < expected.mean() < 0.95
     assert np.array_equal(_near_outside(solid, ijk, reach, step), expected)
+
+
+@pytest.mark.parametrize("scale", [1.0, 0.85, 1.2])
+def test_the_pairs_of_a_mesh_moved_by_a_similarity_are_found_where_it_has_not_moved(scale):
+    """The rigid rounds of a fit search one tree of the unmoved vertices, each label point
+    mapped back by the similarity (which keeps which vertex is nearest): the same pairs and
+    distances as the moved vertices' own tree, the gate cutting them alike."""
+    import trimesh
+    from scipy.spatial import cKDTree
+    from scipy.spatial.transform import Rotation
+
+    from mri_anatomy.constraints import _Pairs
+
+    affine = np.diag([1.5, 1.5, 1.5, 1.0])
+    affine[:3, 3] = [-30, -30, -30]
+    world = np.indices((40, 40, 40)).reshape(3, -1).T * 1.5 + affine[:3, 3]
+    data = np.linalg.norm((world - [3.0, -2.0, 1.0]) / [18.0, 12.0, 10.0], axis=1) <= 1.0
+    labels = LabelVolume(data.reshape(40, 40, 40).astype(np.int8), affine, {1: "blob"})
+    pairs = _Pairs(constraint_targets(labels, {"blob": [1]})["blob"], 2.0)
+    x = np.asarray(trimesh.creation.icosphere(4, radius=14.0).vertices)
+    use = np.flatnonzero(x[:, 0] > -8.0)              # some of the vertices only
+    m = np.eye(4)
+    m[:3, :3] = scale * Rotation.from_euler("xyz", [12.0, -7.0, 25.0], degrees=True).as_matrix()
+    m[:3, 3] = [2.0, -1.0, 3.0]
+    y = x @ m[:3, :3].T + m[:3, 3]
+    for gate in (4.0, 30.0):
+        moved = pairs(y, gate, use)
+        mapped = pairs.mapped(x, m, gate, use, cKDTree(x[use]))
+        for a, b in zip(moved[:4], mapped[:4]):
+            np.testing.assert_array_equal(a, b)
+        for a, b in zip(moved[4:], mapped[4:]):
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
+        assert 0 < len(moved[2]) < len(pairs.points) or gate == 30.0
