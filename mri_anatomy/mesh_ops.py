@@ -21,7 +21,7 @@ from .volume import Volume, mask_box
 
 __all__ = ["ClosestPoints", "boundary_edges", "boundary_vertices", "closest_points", "is_closed",
            "kd_workers", "mask_surface", "skin_surface", "voxelize", "voxelize_at", "weld",
-           "winding_inside", "winding_numbers"]
+           "winding_inside", "winding_numbers", "winds_around"]
 
 #: below this many queries a k-d tree answers in the calling thread: starting the threads of
 #: ``workers=-1`` costs about 0.3 ms a query, more than a thousand points take (measured on
@@ -371,7 +371,10 @@ def _sample_voxels(surface: Surface, affine: NDArray, step: float = 0.5) -> NDAr
 
 class _Voxelized(dict):
     """The voxelisations made of one surface's geometry: (grid, options) -> the bounding
-    box's bits (a dict that can be weakly referenced)."""
+    box's bits (a dict that can be weakly referenced); and its winding numbers' hierarchy
+    (``tree``, :func:`_winding_tree`)."""
+
+    tree = None
 
 
 #: voxelisations already made, per geometry (its vertices and triangles: a surface is frozen,
@@ -539,21 +542,59 @@ def winding_numbers(surface: Surface, points: NDArray) -> NDArray[np.float64]:
     is 1 inside a closed surface and 0 outside, and for a triangle soup with holes a smooth
     vote that still reads about 1 inside (Jacobson, Kavan, Sorkine-Hornung, SIGGRAPH 2013;
     libigl's fast hierarchical evaluation, Barill et al. 2018)."""
-    import igl
-
     points = np.ascontiguousarray(np.asarray(points, float).reshape(-1, 3))
     if not len(points) or not len(surface.faces):
         return np.zeros(len(points))
-    w = igl.fast_winding_number(np.ascontiguousarray(surface.points_ras_mm, float),
-                                np.ascontiguousarray(surface.faces, np.int64), points)
+    w = _winding_tree(surface).winding_number(points)
     return w if surface.volume_mm3() >= 0 else -w
+
+
+#: :func:`winds_around` reads the winding number first at a lower accuracy of libigl's
+#: hierarchy (``accuracy_scale`` 1.25, against its default 2: far clusters of triangles taken
+#: by their expansion from 1.25 of their radius on, not 2; 2.5 times faster), and again at
+#: the default where that reading lies within ``_CLOSE`` of half a turn. Measured on every
+#: structure of BodyParts3D and of the phantom reference (17 million points: a grid over each
+#: one's box, and points scattered about its surface), the first reading was never more than
+#: 0.11 off the default's: the answer at half a turn is the default's at every point.
+_ROUGH, _CLOSE = 1.25, 0.3
+
+
+def winds_around(surface: Surface, points: NDArray) -> NDArray[np.bool_]:
+    """Whether ``surface`` winds around each of ``points`` (N, 3; RAS mm) at least half a
+    turn: ``winding_numbers(surface, points) >= 0.5``, read at a lower accuracy first
+    (:data:`_ROUGH`) and at the full one only where that reading is near half a turn."""
+    points = np.ascontiguousarray(np.asarray(points, float).reshape(-1, 3))
+    if not len(points) or not len(surface.faces):
+        return np.zeros(len(points), bool)
+    tree = _winding_tree(surface)
+    sign = 1.0 if surface.volume_mm3() >= 0 else -1.0
+    w = sign * tree.winding_number(points, _ROUGH)
+    close = np.flatnonzero(np.abs(w - 0.5) < _CLOSE)
+    if len(close):
+        w[close] = sign * tree.winding_number(np.ascontiguousarray(points[close]))
+    return w >= 0.5
+
+
+def _winding_tree(surface: Surface):
+    """libigl's hierarchy of ``surface``'s triangles for its winding numbers, built once per
+    geometry (a voxelisation asks twice, a refinement dozens of times)."""
+    made = _voxelized(surface)
+    tree = made.tree
+    if tree is None:
+        import igl
+
+        tree = igl.FastWindingNumberBVH()
+        tree.init(np.ascontiguousarray(surface.points_ras_mm, float),
+                  np.ascontiguousarray(surface.faces, np.int64))
+        made.tree = tree               # two threads may build it at once: either will do
+    return tree
 
 
 def winding_inside(surface: Surface, affine: NDArray, lo, hi, *,
                    exact: NDArray[np.bool_] | None = None,
                    at: NDArray | None = None) -> NDArray[np.bool_]:
     """The voxels of the box ``lo:hi`` (voxel indices on the grid of ``affine``) whose centres
-    ``surface`` winds around at least half a turn (:func:`winding_numbers`).
+    ``surface`` winds around at least half a turn (:func:`winds_around`).
 
     The winding number is evaluated on a lattice of every few voxels (about 3 mm), and again
     exactly in each cell whose corners disagree and at the voxels of ``exact`` (a mask on the
@@ -571,7 +612,7 @@ def winding_inside(surface: Surface, affine: NDArray, lo, hi, *,
     nodes = [np.unique(np.r_[np.arange(0, n, s), n - 1]) for n, s in zip(box, stride)]
 
     def inside(ijk):
-        return winding_numbers(surface, (ijk + lo) @ affine[:3, :3].T + affine[:3, 3]) >= 0.5
+        return winds_around(surface, (ijk + lo) @ affine[:3, :3].T + affine[:3, 3])
 
     if at is not None:
         return _winding_inside_at(inside, nodes, box, np.asarray(at, np.int64), exact)

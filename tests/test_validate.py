@@ -171,6 +171,37 @@ def test_closed_parts_that_overlap_are_voxelised_as_their_union(spacing):
     assert _dice(inside, truth) > 0.98
 
 
+def test_the_rough_winding_number_and_the_exact_one_answer_alike():
+    """Which points a soup winds around half a turn is read at a lower accuracy first and at
+    the full one near half a turn (mesh_ops.winds_around): the full accuracy's answer at
+    every point of a grid over a soup with holes, through its holes and about its surface,
+    where the lower accuracy alone reads the winding number up to 0.1 off."""
+    import igl
+
+    from mri_anatomy.mesh_ops import _ROUGH, winding_numbers, winds_around
+
+    rng = np.random.default_rng(8)
+    pieces = []
+    for centre, radius in [((0.0, 5.0, 8.0), 18.0), ((14.0, 5.0, 12.0), 14.0)]:
+        s = sphere(centre, radius)
+        keep = rng.random(len(s.faces)) > 0.15
+        pieces.append(s.points_ras_mm[s.faces[keep]].reshape(-1, 3))
+    points = np.vstack(pieces)
+    soup = Surface(points, np.arange(len(points)).reshape(-1, 3))
+    axes = [np.arange(-25.0, 35.0, 0.7), np.arange(-20.0, 30.0, 0.7), np.arange(-15.0, 35.0, 0.7)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    near = points[rng.integers(0, len(points), 20000)] + rng.normal(size=(20000, 3)) * 0.5
+    queries = np.vstack([grid, near])
+    exact = winding_numbers(soup, queries)
+    np.testing.assert_array_equal(winds_around(soup, queries), exact >= 0.5)
+    rough = igl.fast_winding_number(soup.points_ras_mm, soup.faces, queries)   # as a check:
+    tree = igl.FastWindingNumberBVH()                      # the rough reading differs
+    tree.init(np.ascontiguousarray(soup.points_ras_mm), np.ascontiguousarray(soup.faces))
+    off = np.abs(tree.winding_number(queries, _ROUGH) - rough)
+    assert 0.01 < off.max() < 0.3
+    assert 0.05 * len(queries) < ((exact > 0.05) & (exact < 0.95)).sum()   # through the holes
+
+
 @pytest.mark.parametrize("spacing", [(3.0, 3.0, 3.0), (4.0, 4.0, 6.0)])
 def test_a_soup_on_a_coarse_grid_and_again_from_the_cache(spacing):
     """On grids of 3-6 mm the winding number is taken on a lattice of every other voxel and
