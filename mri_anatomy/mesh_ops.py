@@ -21,7 +21,7 @@ from .volume import Volume, mask_box
 
 __all__ = ["ClosestPoints", "boundary_edges", "boundary_vertices", "closest_points", "is_closed",
            "kd_workers", "mask_surface", "skin_surface", "voxelize", "voxelize_at", "weld",
-           "winding_inside", "winding_numbers", "winds_around"]
+           "winding_inside", "winding_numbers", "winding_tree", "winds_around"]
 
 #: below this many queries a k-d tree answers in the calling thread: starting the threads of
 #: ``workers=-1`` costs about 0.3 ms a query, more than a thousand points take (measured on
@@ -371,10 +371,7 @@ def _sample_voxels(surface: Surface, affine: NDArray, step: float = 0.5) -> NDAr
 
 class _Voxelized(dict):
     """The voxelisations made of one surface's geometry: (grid, options) -> the bounding
-    box's bits (a dict that can be weakly referenced); and its winding numbers' hierarchy
-    (``tree``, :func:`_winding_tree`)."""
-
-    tree = None
+    box's bits (a dict that can be weakly referenced)."""
 
 
 #: voxelisations already made, per geometry (its vertices and triangles: a surface is frozen,
@@ -545,7 +542,7 @@ def winding_numbers(surface: Surface, points: NDArray) -> NDArray[np.float64]:
     points = np.ascontiguousarray(np.asarray(points, float).reshape(-1, 3))
     if not len(points) or not len(surface.faces):
         return np.zeros(len(points))
-    w = _winding_tree(surface).winding_number(points)
+    w = winding_tree(surface).winding_number(points)
     return w if surface.volume_mm3() >= 0 else -w
 
 
@@ -559,14 +556,15 @@ def winding_numbers(surface: Surface, points: NDArray) -> NDArray[np.float64]:
 _ROUGH, _CLOSE = 1.25, 0.3
 
 
-def winds_around(surface: Surface, points: NDArray) -> NDArray[np.bool_]:
+def winds_around(surface: Surface, points: NDArray, *, tree=None) -> NDArray[np.bool_]:
     """Whether ``surface`` winds around each of ``points`` (N, 3; RAS mm) at least half a
     turn: ``winding_numbers(surface, points) >= 0.5``, read at a lower accuracy first
-    (:data:`_ROUGH`) and at the full one only where that reading is near half a turn."""
+    (:data:`_ROUGH`) and at the full one only where that reading is near half a turn.
+    ``tree``: the surface's hierarchy (:func:`winding_tree`), when the caller asks again."""
     points = np.ascontiguousarray(np.asarray(points, float).reshape(-1, 3))
     if not len(points) or not len(surface.faces):
         return np.zeros(len(points), bool)
-    tree = _winding_tree(surface)
+    tree = winding_tree(surface) if tree is None else tree
     sign = 1.0 if surface.volume_mm3() >= 0 else -1.0
     w = sign * tree.winding_number(points, _ROUGH)
     close = np.flatnonzero(np.abs(w - 0.5) < _CLOSE)
@@ -575,18 +573,14 @@ def winds_around(surface: Surface, points: NDArray) -> NDArray[np.bool_]:
     return w >= 0.5
 
 
-def _winding_tree(surface: Surface):
-    """libigl's hierarchy of ``surface``'s triangles for its winding numbers, built once per
-    geometry (a voxelisation asks twice, a refinement dozens of times)."""
-    made = _voxelized(surface)
-    tree = made.tree
-    if tree is None:
-        import igl
+def winding_tree(surface: Surface):
+    """libigl's hierarchy of ``surface``'s triangles for its winding numbers (about 200 bytes
+    a triangle: built for the queries at hand, not kept with the surface)."""
+    import igl
 
-        tree = igl.FastWindingNumberBVH()
-        tree.init(np.ascontiguousarray(surface.points_ras_mm, float),
-                  np.ascontiguousarray(surface.faces, np.int64))
-        made.tree = tree               # two threads may build it at once: either will do
+    tree = igl.FastWindingNumberBVH()
+    tree.init(np.ascontiguousarray(surface.points_ras_mm, float),
+              np.ascontiguousarray(surface.faces, np.int64))
     return tree
 
 
@@ -611,8 +605,13 @@ def winding_inside(surface: Surface, affine: NDArray, lo, hi, *,
     stride = np.clip(np.floor(3.0 / spacing), 2, 4).astype(int)
     nodes = [np.unique(np.r_[np.arange(0, n, s), n - 1]) for n, s in zip(box, stride)]
 
+    tree = []                        # the surface's hierarchy, built at the first query
+
     def inside(ijk):
-        return winds_around(surface, (ijk + lo) @ affine[:3, :3].T + affine[:3, 3])
+        if not tree and len(ijk) and len(surface.faces):
+            tree.append(winding_tree(surface))
+        return winds_around(surface, (ijk + lo) @ affine[:3, :3].T + affine[:3, 3],
+                            tree=tree[0] if tree else None)
 
     if at is not None:
         return _winding_inside_at(inside, nodes, box, np.asarray(at, np.int64), exact)
