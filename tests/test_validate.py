@@ -128,6 +128,18 @@ def _dice(a, b):
     return 2 * (a & b).sum() / (a.sum() + b.sum())
 
 
+def _holed_soup(rng, balls, drop):
+    """Spheres (``balls``: (centre, radius) each) as one triangle soup, every triangle on its
+    own and ``drop`` of them gone at random (holes)."""
+    pieces = []
+    for centre, radius in balls:
+        s = sphere(centre, radius)
+        keep = rng.random(len(s.faces)) > drop
+        pieces.append(s.points_ras_mm[s.faces[keep]].reshape(-1, 3))
+    points = np.vstack(pieces)
+    return Surface(points, np.arange(len(points)).reshape(-1, 3))
+
+
 def test_a_triangle_soup_with_holes_and_overlapping_parts_is_voxelised_as_its_union():
     """BodyParts3D's liver is 940 open pieces: filling the voxels its triangles touch leaked
     through the holes and split the inside along the walls between pieces (half its volume
@@ -136,14 +148,7 @@ def test_a_triangle_soup_with_holes_and_overlapping_parts_is_voxelised_as_its_un
     affine = oblique_affine(spacing=(1.25, 1.25, 4.0))
     shape = (90, 80, 30)
     balls = [((0.0, 5.0, 8.0), 18.0), ((14.0, 5.0, 12.0), 14.0)]   # overlapping
-    pieces = []
-    for centre, radius in balls:
-        s = sphere(centre, radius)
-        keep = rng.random(len(s.faces)) > 0.08                    # 8 % of the faces gone
-        tri = s.points_ras_mm[s.faces[keep]].reshape(-1, 3)       # every triangle on its own
-        pieces.append(tri)
-    points = np.vstack(pieces)
-    soup = Surface(points, np.arange(len(points)).reshape(-1, 3))
+    soup = _holed_soup(rng, balls, 0.08)                           # 8 % of the faces gone
     truth = _balls_mask(affine, shape, balls)
     assert _dice(voxelize(soup, affine, shape, centres=True, by="fill"), truth) < 0.96
     inside = voxelize(soup, affine, shape, centres=True)            # by winding number
@@ -181,13 +186,8 @@ def test_the_rough_winding_number_and_the_exact_one_answer_alike():
     from mri_anatomy.mesh_ops import _ROUGH, winding_numbers, winds_around
 
     rng = np.random.default_rng(8)
-    pieces = []
-    for centre, radius in [((0.0, 5.0, 8.0), 18.0), ((14.0, 5.0, 12.0), 14.0)]:
-        s = sphere(centre, radius)
-        keep = rng.random(len(s.faces)) > 0.15
-        pieces.append(s.points_ras_mm[s.faces[keep]].reshape(-1, 3))
-    points = np.vstack(pieces)
-    soup = Surface(points, np.arange(len(points)).reshape(-1, 3))
+    soup = _holed_soup(rng, [((0.0, 5.0, 8.0), 18.0), ((14.0, 5.0, 12.0), 14.0)], 0.15)
+    points = soup.points_ras_mm
     axes = [np.arange(-25.0, 35.0, 0.7), np.arange(-20.0, 30.0, 0.7), np.arange(-15.0, 35.0, 0.7)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     near = points[rng.integers(0, len(points), 20000)] + rng.normal(size=(20000, 3)) * 0.5
@@ -212,13 +212,7 @@ def test_a_soup_on_a_coarse_grid_and_again_from_the_cache(spacing):
     affine = oblique_affine(spacing=spacing)
     shape = tuple(int(120 / h) for h in spacing)
     balls = [((0.0, 5.0, 8.0), 30.0), ((24.0, 5.0, 12.0), 20.0)]
-    pieces = []
-    for centre, radius in balls:
-        s = sphere(centre, radius)
-        keep = rng.random(len(s.faces)) > 0.05
-        pieces.append(s.points_ras_mm[s.faces[keep]].reshape(-1, 3))
-    points = np.vstack(pieces)
-    soup = Surface(points, np.arange(len(points)).reshape(-1, 3))
+    soup = _holed_soup(rng, balls, 0.05)
     truth = _balls_mask(affine, shape, balls)
     inside = voxelize(soup, affine, shape, centres=True)
     assert _dice(inside, truth) > 0.95
@@ -270,13 +264,7 @@ def test_a_soup_read_at_some_voxels_is_its_voxelisation_there(spacing):
     rng = np.random.default_rng(5)
     affine = oblique_affine(spacing=spacing)
     shape = tuple(int(100 / h) for h in spacing)
-    pieces = []
-    for centre, radius in [((0.0, 5.0, 8.0), 20.0), ((18.0, 5.0, 12.0), 14.0)]:
-        s = sphere(centre, radius)
-        keep = rng.random(len(s.faces)) > 0.05
-        pieces.append(s.points_ras_mm[s.faces[keep]].reshape(-1, 3))
-    points = np.vstack(pieces)
-    soup = Surface(points, np.arange(len(points)).reshape(-1, 3))
+    soup = _holed_soup(rng, [((0.0, 5.0, 8.0), 20.0), ((18.0, 5.0, 12.0), 14.0)], 0.05)
     closed = sphere((0.0, 5.0, 8.0), 20.0)
     for mesh in (soup, closed):
         whole = voxelize(mesh, affine, shape)
