@@ -44,10 +44,11 @@ def previous_sample_voxels(surface, affine, step=0.5):
     return np.rint((pts - affine[:3, 3]) @ np.linalg.inv(affine[:3, :3]).T).astype(np.int64)
 
 
-def previous_winds_around(surface, points):
+def previous_winds_around(surface, points, *, tree=None):
     """Whether ``surface`` winds around each point half a turn, as the previous
     implementation read it (before 2026-12-24): libigl's fast winding number at its full
-    accuracy everywhere, its hierarchy built at each call."""
+    accuracy everywhere, its hierarchy built at each call (``tree`` is not read: while this
+    runs, ``mesh_ops.winding_tree`` builds none)."""
     import igl
 
     points = np.ascontiguousarray(np.asarray(points, float).reshape(-1, 3))
@@ -107,11 +108,13 @@ def main(argv=None):
     name_of = {"samples": "_sample_voxels", "winding": "winds_around"}[args.baseline]
     previous = {"samples": previous_sample_voxels, "winding": previous_winds_around}[
         args.baseline]
-    current = getattr(mesh_ops, name_of)
+    current, tree = getattr(mesh_ops, name_of), mesh_ops.winding_tree
     for name, (structures, affine, shape) in _grids(args).items():
         seconds, masks = {}, {}
         for label, fn in (("previous", previous), ("now", current)):
             setattr(mesh_ops, name_of, fn)
+            if label == "previous" and args.baseline == "winding":
+                mesh_ops.winding_tree = lambda surface: None
             try:
                 t0 = time.perf_counter()
                 masks[label] = [mesh_ops._voxelize(s.mesh, affine, shape, True, "winding")
@@ -119,6 +122,7 @@ def main(argv=None):
                 seconds[label] = time.perf_counter() - t0
             finally:
                 setattr(mesh_ops, name_of, current)
+                mesh_ops.winding_tree = tree
         pairs = list(zip(masks["previous"], masks["now"]))
         differ = sum(not np.array_equal(a, b) for a, b in pairs)
         changed = sum(int((a != b).sum()) for a, b in pairs)
