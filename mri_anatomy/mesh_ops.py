@@ -605,13 +605,13 @@ def winding_inside(surface: Surface, affine: NDArray, lo, hi, *,
     stride = np.clip(np.floor(3.0 / spacing), 2, 4).astype(int)
     nodes = [np.unique(np.r_[np.arange(0, n, s), n - 1]) for n, s in zip(box, stride)]
 
-    tree = []                        # the surface's hierarchy, built at the first query
+    tree = None                      # the surface's hierarchy, built at the first query
 
     def inside(ijk):
-        if not tree and len(ijk) and len(surface.faces):
-            tree.append(winding_tree(surface))
-        return winds_around(surface, (ijk + lo) @ affine[:3, :3].T + affine[:3, 3],
-                            tree=tree[0] if tree else None)
+        nonlocal tree
+        if tree is None and len(ijk) and len(surface.faces):
+            tree = winding_tree(surface)
+        return winds_around(surface, (ijk + lo) @ affine[:3, :3].T + affine[:3, 3], tree=tree)
 
     if at is not None:
         return _winding_inside_at(inside, nodes, box, np.asarray(at, np.int64), exact)

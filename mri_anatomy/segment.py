@@ -378,7 +378,8 @@ def skin_shell(body: np.ndarray, affine, skin_mm: float,
     shell = np.zeros(body.shape, dtype=bool)
     if band.any() and outside.any():
         # a lattice's points: a tree split at the middle of each box, not at the median, is
-        # built and searched faster (measured 3x on CHAOS's 1.25 x 1.25 x 7.7 mm voxels)
+        # built and searched faster (1.4 times on CHAOS's 1.25 x 1.25 x 7.7 mm voxels; with
+        # the bound below, the search 4.8 times)
         tree = cKDTree(np.argwhere(outside) * spacing, balanced_tree=False, compact_nodes=False)
         del outside
         # the distance map on the band and its neighbours (0 outside the body), enough for
