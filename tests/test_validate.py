@@ -181,9 +181,7 @@ def test_the_rough_winding_number_and_the_exact_one_answer_alike():
     the full one near half a turn (mesh_ops.winds_around): the full accuracy's answer at
     every point of a grid over a soup with holes, through its holes and about its surface,
     where the lower accuracy alone reads the winding number up to 0.1 off."""
-    import igl
-
-    from mri_anatomy.mesh_ops import _ROUGH, winding_numbers, winds_around
+    from mri_anatomy.mesh_ops import _ROUGH, winding_numbers, winding_tree, winds_around
 
     rng = np.random.default_rng(8)
     soup = _holed_soup(rng, [((0.0, 5.0, 8.0), 18.0), ((14.0, 5.0, 12.0), 14.0)], 0.15)
@@ -194,10 +192,8 @@ def test_the_rough_winding_number_and_the_exact_one_answer_alike():
     queries = np.vstack([grid, near])
     exact = winding_numbers(soup, queries)
     np.testing.assert_array_equal(winds_around(soup, queries), exact >= 0.5)
-    rough = igl.fast_winding_number(soup.points_ras_mm, soup.faces, queries)   # as a check:
-    tree = igl.FastWindingNumberBVH()                      # the rough reading differs
-    tree.init(np.ascontiguousarray(soup.points_ras_mm), np.ascontiguousarray(soup.faces))
-    off = np.abs(tree.winding_number(queries, _ROUGH) - rough)
+    # as a check: the rough reading alone differs from the full one
+    off = np.abs(winding_tree(soup).winding_number(queries, _ROUGH) - exact)
     assert 0.01 < off.max() < 0.3
     assert 0.05 * len(queries) < ((exact > 0.05) & (exact < 0.95)).sum()   # through the holes
 
