@@ -24,6 +24,21 @@ is a bright ridge between the air and the dark fat, the skin's level is solved f
 moments (:func:`_lengths_from_ridge`). The thickness is read under every
 skin voxel, as deep as the trees near it reach; those whose profile shows no fat (a layer thinner
 than the voxel, where the image cannot tell the two interfaces apart) keep the forest's value.
+
+The fascia is looked for within a voxel of where the labels end the layer along the same row
+(:func:`_label_interfaces`): the segmentation says, to the voxel, where the layer ends, and the
+image places the interface within that voxel. A crossing farther from it belongs to something
+else: on a real CT the septa and the membranous layer across the fat cross the halfway level,
+and the first crossing ended the layer there (the CT torso, 3 mm: the first crossing more than
+a voxel from the labels' fascia on 30 % of the rows, 16 voxels short at the 5th percentile; the
+BodyParts3D transfer's mean Dice over 21 structures 0.534 read so, 0.558 read near the labels,
+0.562 with the labels' lengths; the layered trunk with a 1 mm septum at 1 mm voxels, CT: the
+fat's error 5.8 / 13.1 mm at the median and 90th percentile, 0.24 / 0.72 read near the labels).
+On the layered trunk without one, 99.7 % of the rows (T1 at 3 mm) cross within a voxel of the
+labels anyway, and every figure of ``benchmarks/bench_thickness.py --accuracy`` is within
+0.01 mm of the reading anywhere along the row but T2-FS at 1 x 1 x 5 mm (0.20 / 0.51 ->
+0.24 / 0.56). Where the labels show no layer along a row (one thinner than the voxel), the
+image's first crossing is taken.
 """
 
 from __future__ import annotations
@@ -54,6 +69,8 @@ _RIDGE_SKIN_CONTRASTS = ("t2fs",)
 
 #: the thickest skin looked for (and measured)
 _SKIN_MAX_MM = 5.0
+#: how far from the labels' fascia (voxels along the row) the image's is looked for
+_NEAR_LABELS = 1.0
 #: what :func:`_interfaces` reads along each row
 _READINGS = ("po", "deficit", "share", "o", "edge_m0", "edge_m1", "edge_m2", "edge_m3",
              "fascia_m0", "fascia_m1", "fascia_m2")
@@ -189,6 +206,7 @@ def _pure_fat(signal: NDArray, sat: NDArray[np.bool_], under: NDArray[np.bool_],
 def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, Volume],
                       contrast: str, *, skin_mm: float = 2.0, level_sigma_mm: float = 20.0,
                       step_voxels: float = 0.2, measure_skin: bool = False,
+                      bound: bool = True,
                       skin_out: NDArray[np.float64] | None = None,
                       depth_out: NDArray[np.float64] | None = None
                       ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
@@ -212,6 +230,9 @@ def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, 
         The profile's sampling step, in voxels (of the smallest spacing).
     measure_skin : bool
         Read the skin's thickness too (else ``skin_mm`` everywhere).
+    bound : bool
+        Look for the fascia within a voxel of where the labels end the layer along the row
+        (see the module notes), else take the first crossing along it.
     skin_out : (K,) float array, optional
         Filled with the skin's thickness where it was read (and where a skin voxel took a
         neighbour's reading); left as it is elsewhere.
@@ -297,6 +318,8 @@ def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, 
         lv["edge_fat"] = _level_at(signal, sat, sigma_vox, ijk)
         lv["edge_under"] = lv["under"]
     read = {key: np.full(len(roots), np.nan) for key in _READINGS}
+    # the skin voxels whose row crosses the labels' subcutaneous fat
+    over_fat = np.zeros(forest.n_skin, bool)
     # chunks of roots of about the same reach, each read as deep as it needs
     order = np.argsort(reach, kind="stable")
     for start in range(0, len(roots), 4096):
@@ -309,10 +332,16 @@ def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, 
             pts.shape[:2])
         eprof = prof if single else ndimage.map_coordinates(
             edge_signal, coords, order=1, mode="nearest").reshape(pts.shape[:2])
+        labelled = _label_interfaces(s, ndimage.map_coordinates(
+            labels.data, coords, order=0, mode="nearest").reshape(pts.shape[:2]), voxel[sl]) \
+            if bound else None
+        if labelled is not None:
+            over_fat[roots[sl]] = np.isfinite(labelled[1])
         for key, values in _interfaces(
                 s, prof, eprof, lv["fat"][sl], lv["under"][sl], lv["edge_fat"][sl],
                 lv["edge_under"][sl], air, reach[sl], voxel[sl], margin, air_prof,
-                moments="lean" if lean_skin else "ridge" if ridge_skin else "sparse").items():
+                moments="lean" if lean_skin else "ridge" if ridge_skin else "sparse",
+                labelled=labelled).items():
             read[key][sl] = values
     o = read["o"]
     if lean_skin:
@@ -338,8 +367,10 @@ def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, 
         depth_out[roots[good]] = -o[good]
     # a skin voxel not read so takes the nearest one's that was, within the skin layer: one
     # with no tree of its own (the forest leaves some of them 0 over fat, where no rooted
-    # neighbour lay near enough), or one whose profile showed no fat where the forest found some
-    rest = np.flatnonzero(~measured & (~np.asarray(forest.rooted) | (thickness > 0)))
+    # neighbour lay near enough), one whose profile showed no fat where the forest found some,
+    # or one over the labels' fat whose profile crossed nowhere near their fascia
+    rest = np.flatnonzero(~measured & (~np.asarray(forest.rooted) | (thickness > 0)
+                                       | over_fat))
     if len(rest) and measured.any():
         xyz = forest.skin_points_ras()
         dist, near = cKDTree(xyz[measured]).query(xyz[rest], workers=-1)
@@ -348,6 +379,47 @@ def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, 
         if skin_out is not None and measure_skin:
             skin_out[rest[close]] = skin_out[np.flatnonzero(measured)[near[close]]]
     return thickness, measured
+
+
+def _label_interfaces(s: NDArray, lab: NDArray, voxel: NDArray
+                      ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Per row of the labels ``lab`` sampled along the profile (nearest voxel), where the
+    labels end the subcutaneous fat that begins under the skin (from the body's edge to the
+    thickest skin and a voxel more, as :func:`_interfaces` looks for the fat): the fascia,
+    halfway between the samples either side (NaN where the fat runs on to the row's end), and
+    the run's deepest sample (NaN where the row shows no such fat)."""
+    body = lab > 0
+    idx = np.arange(len(s))[None, :]
+    e = np.argmax(body, 1)
+    edge = np.where(body.any(1), s[e], -np.inf)
+    sat = lab == SUBCUTANEOUS_FAT
+    window = (idx >= e[:, None]) & (s[None, :] <= (edge + _SKIN_MAX_MM + 2.5 * voxel)[:, None])
+    first, seen = _longest_run(sat, window)
+    after = ~sat & (idx > first[:, None])
+    ended = after.any(1)
+    j = np.where(ended, np.argmax(after, 1), len(s))
+    fascia = np.where(seen & ended, 0.5 * (s[np.maximum(j - 1, 0)] + s[np.minimum(j, len(s) - 1)]),
+                      np.nan)
+    return fascia, np.where(seen, s[j - 1], np.nan)
+
+
+def _crossing_near(s: NDArray, above: NDArray[np.bool_], values: NDArray, level: NDArray,
+                   near: NDArray, reach: NDArray) -> NDArray[np.float64]:
+    """Per row, the place where ``above`` turns False (going along the row) nearest ``near``
+    and within ``reach`` of it, the crossing of ``level`` placed linearly between the samples;
+    NaN where there is none."""
+    n = len(above)
+    mid = 0.5 * (s[1:] + s[:-1])
+    turn = above[:, :-1] & ~above[:, 1:]
+    with np.errstate(invalid="ignore"):
+        dist = np.abs(mid[None, :] - near[:, None])
+        dist = np.where(turn & (dist <= reach[:, None]), dist, np.inf)
+    j = np.argmin(dist, 1) + 1
+    rows = np.arange(n)
+    has = np.isfinite(dist[rows, j - 1])
+    v0, v1 = values[rows, j - 1], values[rows, j]
+    frac = np.clip((v0 - level) / np.where(np.abs(v0 - v1) > 1e-12, v0 - v1, 1.0), 0.0, 1.0)
+    return np.where(has, s[j - 1] + frac * (s[j] - s[j - 1]), np.nan)
 
 
 def _crossing(s: NDArray, above: NDArray[np.bool_], values: NDArray, level: NDArray,
@@ -669,7 +741,7 @@ def _lengths(po, deficit, fat, under, skin_mm, share, measure_skin):
 
 
 def _interfaces(s, prof, eprof, fat, under, edge_fat, edge_under, air, reach, voxel,
-                margin=0.0, air_prof=0.0, moments="sparse"):
+                margin=0.0, air_prof=0.0, moments="sparse", labelled=None):
     """Along each row's profile (:data:`_READINGS`): the length from the body's edge to the
     fascia (``po``; see the module notes), the signal the layer lacks of the fat's
     (``deficit``, :func:`_lengths`), the skin's share of the fat's level where the profile
@@ -708,6 +780,22 @@ def _interfaces(s, prof, eprof, fat, under, edge_fat, edge_under, air, reach, vo
     first, seen = _longest_run(is_fat, window)
     p = _crossing(s, is_fat | (idx[None, :] < first[:, None]), fat_sign * prof,
                   fat_sign[:, 0] * half, first)
+    if labelled is not None:
+        # where the labels end the layer along the row (:func:`_label_interfaces`), the
+        # first crossing if it lies within a voxel of their fascia, else the crossing nearest
+        # it within a voxel, else none (the row then takes a neighbour's reading); where the
+        # labels' layer runs on to the row's end, the first crossing past a voxel short of it
+        fascia_l, deepest = labelled
+        above = is_fat | (idx[None, :] < first[:, None])
+        near = _crossing_near(s, above, fat_sign * prof, fat_sign[:, 0] * half, fascia_l,
+                              _NEAR_LABELS * voxel)
+        past = np.searchsorted(s, np.nan_to_num(deepest, nan=-np.inf) - voxel)
+        beyond = _crossing(s, above, fat_sign * prof, fat_sign[:, 0] * half,
+                           np.maximum(first, past - 1))
+        with np.errstate(invalid="ignore"):
+            agrees = np.abs(p - fascia_l) <= _NEAR_LABELS * voxel
+        p = np.where(np.isfinite(fascia_l), np.where(agrees, p, near),
+                     np.where(np.isfinite(deepest), beyond, p))
     # the skin: what the layer from the edge lacks of the fat's signal, J = I_skin s +
     # I_fat (q - o - s). On one image ``q`` lies two voxels into the fat (past the skin's
     # blur), not at the fascia: the fat's level there is a local mean, within a percent

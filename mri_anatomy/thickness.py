@@ -63,7 +63,9 @@ class ForestParams:
         0.89/2.22 and 0.17/0.42; CT 0.95/2.64 and 0.34/0.81 (its skin read too: 1 mm 0.12/0.33, 2 mm
         0.25/0.58), but on the real CT torso (3 mm) the BodyParts3D transfer's mean Dice over 21
         structures was 0.534 with the image against 0.563 with the labels (2026-12-24; earlier
-        0.544 against 0.562), so CT keeps the labels. On the phantom of
+        0.544 against 0.562); with the fascia sought within a voxel of the labels' (the
+        septa across its fat had ended the layer early on 30 % of the rows), 0.558 against
+        0.562, so CT keeps the labels. On the phantom of
         :mod:`mri_anatomy.phantom` (a constant 2 mm skin), T1: lean at 3.5 x 3.5 x 6 mm (2.9 mm of
         fat) 0.88/2.34 with the labels, 0.82/2.67 with the image; obese at 3 mm 2.21/11.3 and
         0.91/2.11; android at 3.5 x 3.5 x 6 mm 2.59/4.60 and 0.87/2.36. T2-FS (fat darker than the

@@ -11,6 +11,8 @@ written apart from it and from :mod:`mri_anatomy.thickness`:
 - the true fat thickness under a skin point is the exact distance from its point on the skin's
   inner surface to the fascia surface (nearest point, on a dense sampling of that surface): it is
   defined by no normal;
+- a fibrous sheet across the fat (``septum_mm``; none by default), as real subcutaneous fat has
+  one, counted as the layer's in the labels and the truth;
 - the image is rendered with partial volume (each voxel the mean of ``supersample**3`` points),
   a Gaussian point spread, a smooth bias field and Rician noise (Gaussian for CT), on any grid:
   anisotropic, oblique, flipped.
@@ -44,6 +46,9 @@ LAYERS = {
     "muscle": (0.30, 0.03, 0.75, 50.0, 0.22),
     "visceral_fat": (0.95, 0.90, 1.00, -95.0, 0.10),
     "organ": (0.42, 0.05, 0.80, 45.0, 0.40),
+    # the membranous layer of the subcutaneous fat (Scarpa's fascia): connective tissue, part
+    # of the layer (labelled and measured as its fat), drawn only where asked for
+    "septum": (0.30, 0.05, 0.75, 40.0, 0.22),
 }
 _CODE = {name: i for i, name in enumerate(LAYERS)}
 _PROPS = np.array(list(LAYERS.values()))
@@ -67,6 +72,9 @@ class LayeredTrunk:
     skin_mm : (thinnest, thickest) skin
     fat_mm : (thinnest, thickest) subcutaneous fat, measured radially (the truth is not)
     wall_mm : the muscle wall under the fascia
+    septum_mm : the thickness of a fibrous sheet across the fat (0: none), at ``septum_at`` of
+        the fat's depth from the skin; it belongs to the layer (the truth is unchanged and the
+        labels call it fat), as the membranous layer of real subcutaneous fat does
     """
 
     semi_axes_mm: tuple[float, float] = (150.0, 105.0)
@@ -74,6 +82,8 @@ class LayeredTrunk:
     skin_mm: tuple[float, float] = (1.2, 3.5)
     fat_mm: tuple[float, float] = (6.0, 32.0)
     wall_mm: float = 14.0
+    septum_mm: float = 0.0
+    septum_at: float = 0.45
 
     # ---- the surfaces ------------------------------------------------------------------------
     def _outer(self, phi, z):
@@ -117,6 +127,9 @@ class LayeredTrunk:
         out[visceral] = _CODE["visceral_fat"]
         out[rho >= r["wall"]] = _CODE["muscle"]
         out[rho >= r["fascia"]] = _CODE["fat"]
+        if self.septum_mm > 0:
+            middle = r["skin"] - self.septum_at * (r["skin"] - r["fascia"])
+            out[np.abs(rho - middle) <= 0.5 * self.septum_mm] = _CODE["septum"]
         out[rho >= r["skin"]] = _CODE["skin"]
         out[(rho >= r["outer"]) | (np.abs(z) > 0.5 * self.length_mm)] = _CODE["air"]
         return out
@@ -203,9 +216,10 @@ _LABEL_NAMES = dict(TISSUE_LABELS)
 
 def _tissue_labels(centre: NDArray) -> NDArray[np.uint8]:
     ids = {name: i for i, name in TISSUE_LABELS.items()}
-    # air, skin, fat, muscle; visceral fat and the organs are the inner body
+    # air, skin, fat, muscle; visceral fat and the organs are the inner body; the septum is
+    # the subcutaneous fat's
     lut = np.array([ids["background"], ids["skin"], ids["subcutaneous_fat"], ids["muscle"],
-                    ids["inner_body"], ids["inner_body"]], np.uint8)
+                    ids["inner_body"], ids["inner_body"], ids["subcutaneous_fat"]], np.uint8)
     return lut[centre]
 
 
