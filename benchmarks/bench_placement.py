@@ -142,13 +142,14 @@ def _place_both(reference, image, contrast):
     from mri_anatomy.placement import place_reference, placement_scan
     from mri_anatomy.register import RegisterParams, initial_alignment
     from mri_anatomy.segment import SegmentParams, segment
-    from mri_anatomy.tissue_classes import INNER_BODY
+    from mri_anatomy.tissue_classes import INNER_BODY, MUSCLE
 
     labels = segment(image, params=SegmentParams(contrast=contrast))
     scan, placed_as = placement_scan(image, contrast)
     t0 = time.perf_counter()
     placement = place_reference(reference, scan, placed_as, body=labels.data > 0,
-                                inner=labels.data == INNER_BODY)
+                                inner=labels.data == INNER_BODY,
+                                lean=np.isin(labels.data, (INNER_BODY, MUSCLE)))
     seconds = time.perf_counter() - t0
     skin = mask_surface(labels.data > 0, labels.affine)
     search, _ = initial_alignment(reference.skin, skin, RegisterParams(init="search"),

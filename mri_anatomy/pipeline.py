@@ -48,7 +48,7 @@ from .segment import segment
 from .subvoxel import subvoxel_forest
 from .surface import Surface
 from .thickness import thickness_forest, thickness_summary
-from .tissue_classes import INNER_BODY
+from .tissue_classes import INNER_BODY, MUSCLE
 from .transfer import GRID_MM, anatomy_labels, transfer_checks
 from .transfer import transfer as transfer_anatomy
 from .volume import Volume
@@ -500,7 +500,8 @@ def _placement(image, labels, skin: Surface, reference: ReferenceAnatomy,
             return None
     scan, contrast = placement_scan(image, params.segment.contrast)
     return place_reference(reference, scan, contrast, body=labels.data > 0,
-                           inner=labels.data == INNER_BODY, params=place)
+                           inner=labels.data == INNER_BODY,
+                           lean=np.isin(labels.data, (INNER_BODY, MUSCLE)), params=place)
 
 
 def fat_edit(target: PipelineResult | Surface, params: EditorParams, *,

@@ -8,7 +8,9 @@ and the scan is scored against it at every height of the reference, over a few s
 the band's centre on the body's centre across the axis (:func:`place_reference`):
 
 1. **coarse**: every height of the reference 10 mm apart (the whole body), axial scales 0.85 to
-   1.15, the in-plane scale from the body's outline; scored by normalised mutual information
+   1.15, the in-plane scale from the body's outline (a band of the thighs alone, whose content
+   tells neither scale and whose outline is as much its fat's as its own: both scales from the
+   depth of what lies inside the fat); scored by normalised mutual information
    between the scan's intensities and the reference's tissue classes (it does not assume equal
    intensities, nor even an intensity model: a class is a bin), minus the skin's distance;
 2. **fine**: around the best few, heights 2 mm apart, in-plane shifts and small rotations about
@@ -407,6 +409,13 @@ class _Drawing:
         first = np.argmax(rows, 0)
         last = shape[1] - 1 - np.argmax(rows[::-1], 0)
         self.depth = np.where(has, y[last] - y[first] + step, np.nan)
+        # the same of what lies inside the subcutaneous fat
+        lean = trunk & (self.classes != CLASS_ID["skin"]) & (self.classes != CLASS_ID["fat"])
+        rows = lean.any(0)
+        has = rows.any(0)
+        first = np.argmax(rows, 0)
+        last = shape[1] - 1 - np.argmax(rows[::-1], 0)
+        self.lean_depth = np.where(has, y[last] - y[first] + step, np.nan)
 
     def rendered(self, contrast: str):
         """The drawing in ``contrast`` (its intensity model), as a SimpleITK image."""
@@ -537,7 +546,8 @@ def placement_scan(image, contrast: str) -> tuple[Volume, str]:
 
 def place_reference(reference: ReferenceAnatomy, scan: Volume, contrast: str, *,
                     body: NDArray[np.bool_] | None = None,
-                    inner: NDArray[np.bool_] | None = None, params: PlaceParams | None = None
+                    inner: NDArray[np.bool_] | None = None,
+                    lean: NDArray[np.bool_] | None = None, params: PlaceParams | None = None
                     ) -> Placement:
     """Place ``reference`` on ``scan`` (a band of the body) from the scan's content.
 
@@ -554,6 +564,9 @@ def place_reference(reference: ReferenceAnatomy, scan: Volume, contrast: str, *,
     inner : bool array on the scan's grid, optional
         Where the score looks: the segmentation's inner body (inside the subcutaneous fat
         and the superficial muscles); else the body.
+    lean : bool array on the scan's grid, optional
+        The body inside its subcutaneous fat (the segmentation's inner body and muscle): on
+        a band of the legs alone, the scales are its depth's ratio to the reference's.
     params : PlaceParams
     """
     params = params or PlaceParams()
@@ -599,19 +612,37 @@ def place_reference(reference: ReferenceAnatomy, scan: Volume, contrast: str, *,
     heights = drawing.heights
     valid = np.isfinite(drawing.cx)
 
+    # a band of the thighs alone: their content changes little along them, so neither their
+    # outline's depth (the subcutaneous fat's, as much as the thigh's) nor the content tells
+    # the scale; both scales are the ratio of what lies inside the fat, the reference's and
+    # the scan's (the presets' bodies keep their proportions)
+    by_lean = lean is not None and legs and bool((np.asarray(lean, bool) & body).any())
+    if by_lean:
+        depth_lean = _mean_depth(np.asarray(lean, bool) & body, scan)
+    scales = (1.0,) if by_lean else params.scales
+
     def ref_band(h, sz):
+        if by_lean:                  # the band's heights in the reference at its own scale
+            lean_band = ref_band_of(h, 1.0, drawing.lean_depth, depth_lean)
+            return None if lean_band is None else \
+                ref_band_of(h, lean_band[1], drawing.lean_depth, depth_lean)
+        return ref_band_of(h, sz, drawing.depth, depth_subj)
+
+    def ref_band_of(h, sz, depths, depth):
         half = 0.5 * band / sz
-        sel = valid & (heights >= h - half) & (heights <= h + half)
+        sel = valid & (heights >= h - half) & (heights <= h + half) & np.isfinite(depths)
         if sel.sum() < 2:
             return None
         c = np.array([np.mean(drawing.cx[sel]), np.mean(drawing.cy[sel]), h])
-        return c, depth_subj / max(float(np.mean(drawing.depth[sel])), 1.0)
+        return c, depth / max(float(np.mean(depths[sel])), 1.0)
 
     def score(h, sz, angle=0.0, shift=(0.0, 0.0), sxy_factor=1.0, part=slice(None)):
         rb = ref_band(h, sz)
         if rb is None:
             return -np.inf, None
         c, sxy = rb
+        if by_lean:
+            sz = sxy * sxy_factor
         m = _similarity(sxy * sxy_factor, sz, angle, c,
                         centre_subj + np.array([shift[0], shift[1], 0.0]))
         cls = drawing.sample(apply_affine(np.linalg.inv(m), pts[part]))
@@ -636,9 +667,9 @@ def place_reference(reference: ReferenceAnatomy, scan: Volume, contrast: str, *,
             ok = share > 0.5
         if np.any(ok):
             coarse_h = coarse_h[ok]
-    table = np.full((len(coarse_h), len(params.scales)), -np.inf)
+    table = np.full((len(coarse_h), len(scales)), -np.inf)
     for i, h in enumerate(coarse_h):
-        for j, sz in enumerate(params.scales):
+        for j, sz in enumerate(scales):
             table[i, j] = score(h, sz)[0]
     per_h = table.max(1)
     order = np.argsort(per_h)[::-1]
@@ -649,7 +680,7 @@ def place_reference(reference: ReferenceAnatomy, scan: Volume, contrast: str, *,
     best = (-np.inf, None, None)
     for i0 in dict.fromkeys([best_i, runner_i]):
         j0 = int(np.argmax(table[i0]))
-        cand = _refine(score, coarse_h[i0], params.scales[j0], params.height_step_mm)
+        cand = _refine(score, coarse_h[i0], scales[j0], params.height_step_mm)
         if cand[0] > best[0]:
             best = cand
     # the runner-up: the best coarse height more than 40 mm from the placement's
@@ -660,8 +691,10 @@ def place_reference(reference: ReferenceAnatomy, scan: Volume, contrast: str, *,
     conf = float((best[0] - per_h[runner_i]) / max(spread, 1e-9)) if far.any() else \
         float("inf")
     candidates = np.column_stack([coarse_h, per_h,
-                                  np.asarray(params.scales)[np.argmax(table, 1)]])
-    spread_mm = _axis_spread(score, coarse_h, per_h, table, params.scales, len(pts))
+                                  np.asarray(scales)[np.argmax(table, 1)]])
+    spread_mm = _axis_spread(score, coarse_h, per_h, table, scales, len(pts))
+    if by_lean:                       # the heights' spread in the scan: its axial scale's
+        spread_mm *= float(np.linalg.norm(best[1][:3, 2]))
     transform, refined = best[1], "none"
     if params.refine == "affine" or (params.refine == "auto" and contrast == "ct"):
         transform, refined = _refine_affine(drawing, scan, data, body, best[1], contrast,

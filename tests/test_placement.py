@@ -16,7 +16,7 @@ from mri_anatomy.placement import (CLASS_ID, INTENSITY_MODELS, PlaceParams, plac
                                    placement_scan, reference_classes, render_reference)
 from mri_anatomy.reference import phantom_reference
 from mri_anatomy.segment import SegmentParams, recognise_contrast, segment
-from mri_anatomy.tissue_classes import INNER_BODY
+from mri_anatomy.tissue_classes import INNER_BODY, MUSCLE
 
 from .conftest import data_path
 
@@ -110,9 +110,13 @@ def test_a_band_of_the_thighs_is_placed_on_the_legs(reference, preset, contrast)
     """A band of the thighs alone (two thick pieces in each cross-section, touching or not)
     is looked for where the reference's legs are, and scored over its whole body: its inner
     body says little of its height, and scored alone it matched the trunk (here 450-730 mm
-    off). The hips and knees of the placed reference are each within 200 mm of the
-    subject's (85-180 mm here: a mid-thigh band's height is weakly determined, 1-150 mm on
-    the benchmark's ten), and a trunk band is not taken for legs."""
+    off). Its scales are the ratio of what lies inside the fat, the same across and along
+    (a thigh's content tells neither: from the outline's depth and the content, the gynoid's
+    axial scale read 1.085 and the obese one's 0.705, against 0.940 and 0.997 between their
+    hips and knees; now 0.885 and 1.032). The hips and knees of the placed reference are each
+    within 60 mm of the subject's (4-19 mm here for the gynoid, 27-47 mm for the obese, whose
+    mid-thigh height is weakly determined: before, 26-32 and 28-93 mm), and a trunk band is
+    not taken for legs."""
     from mri_anatomy.phantom import PhantomBody
     from mri_anatomy.placement import _legs
 
@@ -125,12 +129,17 @@ def test_a_band_of_the_thighs_is_placed_on_the_legs(reference, preset, contrast)
     labels = segment(subject.image, params=SegmentParams(contrast=contrast))
     assert _legs(labels.data > 0, labels.affine)
     placed = place_reference(reference, subject.image, contrast, body=labels.data > 0,
-                             inner=labels.data == INNER_BODY)
+                             inner=labels.data == INNER_BODY,
+                             lean=np.isin(labels.data, (INNER_BODY, MUSCLE)))
     ref_marks, marks = PhantomBody(PhantomParams()).landmarks(), subject.body.landmarks()
     names = ("hip_left", "hip_right", "knee_left", "knee_right")
     moved = apply_affine(placed.transform, np.array([ref_marks[n] for n in names]))
     errors = moved[:, 2] - np.array([marks[n][2] for n in names])
-    assert np.all(np.abs(errors) <= 200.0), dict(zip(names, errors.round(1)))
+    assert np.all(np.abs(errors) <= 60.0), dict(zip(names, errors.round(1)))
+    scales = np.linalg.norm(placed.transform[:3, :3], axis=0)
+    thigh = (marks["hip_left"][2] - marks["knee_left"][2]) / \
+        (ref_marks["hip_left"][2] - ref_marks["knee_left"][2])
+    assert abs(scales[2] - thigh) <= 0.07 and abs(scales[2] - scales[0]) <= 0.01, scales
     trunk = make_subject(body, ScanParams(contrast=contrast, shape=(110, 80, 30),
                                           spacing_mm=(4.0, 4.0, 5.0), region="pelvis", seed=11))
     assert not _legs(trunk.labels.data > 0, trunk.labels.affine)
