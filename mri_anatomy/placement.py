@@ -690,8 +690,11 @@ def place_reference(reference: ReferenceAnatomy, scan: Volume, contrast: str, *,
     spread = float(np.std(finite)) if finite.size > 1 else 1.0
     conf = float((best[0] - per_h[runner_i]) / max(spread, 1e-9)) if far.any() else \
         float("inf")
-    candidates = np.column_stack([coarse_h, per_h,
-                                  np.asarray(scales)[np.argmax(table, 1)]])
+    if by_lean:                       # each height's axial scale: its lean depth's ratio
+        axial = [np.nan if (b := ref_band(h, 1.0)) is None else b[1] for h in coarse_h]
+    else:
+        axial = np.asarray(scales)[np.argmax(table, 1)]
+    candidates = np.column_stack([coarse_h, per_h, axial])
     spread_mm = _axis_spread(score, coarse_h, per_h, table, scales, len(pts))
     if by_lean:                       # the heights' spread in the scan: its axial scale's
         spread_mm *= float(np.linalg.norm(best[1][:3, 2]))
