@@ -67,7 +67,10 @@ def _landmark_error(marks_ref, marks, band, transform):
     reference's landmark minus the subject's along the superior axis (mm)."""
     from mri_anatomy.affines import apply_affine
 
-    names = [n for n in marks if n in marks_ref and n != "sagittal"]
+    # the spine's and the legs' (the subjects have no arms: the elbows', wrists' and hands'
+    # landmarks lie where arms would hang, inside abdomen and thigh bands)
+    names = [n for n in marks if n in marks_ref and n != "sagittal"
+             and not n.startswith(("elbow", "wrist", "hand"))]
     z = np.array([marks[n][2] for n in names])
     inside = (z >= band[0]) & (z <= band[1])
     if not inside.any():
