@@ -402,20 +402,13 @@ class _Drawing:
         with np.errstate(invalid="ignore", divide="ignore"):
             self.cx = (trunk * ii[..., None]).sum((0, 1)) / n
             self.cy = (trunk * jj[..., None]).sum((0, 1)) / n
-        # the trunk's depth (anterior-posterior extent): a field of view cuts the sides first
-        rows = trunk.any(0)                      # (y, z): the rows the trunk holds
+        # the trunk's depth (anterior-posterior extent): a field of view cuts the sides first;
+        # and the depth of what lies inside its subcutaneous fat
         y = lo[1] + step * np.arange(shape[1])
-        has = rows.any(0)
-        first = np.argmax(rows, 0)
-        last = shape[1] - 1 - np.argmax(rows[::-1], 0)
-        self.depth = np.where(has, y[last] - y[first] + step, np.nan)
-        # the same of what lies inside the subcutaneous fat
-        lean = trunk & (self.classes != CLASS_ID["skin"]) & (self.classes != CLASS_ID["fat"])
-        rows = lean.any(0)
-        has = rows.any(0)
-        first = np.argmax(rows, 0)
-        last = shape[1] - 1 - np.argmax(rows[::-1], 0)
-        self.lean_depth = np.where(has, y[last] - y[first] + step, np.nan)
+        self.depth = _depth_per_height(trunk, y, step)
+        self.lean_depth = _depth_per_height(
+            trunk & (self.classes != CLASS_ID["skin"]) & (self.classes != CLASS_ID["fat"]), y,
+            step)
 
     def rendered(self, contrast: str):
         """The drawing in ``contrast`` (its intensity model), as a SimpleITK image."""
@@ -443,6 +436,17 @@ class _Drawing:
         out = np.zeros(len(points), np.int64)
         out[ok] = self.classes[ijk[ok, 0], ijk[ok, 1], ijk[ok, 2]]
         return out
+
+
+def _depth_per_height(mask: NDArray[np.bool_], y: NDArray, step: float) -> NDArray[np.float64]:
+    """Per height (the last axis) of ``mask``, its extent along the second axis (whose
+    coordinates are ``y``, ``step`` mm apart; a voxel's size added); NaN where it holds
+    nothing."""
+    rows = mask.any(0)                            # (y, z): the rows it holds
+    has = rows.any(0)
+    first = np.argmax(rows, 0)
+    last = mask.shape[1] - 1 - np.argmax(rows[::-1], 0)
+    return np.where(has, y[last] - y[first] + step, np.nan)
 
 
 def _thick_pieces(section: NDArray[np.bool_], sampling=None) -> int:

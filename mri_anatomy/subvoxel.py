@@ -415,27 +415,30 @@ def _crossing_near(s: NDArray, above: NDArray[np.bool_], values: NDArray, level:
         dist = np.abs(mid[None, :] - near[:, None])
         dist = np.where(turn & (dist <= reach[:, None]), dist, np.inf)
     j = np.argmin(dist, 1) + 1
-    rows = np.arange(n)
-    has = np.isfinite(dist[rows, j - 1])
+    has = np.isfinite(dist[np.arange(n), j - 1])
+    return np.where(has, _placed(s, values, level, j), np.nan)
+
+
+def _placed(s: NDArray, values: NDArray, level: NDArray, j: NDArray[np.int64]
+            ) -> NDArray[np.float64]:
+    """Per row, where ``values`` crosses ``level`` between samples ``j - 1`` and ``j``
+    (linearly; at a sample where the two are equal)."""
+    rows = np.arange(len(values))
     v0, v1 = values[rows, j - 1], values[rows, j]
     frac = np.clip((v0 - level) / np.where(np.abs(v0 - v1) > 1e-12, v0 - v1, 1.0), 0.0, 1.0)
-    return np.where(has, s[j - 1] + frac * (s[j] - s[j - 1]), np.nan)
+    return s[j - 1] + frac * (s[j] - s[j - 1])
 
 
 def _crossing(s: NDArray, above: NDArray[np.bool_], values: NDArray, level: NDArray,
               start: NDArray[np.int64]) -> NDArray[np.float64]:
     """Per row, the first position at or after ``start`` where ``above`` turns False, with
     the crossing of ``level`` placed linearly between the samples; NaN where it does not."""
-    n, k = above.shape
+    k = above.shape[1]
     idx = np.arange(k)[None, :]
     turn = (~above) & (idx > start[:, None])
     has = turn.any(1)
     j = np.where(has, np.argmax(turn, 1), 1)
-    rows = np.arange(n)
-    v0, v1 = values[rows, j - 1], values[rows, j]
-    frac = np.clip((v0 - level) / np.where(np.abs(v0 - v1) > 1e-12, v0 - v1, 1.0), 0.0, 1.0)
-    out = s[j - 1] + frac * (s[j] - s[j - 1])
-    return np.where(has, out, np.nan)
+    return np.where(has, _placed(s, values, level, j), np.nan)
 
 
 def _longest_run(mask: NDArray[np.bool_], window: NDArray[np.bool_]):
@@ -778,15 +781,14 @@ def _interfaces(s, prof, eprof, fat, under, edge_fat, edge_under, air, reach, vo
     window = (s[None, :] >= o_safe[:, None]) & \
         (s[None, :] <= (o_safe + _SKIN_MAX_MM + 1.5 * voxel)[:, None])
     first, seen = _longest_run(is_fat, window)
-    p = _crossing(s, is_fat | (idx[None, :] < first[:, None]), fat_sign * prof,
-                  fat_sign[:, 0] * half, first)
+    above = is_fat | (idx[None, :] < first[:, None])
+    p = _crossing(s, above, fat_sign * prof, fat_sign[:, 0] * half, first)
     if labelled is not None:
         # where the labels end the layer along the row (:func:`_label_interfaces`), the
         # first crossing if it lies within a voxel of their fascia, else the crossing nearest
         # it within a voxel, else none (the row then takes a neighbour's reading); where the
         # labels' layer runs on to the row's end, the first crossing past a voxel short of it
         fascia_l, deepest = labelled
-        above = is_fat | (idx[None, :] < first[:, None])
         near = _crossing_near(s, above, fat_sign * prof, fat_sign[:, 0] * half, fascia_l,
                               _NEAR_LABELS * voxel)
         past = np.searchsorted(s, np.nan_to_num(deepest, nan=-np.inf) - voxel)
