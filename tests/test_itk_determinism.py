@@ -52,8 +52,11 @@ def test_a_registration_run_again_gives_the_same_transform_to_the_bit():
 def test_the_thread_count_is_restored_when_the_registration_fails():
     sitk = sitk_module()
     before = sitk.ProcessObject.GetGlobalDefaultNumberOfThreads()
-    reg = sitk.ImageRegistrationMethod()          # no metric, no transform: ITK refuses
-    image = sitk.GetImageFromArray(np.zeros((4, 4, 4), np.float32))
-    with pytest.raises(RuntimeError):
-        execute_registration(reg, image, image)
+    reg = sitk.ImageRegistrationMethod()
+    # a 3-D image against a 2-D one: SimpleITK refuses before ITK runs (a bare registration
+    # method on two equal images, refused once, registers with an identity in SimpleITK 2.6)
+    fixed = sitk.GetImageFromArray(np.zeros((4, 4, 4), np.float32))
+    moving = sitk.GetImageFromArray(np.zeros((4, 4), np.float32))
+    with pytest.raises(RuntimeError, match="dimensionality"):
+        execute_registration(reg, fixed, moving)
     assert sitk.ProcessObject.GetGlobalDefaultNumberOfThreads() == before
