@@ -9,6 +9,7 @@ are then checked against the phantom's truth."""
 from __future__ import annotations
 
 import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -81,12 +82,17 @@ def run_demo(out_dir: str | os.PathLike, params: DemoParams = DemoParams(), *,
 
 def _run_demo(out: Path, params: DemoParams, command, stages: Stages) -> dict[str, Path]:
     stages.expect(4)
-    with stages.stage("phantom", "generating the phantom subject"):
-        subject = make_subject(PhantomParams.preset(params.preset),
-                               ScanParams(contrast=params.contrast, shape=params.shape,
-                                          region=params.region, seed=params.seed))
-    with stages.stage("reference", "building the reference"):
-        reference = phantom_reference(structures=STRUCTURES, step_mm=3.0)
+    # the reference is built beside the phantom (neither needs the other; on a cold cache
+    # each takes about 5 s, and together about 8 on two cores): the "reference" stage is the
+    # wait for it once the phantom is made
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        building = pool.submit(phantom_reference, structures=STRUCTURES, step_mm=3.0)
+        with stages.stage("phantom", "generating the phantom subject"):
+            subject = make_subject(PhantomParams.preset(params.preset),
+                                   ScanParams(contrast=params.contrast, shape=params.shape,
+                                              region=params.region, seed=params.seed))
+        with stages.stage("reference", "building the reference"):
+            reference = building.result()
     timings = {f"{r['stage']}_s": r["seconds"] for r in stages.records[-2:]}
     marks, ref_marks = subject.body.landmarks(), PhantomBody(PhantomParams()).landmarks()
     chain = PipelineParams(
