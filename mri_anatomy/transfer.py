@@ -350,6 +350,18 @@ class Grid:
         affine[:3, 3] = lo
         return cls(affine, shape)
 
+    def slab(self, z_lo: float, z_hi: float, *, align: int = 1) -> tuple["Grid", slice]:
+        """The part of this grid whose voxel centres lie between heights ``z_lo`` and
+        ``z_hi`` (RAS mm; at least one slice), on the same voxel centres, its first slice
+        moved down to a multiple of ``align``; and its slice of this grid's third axis."""
+        k = (np.array([z_lo, z_hi]) - self.affine[2, 3]) / self.step_mm
+        k0 = int(np.clip(np.ceil(k[0]), 0, self.shape[2] - 1))
+        k0 -= k0 % align
+        k1 = int(np.clip(np.floor(k[1]) + 1, k0 + 1, self.shape[2]))
+        affine = self.affine.copy()
+        affine[2, 3] += k0 * self.step_mm
+        return Grid(affine, (self.shape[0], self.shape[1], k1 - k0)), slice(k0, k1)
+
     @property
     def step_mm(self) -> float:
         return float(self.affine[0, 0])
@@ -455,8 +467,13 @@ class SkinField:
     report : dict
         The solver's figures, for people and JSON.
     nearest : (I, J, K) int array, optional
-        The flat index of each voxel's nearest domain voxel (:func:`nearest_in`), by which
-        the fields on this domain take values outside it; ``None``: computed when needed.
+        On ``whole``: the flat index of each voxel's nearest domain voxel
+        (:func:`nearest_in`), by which the fields on this domain take values outside it;
+        ``None``: computed when needed.
+    whole : Grid, optional
+        The grid the fields are on (the reference's box), of which ``grid``, where they are
+        solved, is the slab of slices ``rows`` (``None``: ``grid`` itself, all its slices).
+    rows : slice, optional
     """
 
     field: DisplacementField
@@ -466,6 +483,15 @@ class SkinField:
     domain: NDArray[np.bool_]
     report: dict
     nearest: NDArray[np.int64] | None = None
+    whole: Grid | None = None
+    rows: slice | None = None
+
+    def spread(self, values: NDArray) -> DisplacementField:
+        """Displacements solved on ``grid`` (I, J, K, 3) as a field on the whole grid, each
+        voxel beyond the domain given its nearest domain voxel's (as if the whole grid had
+        been solved)."""
+        return _spread(values, self.domain, self.whole or self.grid, self.rows or slice(None),
+                       self.nearest)
 
     def __repr__(self) -> str:
         return (f"SkinField({'x'.join(map(str, self.grid.shape))} voxels of "
@@ -486,6 +512,8 @@ def skin_field(reference: ReferenceAnatomy, eroded_target: Surface, params: Tran
     reaches (a reference's arms beside a target scanned without them) are left out. Outside
     the domain the field takes its nearest value. ``band_mm`` (low, high), the heights in
     the reference's frame that the target's field of view covers, bounds the band further.
+    The field is solved on the slab of the reference's box over that band (a few voxels
+    beyond), and given on the whole box.
     """
     from scipy import ndimage
 
@@ -505,8 +533,16 @@ def skin_field(reference: ReferenceAnatomy, eroded_target: Surface, params: Tran
     part = Surface(eroded_ref.points_ras_mm, eroded_ref.faces[faces_ok])
     pts, face, bary = surface_samples(part, 0.5 * params.grid_mm)
     values = np.einsum("nk,nkc->nc", bary, disp_v[part.faces[face]])
+    # the field is solved on the slab of the grid that the samples span (two voxels beyond,
+    # so that the pieces joined below are those of the whole grid; its first slice on the
+    # solver's block lattice, so that the solution is the whole grid's to the bit); the
+    # reference's interior is voxelized on the whole grid (kept for the next target) and cut
+    # to it. The fields are on the whole grid (:meth:`SkinField.spread`)
+    whole = grid
+    grid, rows = whole.slab(pts[:, 2].min() - 2 * params.grid_mm,
+                            pts[:, 2].max() + 2 * params.grid_mm, align=_SOLVER_BLOCKS)
     fixed, fixed_values = _splat(grid, pts, values)
-    domain = voxelize(eroded_ref, grid.affine, grid.shape)
+    domain = np.ascontiguousarray(voxelize(eroded_ref, whole.affine, whole.shape)[:, :, rows])
     # the band of heights the overlap spans
     z = grid.affine[2, 3] + grid.affine[2, 2] * np.arange(grid.shape[2])
     lo, hi = np.percentile(pts[:, 2], [1, 99])  # a few stray matches do not widen the band
@@ -519,15 +555,36 @@ def skin_field(reference: ReferenceAnatomy, eroded_target: Surface, params: Tran
     domain = keep[pieces]
     res = harmonic_fill(fixed_values, fixed, domain, (params.grid_mm,) * 3,
                         params=params.harmonic)
-    nearest = nearest_in(domain)
-    values_all = _extend(res.values, nearest)
-    fld = DisplacementField(Volume(values_all.astype(np.float32), grid.affine), domain)
+    whole_domain = np.zeros(whole.shape, bool)
+    whole_domain[:, :, rows] = domain
+    nearest = nearest_in(whole_domain)
     report = {"unknowns": res.unknowns, "iterations": res.iterations,
               "error_estimate_mm": res.error_estimate, "seconds": sum(res.seconds.values()),
               "unreached_voxels": res.unreached,
-              "grid_shape": list(grid.shape), "grid_mm": params.grid_mm,
+              "grid_shape": list(whole.shape), "solved_shape": list(grid.shape),
+              "grid_mm": params.grid_mm,
               "fixed_voxels": int(fixed.sum()), "domain_voxels": int(domain.sum())}
-    return SkinField(fld, grid, fixed & domain, fixed_values, domain, report, nearest)
+    return SkinField(_spread(res.values, domain, whole, rows, nearest), grid, fixed & domain,
+                     fixed_values, domain, report, nearest, whole, rows)
+
+
+def _spread(values: NDArray, domain: NDArray[np.bool_], whole: Grid, rows: slice,
+            nearest: NDArray | None) -> DisplacementField:
+    """:meth:`SkinField.spread`: ``values`` and ``domain`` on the slab ``rows`` of ``whole``,
+    extended over it by ``nearest`` (:func:`nearest_in` of the domain on ``whole``)."""
+    on_whole = np.zeros(whole.shape, bool)
+    on_whole[:, :, rows] = domain
+    out = np.zeros(whole.shape + values.shape[3:], np.float32)
+    out[:, :, rows] = values
+    if nearest is None:
+        nearest = nearest_in(on_whole)
+    return DisplacementField(Volume(_extend(out, nearest), whole.affine), on_whole)
+
+
+#: the blocks of the harmonic solver's coarsest levels along an axis (2 x 2 x 2 blocks per
+#: level, :func:`~.interpolate.harmonic_fill`'s hierarchy; six levels): a slab that starts on
+#: a multiple of it is solved as the whole grid is
+_SOLVER_BLOCKS = 64
 
 
 def nearest_in(domain: NDArray[np.bool_]) -> NDArray[np.int64] | None:
@@ -689,11 +746,14 @@ def final_field(reference: ReferenceAnatomy, skin: SkinField, bones: dict[str, B
 
     params = params.with_defaults()
     grid, domain = skin.grid, skin.domain
+    # each structure voxelized on the whole grid (as every structure is, and kept so) and cut
+    # to the slab solved
+    whole, rows = skin.whole or grid, skin.rows or slice(None)
     fixed = skin.fixed.copy()
     values = skin.fixed_values.copy()
     for name, fit in bones.items():
-        inside = voxelize(reference.structure(name).mesh, grid.affine, grid.shape)
-        flat = np.flatnonzero(inside)
+        inside = voxelize(reference.structure(name).mesh, whole.affine, whole.shape)
+        flat = np.flatnonzero(inside[:, :, rows])
         c = grid.centres(flat)
         values.reshape(-1, 3)[flat] = fit.apply(c) - c
         fixed.ravel()[flat] = True
@@ -702,27 +762,26 @@ def final_field(reference: ReferenceAnatomy, skin: SkinField, bones: dict[str, B
         # beside the eroded skin, would meet voxel to voxel, each with its own displacement:
         # a fold), unless that leaves too little of a thin one
         mesh = reference.structure(name).mesh
-        inside = voxelize(mesh, grid.affine, grid.shape, centres=True)
+        inside = voxelize(mesh, whole.affine, whole.shape, centres=True)
         core = np.zeros_like(inside)
         box = mask_box(inside, 1)           # the erosion of the whole grid, on the box
         if box is not None:
             core[box] = ndimage.binary_erosion(inside[box])
-        flat = np.flatnonzero(core if core.sum() >= 0.3 * inside.sum() else inside)
+        flat = np.flatnonzero((core if core.sum() >= 0.3 * inside.sum() else inside)
+                              [:, :, rows])
         c = grid.centres(flat)
         values.reshape(-1, 3)[flat] = displacement_inside(mesh, fit.points, c)
         fixed.ravel()[flat] = True
     fixed &= domain
     res = harmonic_fill(values, fixed, domain, (params.grid_mm,) * 3, params=params.harmonic,
-                        initial=None if initial is None else initial.displacement.data)
+                        initial=None if initial is None
+                        else initial.displacement.data[:, :, rows])
     report = {"unknowns": res.unknowns, "iterations": res.iterations,
               "error_estimate_mm": res.error_estimate, "seconds": sum(res.seconds.values()),
               "unreached_voxels": res.unreached}
     filled, repair = _release_folds(res.values, values, fixed, domain, grid, params)
     report["repair"] = repair
-    nearest = skin.nearest if skin.nearest is not None else nearest_in(domain)
-    fld = DisplacementField(Volume(_extend(filled, nearest).astype(np.float32), grid.affine),
-                            domain)
-    return FinalField(fld, report)
+    return FinalField(skin.spread(filled), report)
 
 
 #: how far (voxels) past the voxels it frees a repair round solves again, and the largest share
