@@ -123,14 +123,15 @@ def _run_demo(out: Path, params: DemoParams, command, stages: Stages) -> dict[st
                                                  subject.labels.mask("subcutaneous_fat")), 4)}
     # the transferred anatomy against the phantom's true labels
     truth_ids = {name: [i] for i, name in subject.labels.names.items() if name in STRUCTURES}
-    comparison = compare(result, subject.labels, truth_ids)
+    stages.expect(3)
+    with stages.stage("compare", "comparing with the phantom's truth"):
+        comparison = compare(result, subject.labels, truth_ids)
     marks_views = [("coronal", marks["L3"][1] + 10.0), ("sagittal", marks["sagittal"][0]),
                    ("axial", marks["T9"][2]), ("axial", marks["L3"][2]),
                    ("axial", marks["hip_right"][2]), ("axial", marks["hip_right"][2] - 120.0)]
     # contours of every structure, the skin and the subcutaneous fat (not of the fillers)
     shown = [i for i, name in subject.labels.names.items()
              if name not in ("background", "visceral_fat", "soft_tissue")]
-    stages.expect(2)
     with stages.stage("figures", "drawing the figures"):
         pictures = {
             "demo_slices.png": figure_png(plot_views(
@@ -139,7 +140,7 @@ def _run_demo(out: Path, params: DemoParams, command, stages: Stages) -> dict[st
             "comparison.png": figure_png(plot_comparison(comparison, subject.image)),
         }
         figures = result_figures(result, title=f"phantom '{params.preset}'")
-    timings["figures_s"] = stages.records[-1]["seconds"]
+    timings.update({f"{r['stage']}_s": r["seconds"] for r in stages.records[-2:]})
     with stages.stage("write", "writing the outputs"), whole_folder(out) as tmp:
         for name, data in pictures.items():
             (tmp / name).write_bytes(data)

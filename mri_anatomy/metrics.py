@@ -29,6 +29,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from .volume import mask_box
+
 __all__ = ["compare_masks", "dice", "surface_distances", "surface_voxels", "voxel_spacing"]
 
 
@@ -88,6 +90,12 @@ def compare_masks(a: NDArray[np.bool_], b: NDArray[np.bool_], spacing) -> dict:
     a, b = _pair(a, b)
     spacing = tuple(float(s) for s in spacing)
     voxel_ml = float(np.prod(spacing)) / 1000.0
+    # on the two masks' box and a voxel around it (their surfaces and distances are the
+    # whole grid's: its edge is a surface there as the box's edge is where it is the grid's)
+    box = mask_box(a | b, 1)
+    if box is not None:
+        a, b = a[box], b[box]
+    start = np.array([0, 0, 0] if box is None else [s.start for s in box])
     dab, dba = surface_distances(a, b, spacing)
     if dab.size and dba.size and np.isfinite(dab).all():
         assd = float((dab.sum() + dba.sum()) / (dab.size + dba.size))
@@ -96,8 +104,9 @@ def compare_masks(a: NDArray[np.bool_], b: NDArray[np.bool_], spacing) -> dict:
     else:
         assd = hd95 = hd = float("nan")
     na, nb = int(a.sum()), int(b.sum())
-    centroid = float(np.linalg.norm((np.argwhere(a).mean(0) - np.argwhere(b).mean(0))
-                                    * spacing)) if na and nb else float("nan")
+    centroid = float(np.linalg.norm(((np.argwhere(a) + start).mean(0)
+                                     - (np.argwhere(b) + start).mean(0)) * spacing)) \
+        if na and nb else float("nan")
     return {"dice": dice(a, b), "assd_mm": assd, "hd95_mm": hd95, "hausdorff_mm": hd,
             "centroid_distance_mm": centroid,
             "volume_ml": na * voxel_ml, "reference_volume_ml": nb * voxel_ml,

@@ -33,7 +33,7 @@ from .metrics import compare_masks, voxel_spacing
 from .result import Comparison, PipelineResult
 from .surface import Surface
 from .tissue_classes import tissue_class_of
-from .volume import LabelVolume, Volume
+from .volume import LabelVolume, Volume, mask_box
 
 __all__ = ["as_meshes", "check_name_map", "check_overlap", "cohort_rows", "cohort_table",
            "compare", "compare_labels", "labels_and_map", "load_name_map", "per_slice_metrics"]
@@ -252,6 +252,11 @@ def per_slice_metrics(a: NDArray[np.bool_], b: NDArray[np.bool_], affine: NDArra
     spacing = np.asarray(voxel_spacing(affine))
     a = np.moveaxis(np.asarray(a, bool), axis, -1)
     b = np.moveaxis(np.asarray(b, bool), axis, -1)
+    # in the plane, the two masks' box and a voxel around it (the same distances, the
+    # slices' transforms on the box alone)
+    box = mask_box(a | b, 1)
+    if box is not None:
+        a, b = a[box[0], box[1]], b[box[0], box[1]]
     in_plane = tuple(spacing[[i for i in range(3) if i != axis]])
     ks = np.flatnonzero((a | b).any(axis=(0, 1)))
     centre = np.zeros(3)
