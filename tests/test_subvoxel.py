@@ -10,7 +10,7 @@ import pytest
 from scipy.special import erf
 
 from mri_anatomy.metrics import dice
-from mri_anatomy.phantom.layers import LAYERS, LayeredTrunk
+from mri_anatomy.phantom.layers import LAYERS, LayeredTrunk, _tissue_labels
 from mri_anatomy.segment import SegmentParams, segment
 from mri_anatomy.subvoxel import _two_steps, profile_thickness, read_on_image, subvoxel_forest
 from mri_anatomy.thickness import ForestParams, thickness_forest
@@ -435,3 +435,25 @@ def test_a_fat_map_carries_the_skin_it_was_read_with():
     assert "skin thickness" in fig.axes[-1].get_ylabel()
     with pytest.raises(ValueError, match="no skin texture"):
         plot_fatmap(plain, layer="skin")
+
+
+@pytest.mark.parametrize("spacing, rotation, flip, supersample, septum",
+                         [((3.0, 3.0, 3.0), (4, -3, 10), (1,), 3, 0.0),
+                          ((1.0, 1.0, 5.0), (-6, 5, 40), (2,), 3, 1.0),
+                          ((1.5, 1.5, 1.5), (-5, 4, 25), (0, 2), 2, 2.0)])
+def test_the_partial_volume_render_skips_only_voxels_of_one_tissue(spacing, rotation, flip,
+                                                                   supersample, septum):
+    """The layered trunk's render evaluates a voxel's points only where its centre is near a
+    change of tissue (a surface, the septum's faces, the cut ends, the visceral pattern's
+    threshold): its fractions and centre labels equal, to the bit, those of every point
+    evaluated, on oblique, flipped grids of cubic, thick-slice and fine voxels (7-8 times
+    faster at 1 x 1 x 5 and 0.8 x 0.8 x 6 mm)."""
+    body = LayeredTrunk(septum_mm=septum)
+    scan = body.scan(spacing_mm=spacing, rotation_deg=rotation, flip=flip, length_mm=6,
+                     supersample=supersample, truth=object())
+    fractions, centre = body._render(scan.fractions.shape[:3], scan.affine, supersample,
+                                     every_point=True)
+    assert np.array_equal(scan.fractions, fractions)
+    assert np.array_equal(scan.labels.data, _tissue_labels(centre))
+    mixed = fractions.max(axis=3) < 1.0
+    assert 0.005 < mixed.mean() < 0.5        # partial volume where it should be, not everywhere

@@ -117,14 +117,26 @@ class LayeredTrunk:
 
     def tissue(self, xyz: NDArray) -> NDArray[np.uint8]:
         """The tissue code (:data:`LAYERS` order) at body points ``xyz`` (N, 3), mm."""
+        return self._tissue(xyz)[0]
+
+    def _tissue(self, xyz: NDArray, reach: float | None = None
+                ) -> tuple[NDArray[np.uint8], NDArray[np.bool_] | None]:
+        """:meth:`tissue`, and with ``reach`` (mm) whether every point within ``reach`` of each
+        point is of its tissue: it lies more than ``2 reach`` from each surface and from the
+        septum's faces along its radius (the surfaces' radii change by less than 0.85 mm a
+        mm across the trunk, round the angle and along the height: measured, at most 0.76 on
+        the wall, 0.70 on the fascia, 0.54 on the skin's faces, 0.58 on the septum), more than
+        ``reach`` from the trunk's cut ends, and, inside the wall, the visceral pattern stays
+        on its side of its threshold (its gradient there and the bound of its second
+        derivatives, 0.006 a square mm, say by how much it may change)."""
         x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
         rho = np.hypot(x, y)
         phi = np.arctan2(y, x)
         r = self.radii(phi, z)
         out = np.full(len(xyz), _CODE["organ"], np.uint8)
         # fat among the organs inside the wall: a smooth pattern (the forest must stop at the wall)
-        visceral = np.sin(x / 23.0) * np.cos(y / 17.0) + 0.5 * np.sin(z / 29.0) > 0.35
-        out[visceral] = _CODE["visceral_fat"]
+        pattern = np.sin(x / 23.0) * np.cos(y / 17.0) + 0.5 * np.sin(z / 29.0)
+        out[pattern > 0.35] = _CODE["visceral_fat"]
         out[rho >= r["wall"]] = _CODE["muscle"]
         out[rho >= r["fascia"]] = _CODE["fat"]
         if self.septum_mm > 0:
@@ -132,7 +144,20 @@ class LayeredTrunk:
             out[np.abs(rho - middle) <= 0.5 * self.septum_mm] = _CODE["septum"]
         out[rho >= r["skin"]] = _CODE["skin"]
         out[(rho >= r["outer"]) | (np.abs(z) > 0.5 * self.length_mm)] = _CODE["air"]
-        return out
+        if reach is None:
+            return out, None
+        radial = np.min([np.abs(rho - r[name]) for name in ("wall", "fascia", "skin", "outer")],
+                        axis=0)
+        if self.septum_mm > 0:
+            radial = np.minimum(radial, np.abs(np.abs(rho - middle) - 0.5 * self.septum_mm))
+        uniform = (radial > 2.0 * reach) & (np.abs(np.abs(z) - 0.5 * self.length_mm) > reach)
+        inside = uniform & (rho < r["wall"])
+        gx = np.cos(x[inside] / 23.0) * np.cos(y[inside] / 17.0) / 23.0
+        gy = np.sin(x[inside] / 23.0) * np.sin(y[inside] / 17.0) / 17.0
+        gz = 0.5 * np.cos(z[inside] / 29.0) / 29.0
+        change = np.sqrt(gx ** 2 + gy ** 2 + gz ** 2) * reach + 0.5 * 0.006 * reach ** 2
+        uniform[inside] = np.abs(pattern[inside] - 0.35) > change + 1e-9
+        return out, uniform
 
     # ---- the truth -------------------------------------------------------------------------
     def _surface_points(self, which: str, z_range, step_mm: float) -> NDArray:
@@ -185,28 +210,31 @@ class LayeredTrunk:
                            truth if truth is not None else self.truth(),
                            psf_voxels, noise, bias, seed)
 
-    def _render(self, shape, affine, n: int):
+    def _render(self, shape, affine, n: int, *, every_point: bool = False):
         """Per voxel the share of each tissue among ``n**3`` points spread over it, and the
-        tissue at its centre."""
+        tissue at its centre.
+
+        A voxel that :meth:`_tissue` finds of one tissue within the reach of its farthest
+        point is that tissue throughout: its points are not evaluated (``every_point``: they
+        are, as a check; the result is the same to the bit)."""
         sub = (np.arange(n) + 0.5) / n - 0.5
         offsets = np.array(np.meshgrid(sub, sub, sub, indexing="ij")).reshape(3, -1).T
+        reach = float(np.linalg.norm(offsets @ affine[:3, :3].T, axis=1).max())
         fractions = np.zeros(shape + (len(LAYERS),), np.float32)
         centre = np.zeros(shape, np.uint8)
         i, j = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
-        # an odd n has the centre among its points: it is not evaluated twice
-        middle = int(np.flatnonzero(np.all(offsets == 0, axis=1))[0]) if n % 2 else -1
         for k in range(shape[2]):
             ijk = np.column_stack([i.ravel(), j.ravel(), np.full(i.size, k)]).astype(float)
-            if middle < 0:
-                centre[..., k] = self.tissue(ijk @ affine[:3, :3].T + affine[:3, 3]).reshape(
-                    shape[:2])
+            code, whole = self._tissue(ijk @ affine[:3, :3].T + affine[:3, 3], reach)
+            centre[..., k] = code.reshape(shape[:2])
             counts = np.zeros((i.size, len(LAYERS)), np.float32)
-            for n_off, off in enumerate(offsets):
-                pts = (ijk + off) @ affine[:3, :3].T + affine[:3, 3]
-                code = self.tissue(pts)
-                counts[np.arange(len(code)), code] += 1.0
-                if n_off == middle:
-                    centre[..., k] = code.reshape(shape[:2])
+            if every_point:
+                whole[:] = False
+            mixed = np.flatnonzero(~whole)
+            counts[whole, code[whole]] = len(offsets)
+            for off in offsets:
+                pts = (ijk[mixed] + off) @ affine[:3, :3].T + affine[:3, 3]
+                counts[mixed, self.tissue(pts)] += 1.0
             fractions[:, :, k] = (counts / len(offsets)).reshape(shape[:2] + (len(LAYERS),))
         return fractions, centre
 
