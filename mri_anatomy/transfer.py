@@ -595,7 +595,7 @@ def nearest_in(domain: NDArray[np.bool_]) -> NDArray[np.int64] | None:
 
     if domain.all() or not domain.any():
         return None
-    _, ijk = ndimage.distance_transform_edt(~domain, return_indices=True)
+    ijk = ndimage.distance_transform_edt(~domain, return_distances=False, return_indices=True)
     flat = np.ravel_multi_index(tuple(ijk), domain.shape)
     return flat.astype(np.int32) if domain.size < 2 ** 31 else flat
 
