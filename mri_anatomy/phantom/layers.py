@@ -153,7 +153,7 @@ class LayeredTrunk:
         uniform = (radial > 2.0 * reach) & (np.abs(np.abs(z) - 0.5 * self.length_mm) > reach)
         inside = uniform & (rho < r["wall"])
         gx = np.cos(x[inside] / 23.0) * np.cos(y[inside] / 17.0) / 23.0
-        gy = np.sin(x[inside] / 23.0) * np.sin(y[inside] / 17.0) / 17.0
+        gy = -np.sin(x[inside] / 23.0) * np.sin(y[inside] / 17.0) / 17.0
         gz = 0.5 * np.cos(z[inside] / 29.0) / 29.0
         change = np.sqrt(gx ** 2 + gy ** 2 + gz ** 2) * reach + 0.5 * 0.006 * reach ** 2
         uniform[inside] = np.abs(pattern[inside] - 0.35) > change + 1e-9
