@@ -37,7 +37,7 @@ from .itk import volume_to_sitk
 from .sanity import NO_BODY
 from .thickness import reachable_fat
 from .tissue_classes import INNER_BODY, MUSCLE, SKIN, SUBCUTANEOUS_FAT, TISSUE_LABELS
-from .volume import LabelVolume, Volume
+from .volume import LabelVolume, Volume, mask_box
 
 __all__ = ["SegmentParams", "body_mask", "recognise_contrast", "segment", "skin_shell"]
 
@@ -165,14 +165,42 @@ def _fill_holes(mask: np.ndarray, axis: int, *, frame: np.ndarray | None = None
     if frame is None:
         slices = fill_holes(moved, axes=(1, 2))
     else:
-        fr = np.moveaxis(frame, axis, 0)
-        padded = np.pad(moved, ((0, 0), (1, 1), (1, 1)))
-        padded[:, 0, 1:-1], padded[:, -1, 1:-1] = fr[:, 0], fr[:, -1]
-        padded[:, 1:-1, 0], padded[:, 1:-1, -1] = fr[:, :, 0], fr[:, :, -1]
-        for i, j in ((0, 0), (0, -1), (-1, 0), (-1, -1)):
-            padded[:, i, j] = fr[:, i, j]
-        slices = fill_holes(padded, axes=(1, 2))[:, 1:-1, 1:-1] | moved
+        slices = _fill_framed(moved, np.moveaxis(frame, axis, 0))
     return fill_holes(np.moveaxis(slices, 0, axis))
+
+
+def _fill_framed(moved: np.ndarray, fr: np.ndarray) -> np.ndarray:
+    """Each slice's holes (the first axis: slices), the image border taken as body where the
+    ``fr`` says tissue is cut there (see :func:`_fill_holes`). On the slices' box of ``moved``
+    and a voxel around it where, in every slice, each of the border's sides beyond the box
+    has air on it: the air around the box is then open to it, as in the whole slice;
+    otherwise on the whole slices."""
+    box = mask_box(moved, 1)
+    if box is None:
+        box = (slice(None),) * 3
+    box = (slice(None),) + box[1:]
+    n = moved.shape
+    sides = [(1, 0, box[1].start > 0), (1, -1, box[1].stop < n[1]),
+             (2, 0, box[2].start > 0), (2, -1, box[2].stop < n[2])]
+    if not all(np.all(~np.take(fr, end, axis=a).all(axis=1)) for a, end, cut in sides if cut):
+        box = (slice(None),) * 3
+    part, fpart = moved[box], fr[box]
+    padded = np.pad(part, ((0, 0), (1, 1), (1, 1)))
+    # the border's ring: the frame where the box reaches the image's side, air where it does
+    # not (open to the air around the box)
+    lo1, hi1 = box[1].start or 0, box[1].stop or n[1]
+    lo2, hi2 = box[2].start or 0, box[2].stop or n[2]
+    if lo1 == 0:
+        padded[:, 0, 1:-1] = fpart[:, 0]
+    if hi1 == n[1]:
+        padded[:, -1, 1:-1] = fpart[:, -1]
+    if lo2 == 0:
+        padded[:, 1:-1, 0] = fpart[:, :, 0]
+    if hi2 == n[2]:
+        padded[:, 1:-1, -1] = fpart[:, :, -1]
+    out = np.zeros(moved.shape, dtype=bool)
+    out[box] = fill_holes(padded, axes=(1, 2))[:, 1:-1, 1:-1] | part
+    return out
 
 
 def fill_holes(mask: np.ndarray, *, axes=None) -> np.ndarray:
@@ -180,9 +208,20 @@ def fill_holes(mask: np.ndarray, *, axes=None) -> np.ndarray:
     (through faces, along ``axes``) to the array's border along ``axes`` stays; the rest is
     filled. ``axes=None``: every axis (3-D holes); ``axes=(1, 2)`` on a stack of slices: each
     slice's own 2-D holes, all at once. The same voxels as ``binary_fill_holes`` (which
-    floods the background from the border by repeated dilation), at a fraction of the time.
+    floods the background from the border by repeated dilation), at a fraction of the time;
+    labelled on the mask's box and a voxel around it (the background beyond it is one with
+    that voxel, and open to the border).
     """
     mask = np.asarray(mask, dtype=bool)
+    box = mask_box(mask, 1)
+    if box is None:
+        return mask.copy()
+    out = np.zeros(mask.shape, dtype=bool)
+    out[box] = _fill_holes_all(mask[box], axes)
+    return out
+
+
+def _fill_holes_all(mask: np.ndarray, axes) -> np.ndarray:
     axes = tuple(range(mask.ndim)) if axes is None else tuple(axes)
     centre = (1,) * mask.ndim
     structure = np.zeros((3,) * mask.ndim, dtype=bool)
@@ -219,12 +258,15 @@ def body_mask(candidate: np.ndarray, affine, *, opening_mm: float = 3.0,
     mask = np.asarray(candidate, dtype=bool)
     if opening_mm > 0 and opening_mm >= spacing.min():
         mask = _open(mask, opening_mm, spacing, _slice_axis(affine))
-    labels, n = ndimage.label(mask)
-    if n == 0:
+    box = mask_box(mask)
+    if box is None:
         return mask
+    labels, n = ndimage.label(mask[box])
     sizes = np.bincount(labels.ravel())[1:] * float(np.prod(spacing)) / 1000.0
-    keep = np.flatnonzero(sizes >= min(min_part_ml, sizes.max())) + 1
-    mask = np.isin(labels, keep)
+    keep = np.zeros(n + 1, dtype=bool)
+    keep[1:] = sizes >= min(min_part_ml, sizes.max())
+    mask = np.zeros(mask.shape, dtype=bool)
+    mask[box] = keep[labels]
     return _fill_holes(mask, _slice_axis(affine), frame=frame)
 
 
@@ -311,23 +353,33 @@ def refine_edge(body: np.ndarray, signal: np.ndarray, *, band_voxels: int = 2) -
     """
     if body.all() or not body.any():
         return body
-    air_values = signal[~ndimage.binary_dilation(body, iterations=band_voxels + 1)]
+    # on the body's box and the air around it that the dilations reach (and a voxel more):
+    # the erosions and dilations are the whole grid's there, the air's level is read on the
+    # whole grid
+    box = mask_box(body, band_voxels + 2)
+    part, values = body[box], signal[box]
+    air_mask = np.ones(body.shape, dtype=bool)
+    air_mask[box] = ~ndimage.binary_dilation(part, iterations=band_voxels + 1)
+    air_values = signal[air_mask]
+    del air_mask
     if not air_values.size:
         return body
     air = float(np.median(air_values[::7]))
-    grown = ndimage.binary_dilation(body, iterations=band_voxels)
-    core = ndimage.binary_erosion(body, iterations=band_voxels, border_value=1)
+    grown = ndimage.binary_dilation(part, iterations=band_voxels)
+    core = ndimage.binary_erosion(part, iterations=band_voxels, border_value=1)
     band = grown & ~core
-    inner = ndimage.binary_erosion(body, iterations=1, border_value=1)
-    ring = inner & ~ndimage.binary_erosion(body, iterations=3, border_value=1)
+    inner = ndimage.binary_erosion(part, iterations=1, border_value=1)
+    ring = inner & ~ndimage.binary_erosion(part, iterations=3, border_value=1)
     if not ring.any():
         return body
-    refined = core | (band & (signal > 0.5 * (float(np.median(signal[ring])) + air)))
+    refined = core | (band & (values > 0.5 * (float(np.median(values[ring])) + air)))
     outer = refined & ~ndimage.binary_erosion(refined, iterations=1, border_value=1)
     if outer.any():
-        skin = float(np.percentile(signal[outer], 75))
-        refined = core | (band & (signal > 0.5 * (skin + air)))
-    return refined
+        skin = float(np.percentile(values[outer], 75))
+        refined = core | (band & (values > 0.5 * (skin + air)))
+    out = np.zeros(body.shape, dtype=bool)
+    out[box] = refined
+    return out
 
 
 def beyond_view(body: np.ndarray, *, margin_voxels: int = 3) -> np.ndarray:
@@ -361,15 +413,32 @@ def skin_shell(body: np.ndarray, affine, skin_mm: float,
     map's gradient): the same values as a full distance map and its gradient, which needed
     some 60 bytes a voxel, in about 20.
     """
-    from scipy.spatial import cKDTree
-
     spacing = voxel_sizes(affine)
-    padded = np.pad(body if beyond is None else body | beyond, 1, mode="edge")
     # the deepest voxel kept lies at most half a lattice step (at most the largest spacing)
     # below the skin's depth
     reach = skin_mm + 0.5 * spacing.max()
     # a voxel more than k 26-neighbour steps from the outside is more than `reach` mm deep
     steps = int(np.ceil(reach / spacing.min())) + 1
+    # how far from the body (voxels) anything counts: the erosion's steps, the distances'
+    # search (below). On the body's box grown by that, what lies beyond it changes nothing
+    search = reach + 1.01 * spacing.max()
+    margin = max(steps, int(np.ceil(search / spacing.min()))) + 2
+    shell = np.zeros(body.shape, dtype=bool)
+    box = mask_box(body, margin)
+    if box is not None:
+        whole = body[box] if beyond is None else body[box] | beyond[box]
+        shell[box] = _skin_shell_on(body[box], whole, spacing, affine, skin_mm, reach, steps,
+                                    search, np.array([s.start for s in box]))
+    return shell
+
+
+def _skin_shell_on(body, whole, spacing, affine, skin_mm: float, reach: float, steps: int,
+                   search: float, origin) -> np.ndarray:
+    """:func:`skin_shell` on a box whose first voxel is ``origin`` of the grid (positions
+    taken from the grid's, so the distances are the grid's to the bit)."""
+    from scipy.spatial import cKDTree
+
+    padded = np.pad(whole, 1, mode="edge")
     cube = np.ones((3, 3, 3), dtype=bool)
     deep = ndimage.binary_erosion(padded, structure=cube, iterations=steps, border_value=1)
     band = padded & ~deep & np.pad(body, 1)      # body voxels (not those beyond the view)
@@ -380,7 +449,8 @@ def skin_shell(body: np.ndarray, affine, skin_mm: float,
         # a lattice's points: a tree split at the middle of each box, not at the median, is
         # built and searched faster (1.4 times on CHAOS's 1.25 x 1.25 x 7.7 mm voxels; with
         # the bound below, the search 4.8 times)
-        tree = cKDTree(np.argwhere(outside) * spacing, balanced_tree=False, compact_nodes=False)
+        tree = cKDTree((np.argwhere(outside) + origin) * spacing, balanced_tree=False,
+                       compact_nodes=False)
         del outside
         # the distance map on the band and its neighbours (0 outside the body), enough for
         # the same central differences as a full map's gradient. A voxel deeper than `reach`
@@ -389,8 +459,8 @@ def skin_shell(body: np.ndarray, affine, skin_mm: float,
         # (inf beyond), every value used the same as a full map's
         wanted = ndimage.binary_dilation(band, structure=cube) & padded
         distance = np.zeros(padded.shape)
-        distance[wanted] = tree.query(np.argwhere(wanted) * spacing, workers=-1,
-                                      distance_upper_bound=reach + 1.01 * spacing.max())[0]
+        distance[wanted] = tree.query((np.argwhere(wanted) + origin) * spacing, workers=-1,
+                                      distance_upper_bound=search)[0]
         del wanted
         flat = np.flatnonzero(band)
         depth = distance.ravel()[flat]
@@ -531,11 +601,43 @@ def _subcutaneous(skin: np.ndarray, fat: np.ndarray, affine, max_depth_mm: float
 
 
 def _assemble(body, skin, fat, soft, affine, params) -> np.ndarray:
-    from skimage.morphology import remove_small_holes
-
+    """The label map from the body and its tissue masks (the skin inside the body), worked out
+    on the body's box and a voxel of air around it: each step's value at a voxel depends on
+    the voxels near it, and the air beyond the box is all alike (a 256 x 256 x 200 trunk:
+    37 % of the grid; 3.9 -> 1.6 s). The same labels as on the whole grid; see
+    :func:`_box_fill_exact` for the one step whose sizes could differ."""
+    labels = np.zeros(body.shape, np.uint8)
+    box = mask_box(body, 1)
+    if box is None:
+        return labels
     voxel_ml = float(np.prod(voxel_sizes(affine))) / 1000.0
     # specks of noise inside the fat are fat (holes under 0.5 ml)
-    fat = remove_small_holes(fat & body, max_size=max(int(0.5 / voxel_ml), 1))
+    hole_max = max(int(0.5 / voxel_ml), 1)
+    if not _box_fill_exact(box, body.shape, hole_max):
+        box = (slice(None),) * body.ndim
+    labels[box] = _assemble_on(body[box], skin[box], fat[box], soft[box], affine, params,
+                               hole_max)
+    return labels
+
+
+def _box_fill_exact(box, shape, hole_max: int) -> bool:
+    """Whether holes of up to ``hole_max`` voxels are filled alike on the box as on the grid.
+    The background components inside the box are the grid's, cut by it: those reaching a
+    face of the box inside the grid are smaller there. Each of them holds that face's whole
+    layer of air (the box's margin), so where every such face is larger than ``hole_max``,
+    none is taken for a hole."""
+    sizes = [s.stop - s.start for s in box]
+    for axis, (s, n) in enumerate(zip(box, shape)):
+        if s.start > 0 or s.stop < n:
+            if int(np.prod(np.delete(sizes, axis))) <= hole_max:
+                return False
+    return True
+
+
+def _assemble_on(body, skin, fat, soft, affine, params, hole_max: int) -> np.ndarray:
+    from skimage.morphology import remove_small_holes
+
+    fat = remove_small_holes(fat & body, max_size=hole_max)
     # the wall is soft tissue away from the skin: partial-volume voxels under the skin must not
     # let the closing bridge the subcutaneous fat itself
     under_skin = ndimage.binary_dilation(skin, iterations=2) & ~skin

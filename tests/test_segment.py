@@ -269,6 +269,48 @@ def test_holes_are_filled_as_binary_fill_holes_does():
         assert (per_slice & ~mask).sum() > (ndimage.binary_fill_holes(mask) & ~mask).sum()
 
 
+def test_holes_filled_on_the_box_are_those_of_the_whole_image():
+    """The holes are filled on the mask's box (and a voxel of air around it): the same voxels
+    as binary_fill_holes slice by slice and then in 3-D on the whole image, with the image's
+    border taken as body where the frame says tissue is cut there, whether the box reaches
+    the border or not, and where the frame is tissue all round (the air around the box is
+    then a hole of each slice: the whole slices are filled)."""
+    from scipy import ndimage
+
+    from mri_anatomy.segment import _fill_holes
+
+    def expected(mask, axis, frame):
+        out = mask.copy()
+        moved, framed = np.moveaxis(out, axis, 0), np.moveaxis(frame, axis, 0)
+        for k in range(moved.shape[0]):
+            sl, fr = moved[k].copy(), framed[k]
+            padded = np.pad(sl, 1)
+            padded[0, 1:-1], padded[-1, 1:-1] = fr[0], fr[-1]
+            padded[1:-1, 0], padded[1:-1, -1] = fr[:, 0], fr[:, -1]
+            moved[k] = ndimage.binary_fill_holes(padded)[1:-1, 1:-1] | sl
+        return ndimage.binary_fill_holes(out)
+
+    rng = np.random.default_rng(7)
+    filled_more = 0
+    for trial in range(6):
+        mask = np.zeros((44, 40, 16), bool)
+        blob = ndimage.gaussian_filter(rng.random((24, 22, 16)), 1.2) > 0.5
+        start = 0 if trial % 2 else 10                  # at the border, or in the middle
+        mask[start:start + 24, 9:31] = blob
+        frame = rng.random(mask.shape) > 0.7
+        if trial >= 4:
+            frame[:] = True                             # the border all tissue
+        for axis in (2, 0):
+            got = _fill_holes(mask, axis, frame=frame)
+            want = expected(mask, axis, frame)
+            np.testing.assert_array_equal(got, want)
+            filled_more += int((want & ~mask).sum() > (ndimage.binary_fill_holes(mask)
+                                                       & ~mask).sum())
+        np.testing.assert_array_equal(_fill_holes(mask, 2), expected(mask, 2,
+                                                                     np.zeros_like(mask)))
+    assert filled_more >= 4          # the frame and the slices fill what 3-D alone does not
+
+
 @pytest.mark.parametrize("spacing, skin_mm", [((1.0, 1.0, 1.0), 2.0), ((1.25, 1.25, 7.7), 2.0),
                                               ((0.9, 0.9, 4.4), 3.5), ((3.0, 3.0, 3.0), 1.2)])
 def test_the_skin_shell_is_that_of_the_whole_distance_map(spacing, skin_mm):
