@@ -20,8 +20,9 @@ from .surface import Surface
 from .volume import Volume, mask_box
 
 __all__ = ["ClosestPoints", "boundary_edges", "boundary_vertices", "closest_points", "is_closed",
-           "kd_workers", "mask_surface", "skin_surface", "voxelize", "voxelize_at", "weld",
-           "winding_inside", "winding_numbers", "winding_tree", "winds_around"]
+           "kd_workers", "mask_surface", "skin_surface", "voxelize", "voxelize_at",
+           "voxelize_box", "weld", "winding_inside", "winding_numbers", "winding_tree",
+           "winds_around"]
 
 #: below this many queries a k-d tree answers in the calling thread: starting the threads of
 #: ``workers=-1`` costs about 0.3 ms a query, more than a thousand points take (measured on
@@ -425,6 +426,20 @@ def voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int], *,
 
     A surface voxelized again on the same grid with the same options, or another surface of
     the same vertices and triangles, gets a copy of the first result."""
+    shape = tuple(int(n) for n in shape)
+    box, part = voxelize_box(surface, affine, shape, centres=centres, by=by)
+    out = np.zeros(shape, dtype=bool)
+    if box is not None:
+        out[box] = part
+    return out
+
+
+def voxelize_box(surface: Surface, affine: NDArray, shape: tuple[int, int, int], *,
+                 centres: bool = False, by: str = "winding"
+                 ) -> tuple[tuple[slice, ...] | None, NDArray[np.bool_] | None]:
+    """What :func:`voxelize` gives, as the smallest box of the grid that holds its voxels
+    and the mask on that box (``(None, None)`` where no voxel is inside): a structure's
+    voxels without a mask of the whole grid."""
     affine = np.asarray(affine, float)
     shape = tuple(int(n) for n in shape)
     if by not in ("fill", "winding"):
@@ -433,12 +448,11 @@ def voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int], *,
     made = _voxelized(surface)
     with _VOXELIZED_LOCK:
         hit = made.get(key)
-    if hit is not None:
-        return _unpack(hit, shape)
-    out = _voxelize(surface, affine, shape, centres, by)
-    with _VOXELIZED_LOCK:
-        made[key] = _pack(out)
-    return out
+    if hit is None:
+        hit = _pack(*_voxelize(surface, affine, shape, centres, by))
+        with _VOXELIZED_LOCK:
+            made[key] = hit
+    return _unpack(hit)
 
 
 def voxelize_at(surface: Surface, affine: NDArray, shape: tuple[int, int, int],
@@ -464,33 +478,34 @@ def voxelize_at(surface: Surface, affine: NDArray, shape: tuple[int, int, int],
                         False, at=voxels)
 
 
-def _pack(mask: NDArray[np.bool_]):
-    """A mask as its bounding box and the box's bits."""
-    box = mask_box(mask)
-    if box is None:
-        return ((), None, ())
-    part = mask[box]
+def _pack(box: tuple[slice, ...] | None, part: NDArray[np.bool_] | None):
+    """A mask on the box ``box`` of a grid as its bounding box on the grid and its bits."""
+    inner = None if box is None else mask_box(part)
+    if inner is None:
+        return None, None, ()
+    part = part[inner]
+    box = tuple(slice(b.start + i.start, b.start + i.stop) for b, i in zip(box, inner))
     return box, np.packbits(part, axis=None), part.shape
 
 
-def _unpack(packed, shape) -> NDArray[np.bool_]:
+def _unpack(packed) -> tuple[tuple[slice, ...] | None, NDArray[np.bool_] | None]:
     box, bits, part_shape = packed
-    out = np.zeros(shape, dtype=bool)
-    if bits is not None:
-        n = int(np.prod(part_shape))
-        out[box] = np.unpackbits(bits, count=n).astype(bool).reshape(part_shape)
-    return out
+    if bits is None:
+        return None, None
+    n = int(np.prod(part_shape))
+    return box, np.unpackbits(bits, count=n).astype(bool).reshape(part_shape)
 
 
 def _voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int], centres: bool,
-              by: str) -> NDArray[np.bool_]:
+              by: str) -> tuple[tuple[slice, ...] | None, NDArray[np.bool_] | None]:
+    """:func:`voxelize` on the part of the grid the surface's box covers: that part's box
+    and its mask (``(None, None)`` where the surface misses the grid)."""
     from scipy import ndimage
 
     ijk = _sample_voxels(surface, affine)
-    out = np.zeros(shape, dtype=bool)
     ok = np.all((ijk >= 0) & (ijk < shape), axis=1)
     if not ok.any():
-        return out
+        return None, None
     # work in the surface's own box (two voxels of margin), not on the whole grid, and beyond
     # the grid where the surface leaves it: a structure cut by the field of view is filled
     # whole, then cropped
@@ -517,8 +532,7 @@ def _voxelize(surface: Surface, affine: NDArray, shape: tuple[int, int, int], ce
     filled, shell = filled[inner], shell[inner]
     if centres:
         filled &= ~_outside_centres(surface, shell, g_lo, affine)
-    out[tuple(slice(int(a), int(b)) for a, b in zip(g_lo, g_hi))] = filled
-    return out
+    return tuple(slice(int(a), int(b)) for a, b in zip(g_lo, g_hi)), filled
 
 
 def is_closed(surface: Surface) -> bool:
@@ -670,9 +684,10 @@ def _winding_inside_at(inside, nodes, box, voxels, exact):
 
 
 def _soup_inside(surface, affine, shape, ijk, lo, hi, centres, at=None):
-    """:func:`voxelize` for a surface that is not closed: the winding number on the grid's
+    """:func:`_voxelize` for a surface that is not closed: the winding number on the grid's
     part of the box ``lo:hi``, plus the voxels the surface touches (``ijk``) unless
-    ``centres``. With ``at`` (M, 3 voxels of the grid), the answer at those alone."""
+    ``centres`` (that part's box and its mask). With ``at`` (M, 3 voxels of the grid), the
+    answer at those alone."""
     g_lo, g_hi = np.maximum(lo, 0), np.minimum(hi, shape)
     touched = np.zeros(tuple(int(v) for v in g_hi - g_lo), bool)
     touched[tuple((ijk - g_lo).T)] = True
@@ -688,9 +703,7 @@ def _soup_inside(surface, affine, shape, ijk, lo, hi, centres, at=None):
     filled = winding_inside(surface, affine, g_lo, g_hi, exact=touched)
     if not centres:
         filled |= touched
-    out = np.zeros(shape, dtype=bool)
-    out[tuple(slice(int(a), int(b)) for a, b in zip(g_lo, g_hi))] = filled
-    return out
+    return tuple(slice(int(a), int(b)) for a, b in zip(g_lo, g_hi)), filled
 
 
 def _outside_centres(surface: Surface, shell: NDArray, lo: NDArray, affine: NDArray

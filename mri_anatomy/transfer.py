@@ -48,7 +48,7 @@ from .constraints import (
 )
 from .field import DisplacementField, domain_jacobian
 from .interpolate import HarmonicParams, harmonic_fill
-from .mesh_ops import closest_points, surface_samples, voxelize
+from .mesh_ops import closest_points, surface_samples, voxelize, voxelize_box
 from .surface import Surface
 from .volume import LabelVolume, Volume, mask_box
 
@@ -1117,16 +1117,17 @@ def anatomy_labels(structures, affine, shape) -> LabelVolume:
     names = {0: "background"}
     used = {int(s.label) for s in structures if s.label}
     next_id = max(used, default=0) + 1
-    insides = thread_imap(lambda s: voxelize(s.mesh, affine, shape, centres=True), order)
-    for s, inside in zip(order, insides):
+    # each structure's voxels on its own box of the grid, not as a mask of the whole grid
+    insides = thread_imap(lambda s: voxelize_box(s.mesh, affine, shape, centres=True), order)
+    for s, (box, inside) in zip(order, insides):
         sid = int(s.label) if s.label else next_id
         if not s.label:
             next_id += 1
-        if inside.any():
-            data[inside] = sid
+        if box is not None:
+            data[box][inside] = sid
             names[sid] = s.name
-    return LabelVolume(data, affine, {i: n for i, n in names.items()
-                                      if i == 0 or (data == i).any()})
+    present = np.bincount(data.ravel(), minlength=max(names) + 1) > 0
+    return LabelVolume(data, affine, {i: n for i, n in names.items() if i == 0 or present[i]})
 
 
 def _straightness(structure) -> float:

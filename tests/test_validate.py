@@ -90,6 +90,30 @@ def test_voxelising_by_centres_keeps_the_volume():
     assert touched > 1.3 * mesh.volume_mm3()      # the conservative one is larger
 
 
+def test_a_structure_voxelized_on_its_box_is_its_voxels_on_the_grid():
+    """voxelize_box gives the smallest box of the grid that holds a structure's voxels and
+    the mask on it: the whole grid's voxels, for a closed surface and for a soup (winding
+    numbers), with and without centres, partly off the grid; nothing for one off it."""
+    from mri_anatomy.mesh_ops import voxelize_box
+    from mri_anatomy.volume import mask_box
+
+    rng = np.random.default_rng(4)
+    affine = oblique_affine(spacing=(2.0, 2.0, 3.0))
+    shape = (60, 50, 30)
+    ball = sphere((0.0, 5.0, 8.0), 15.0)
+    edge = sphere((0.0, 5.0, -40.0), 15.0)                     # cut by the grid's border
+    soup = _holed_soup(rng, [((0.0, 5.0, 8.0), 14.0)], 0.08)
+    for mesh in (ball, edge, soup):
+        for centres in (True, False):
+            whole = voxelize(mesh, affine, shape, centres=centres)
+            box, part = voxelize_box(mesh, affine, shape, centres=centres)
+            assert whole.any() and box == mask_box(whole)
+            np.testing.assert_array_equal(part, whole[box])
+    far = sphere((900.0, 0.0, 0.0), 10.0)
+    assert voxelize_box(far, affine, shape) == (None, None)
+    assert not voxelize(far, affine, shape).any()
+
+
 @pytest.mark.parametrize("spacing", [(2.0, 2.0, 2.0), (2.0, 2.0, 3.0), (0.7, 0.7, 5.0)])
 def test_a_surface_marks_the_voxels_of_its_samples(spacing, rng):
     """The voxels voxelize marks are those of surface_samples' points on the surface mapped
