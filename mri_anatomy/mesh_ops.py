@@ -216,10 +216,16 @@ def skin_surface(surface: Surface, source, *, what: str = "skin mesh",
 
 def boundary_edges(surface: Surface) -> NDArray[np.int64]:
     """The edges (vertex pairs, sorted) that border one triangle only."""
-    f = surface.faces
+    f = np.asarray(surface.faces, np.int64)
+    if not len(f):
+        return np.zeros((0, 2), np.int64)
     edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    unique, counts = np.unique(edges, axis=0, return_counts=True)
-    return unique[counts == 1]
+    # one integer an edge, in the rows' lexicographic order (np.unique over rows sorts as
+    # much, 5-10 times slower)
+    n = int(f.max()) + 1
+    unique, counts = np.unique(edges[:, 0] * n + edges[:, 1], return_counts=True)
+    single = unique[counts == 1]
+    return np.column_stack([single // n, single % n])
 
 
 @dataclass(frozen=True)

@@ -159,22 +159,39 @@ def _level_at(signal: NDArray, mask: NDArray[np.bool_], sigma_vox, ijk: NDArray
     """The mean of ``signal`` over ``mask`` near each voxel ``ijk`` (Gaussian weights of
     ``sigma_vox``; the global median where the mask is far), computed on blocks of about a
     third of sigma: the level varies slowly, and the full grid's filters took 12 s of 18 on
-    256x256x200."""
-    block = np.maximum(1, np.floor(np.asarray(sigma_vox, float) / 3.0)).astype(int)
-    pad = [(0, (-n) % b) for n, b in zip(mask.shape, block)]
+    256x256x200.
+
+    The blocks are those of the whole grid, summed and filtered on the part of it that the
+    points' filters reach (the points' box and the filter's radius, two blocks more): every
+    block a point's value is read from sees the same blocks as on the whole grid, so the
+    values are the whole grid's to the bit, at the memory of that part."""
+    sigma_vox = np.asarray(sigma_vox, float)
+    block = np.maximum(1, np.floor(sigma_vox / 3.0)).astype(int)
+    sigma_blocks = sigma_vox / block
+    # ndimage's Gaussian reaches int(truncate * sigma + 0.5) samples (truncate 4)
+    reach = (np.floor(4.0 * sigma_blocks + 0.5).astype(int) + 2) * block
+    ijk = np.asarray(ijk)
+    lo = np.maximum(ijk.min(0) - reach, 0) // block * block if len(ijk) else \
+        np.zeros(3, int)
+    hi = -(-(ijk.max(0) + 1 + reach) // block) * block if len(ijk) else np.asarray(mask.shape)
+    hi = np.where(hi >= mask.shape, mask.shape, hi)
+    part = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))
+    m_part = mask[part]
+    pad = [(0, (-n) % b) for n, b in zip(m_part.shape, block)]
     shape = []
-    for n, b in zip(np.add(mask.shape, [p[1] for p in pad]), block):
+    for n, b in zip(np.add(m_part.shape, [p[1] for p in pad]), block):
         shape += [n // b, b]
 
     def blocks(a):
         return np.pad(a, pad).reshape(shape).sum(axis=(1, 3, 5))
 
-    m = mask.astype(np.float32)
-    num = ndimage.gaussian_filter(blocks(np.where(mask, signal, 0).astype(np.float32)),
-                                  np.asarray(sigma_vox) / block)
-    den = ndimage.gaussian_filter(blocks(m), np.asarray(sigma_vox) / block)
+    num = ndimage.gaussian_filter(
+        blocks(np.where(m_part, signal[part], 0).astype(np.float32)), sigma_blocks)
+    den = ndimage.gaussian_filter(blocks(m_part.astype(np.float32)), sigma_blocks)
     fallback = float(np.median(signal[mask])) if mask.any() else 0.0
-    coords = ((ijk + 0.5) / block - 0.5).T
+    # the whole grid's block coordinates less the part's first block (a whole number: the
+    # same interpolation weights)
+    coords = ((ijk + 0.5) / block - 0.5).T - (lo // block)[:, None]
     n_at = ndimage.map_coordinates(num, coords, order=1, mode="nearest")
     d_at = ndimage.map_coordinates(den, coords, order=1, mode="nearest")
     small = d_at <= 1e-3 * float(np.prod(block))
