@@ -295,14 +295,22 @@ def _open(mask: np.ndarray, radius_mm: float, sampling, axis: int = 2) -> np.nda
     return _by_slabs(opening, mask, sampling, axis, 2.0 * radius_mm)
 
 
+#: the voxels of a slab :func:`_by_slabs` works on (its distance maps: some 20 bytes a voxel)
+_SLAB_VOXELS = 1 << 23
+
+
 def _by_slabs(fn, mask: np.ndarray, sampling, axis: int, reach_mm: float,
-              slab: int = 24) -> np.ndarray:
-    """``fn(part, part_sampling)`` applied to slabs of ``slab`` slices along ``axis``, each
-    with ``reach_mm`` (plus a slice) of neighbours on both sides, and stitched: the same
-    result as on the whole volume for an ``fn`` whose value at a voxel depends only on the
-    voxels within ``reach_mm`` of it, at the memory of one slab."""
+              slab: int | None = None) -> np.ndarray:
+    """``fn(part, part_sampling)`` applied to slabs of ``slab`` slices along ``axis`` (by
+    default as many as hold :data:`_SLAB_VOXELS`, at least 24), each with ``reach_mm`` (plus
+    a slice) of neighbours on both sides, and stitched: the same result as on the whole
+    volume for an ``fn`` whose value at a voxel depends only on the voxels within
+    ``reach_mm`` of it, at the memory of one slab."""
     sampling = np.asarray(sampling, float)
     overlap = int(np.ceil(reach_mm / sampling[axis])) + 1
+    if slab is None:
+        per_slice = max(1, mask.size // max(1, mask.shape[axis]))
+        slab = max(24, _SLAB_VOXELS // per_slice - 2 * overlap)
     m = np.moveaxis(mask, axis, 0)
     part_sampling = np.concatenate([[sampling[axis]], np.delete(sampling, axis)])
     out = np.zeros(m.shape, dtype=bool)
@@ -358,13 +366,11 @@ def refine_edge(body: np.ndarray, signal: np.ndarray, *, band_voxels: int = 2) -
     # whole grid
     box = mask_box(body, band_voxels + 2)
     part, values = body[box], signal[box]
-    air_mask = np.ones(body.shape, dtype=bool)
-    air_mask[box] = ~ndimage.binary_dilation(part, iterations=band_voxels + 1)
-    air_values = signal[air_mask]
-    del air_mask
+    air_values = _every_nth(signal, box, ndimage.binary_dilation(part,
+                                                                 iterations=band_voxels + 1), 7)
     if not air_values.size:
         return body
-    air = float(np.median(air_values[::7]))
+    air = float(np.median(air_values))
     grown = ndimage.binary_dilation(part, iterations=band_voxels)
     core = ndimage.binary_erosion(part, iterations=band_voxels, border_value=1)
     band = grown & ~core
@@ -380,6 +386,25 @@ def refine_edge(body: np.ndarray, signal: np.ndarray, *, band_voxels: int = 2) -
     out = np.zeros(body.shape, dtype=bool)
     out[box] = refined
     return out
+
+
+def _every_nth(values: np.ndarray, box, held: np.ndarray, n: int) -> np.ndarray:
+    """``values[~mask][::n]`` for the mask that is ``held`` on ``box`` and false elsewhere,
+    without the whole grid's mask or the values it selects: slab by slab along the first
+    axis (the grid's C order)."""
+    out, seen = [], 0
+    rows = max(1, (1 << 22) // max(1, int(np.prod(values.shape[1:]))))
+    for i0 in range(0, values.shape[0], rows):
+        i1 = min(i0 + rows, values.shape[0])
+        keep = np.ones((i1 - i0,) + values.shape[1:], dtype=bool)
+        lo, hi = max(i0, box[0].start), min(i1, box[0].stop)
+        if lo < hi:
+            keep[(slice(lo - i0, hi - i0),) + tuple(box[1:])] = \
+                ~held[lo - box[0].start:hi - box[0].start]
+        at = np.flatnonzero(keep)
+        out.append(values[i0:i1].reshape(-1)[at[(-seen) % n::n]])
+        seen += len(at)
+    return np.concatenate(out)
 
 
 def beyond_view(body: np.ndarray, *, margin_voxels: int = 3) -> np.ndarray:
