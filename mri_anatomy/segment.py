@@ -180,9 +180,10 @@ def _fill_framed(moved: np.ndarray, fr: np.ndarray) -> np.ndarray:
         box = (slice(None),) * 3
     box = (slice(None),) + box[1:]
     n = moved.shape
-    sides = [(1, 0, box[1].start > 0), (1, -1, box[1].stop < n[1]),
-             (2, 0, box[2].start > 0), (2, -1, box[2].stop < n[2])]
-    if not all(np.all(~np.take(fr, end, axis=a).all(axis=1)) for a, end, cut in sides if cut):
+    # each side of the border the box stops short of, slice by slice
+    sides = [(fr[:, 0, :], box[1].start > 0), (fr[:, -1, :], box[1].stop < n[1]),
+             (fr[:, :, 0], box[2].start > 0), (fr[:, :, -1], box[2].stop < n[2])]
+    if not all(np.all(~side.all(axis=1)) for side, cut in sides if cut):
         box = (slice(None),) * 3
     part, fpart = moved[box], fr[box]
     padded = np.pad(part, ((0, 0), (1, 1), (1, 1)))
@@ -337,7 +338,9 @@ def _close(mask: np.ndarray, radius_mm: float, sampling) -> np.ndarray:
 def _cavity(soft: np.ndarray, affine, radius_mm: float) -> np.ndarray:
     """Inside the muscle wall: soft tissue closed over gaps up to ``2 x radius_mm`` in each
     axial slice, holes filled. Fat in here is not subcutaneous (visceral, intermuscular).
-    Slice by slice (2-D distance maps), so the memory is a slice's, not the volume's."""
+    Slice by slice (2-D distance maps), so the memory is a slice's, not the volume's; each on
+    its soft tissue's box and a voxel of air around it (the closing pads its own margin, the
+    air around the box is open to the slice's border: the same voxels)."""
     if radius_mm <= 0 or not soft.any():
         return np.zeros(soft.shape, dtype=bool)
     axis = _slice_axis(affine)
@@ -345,8 +348,9 @@ def _cavity(soft: np.ndarray, affine, radius_mm: float) -> np.ndarray:
     out = np.zeros(soft.shape, dtype=bool)
     src, dst = np.moveaxis(soft, axis, 0), np.moveaxis(out, axis, 0)
     for k in range(src.shape[0]):
-        if src[k].any():
-            dst[k] = ndimage.binary_fill_holes(_close(src[k], radius_mm, sampling))
+        box = mask_box(src[k], 1)
+        if box is not None:
+            dst[k][box] = ndimage.binary_fill_holes(_close(src[k][box], radius_mm, sampling))
     return out
 
 
