@@ -52,7 +52,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from .tissue_classes import SKIN, SUBCUTANEOUS_FAT
-from .volume import LabelVolume, Volume
+from .volume import LabelVolume, Volume, mask_box
 
 __all__ = ["profile_thickness", "read_on_image", "scan_signal", "skin_read_labels",
            "subvoxel_forest"]
@@ -270,14 +270,21 @@ def profile_thickness(forest, labels: LabelVolume, image: Volume | Mapping[str, 
     measured = np.zeros(len(thickness), bool)
     if not sat.any() or not forest.n_skin:
         return thickness, measured
+    # the masks on the body's box and the air its dilations reach (the same voxels: the
+    # dilations reach three voxels, and outside the box nothing is body)
+    box = mask_box(body, 4)
+    sat_b, skin_b, body_b = sat[box], skin[box], body[box]
     # the tissue just under the fat: 2-3 voxels past it, inside the body, not skin
-    grown1 = ndimage.binary_dilation(sat, iterations=1)
-    grown3 = ndimage.binary_dilation(sat, iterations=3)
-    under = grown3 & ~grown1 & body & ~skin & ~sat
-    under = under if under.sum() > 100 else body & ~sat & ~skin
-    core = _pure_fat(signal, sat, under, body & ~skin)
-    outside = ndimage.binary_dilation(body, iterations=3) & ~ndimage.binary_dilation(body)
-    air = float(np.median(edge_signal[outside])) if outside.any() else 0.0
+    grown1 = ndimage.binary_dilation(sat_b, iterations=1)
+    grown3 = ndimage.binary_dilation(sat_b, iterations=3)
+    under_b = grown3 & ~grown1 & body_b & ~skin_b & ~sat_b
+    under_b = under_b if under_b.sum() > 100 else body_b & ~sat_b & ~skin_b
+    core_b = _pure_fat(signal[box], sat_b, under_b, body_b & ~skin_b)
+    outside = ndimage.binary_dilation(body_b, iterations=3) & ~ndimage.binary_dilation(body_b)
+    air = float(np.median(edge_signal[box][outside])) if outside.any() else 0.0
+    del grown1, grown3, outside
+    under, core = np.zeros(body.shape, bool), np.zeros(body.shape, bool)
+    under[box], core[box] = under_b, core_b
 
     # the body's inward normal: the gradient of the smoothed body mask (in mm), on blocks of
     # two voxels (the full grid's filter and gradient took a second on 256x256x200)
