@@ -183,10 +183,12 @@ def _level_at(signal: NDArray, mask: NDArray[np.bool_], sigma_vox, ijk: NDArray
         shape += [n // b, b]
 
     def blocks(a):
-        return np.pad(a, pad).reshape(shape).sum(axis=(1, 3, 5))
+        return (np.pad(a, pad) if any(p[1] for p in pad) else a).reshape(shape).sum(
+            axis=(1, 3, 5))
 
     num = ndimage.gaussian_filter(
-        blocks(np.where(m_part, signal[part], 0).astype(np.float32)), sigma_blocks)
+        blocks(np.where(m_part, signal[part], np.float32(0)).astype(np.float32, copy=False)),
+        sigma_blocks)
     den = ndimage.gaussian_filter(blocks(m_part.astype(np.float32)), sigma_blocks)
     fallback = float(np.median(signal[mask])) if mask.any() else 0.0
     # the whole grid's block coordinates less the part's first block (a whole number: the
