@@ -175,29 +175,26 @@ def _fill_framed(moved: np.ndarray, fr: np.ndarray) -> np.ndarray:
     and a voxel around it where, in every slice, each of the border's sides beyond the box
     has air on it: the air around the box is then open to it, as in the whole slice;
     otherwise on the whole slices."""
-    box = mask_box(moved, 1)
-    if box is None:
-        box = (slice(None),) * 3
-    box = (slice(None),) + box[1:]
     n = moved.shape
+    whole = tuple(slice(0, k) for k in n)
+    box = mask_box(moved, 1) or whole
+    box = whole[:1] + box[1:]
     # each side of the border the box stops short of, slice by slice
     sides = [(fr[:, 0, :], box[1].start > 0), (fr[:, -1, :], box[1].stop < n[1]),
              (fr[:, :, 0], box[2].start > 0), (fr[:, :, -1], box[2].stop < n[2])]
     if not all(np.all(~side.all(axis=1)) for side, cut in sides if cut):
-        box = (slice(None),) * 3
+        box = whole
     part, fpart = moved[box], fr[box]
     padded = np.pad(part, ((0, 0), (1, 1), (1, 1)))
     # the border's ring: the frame where the box reaches the image's side, air where it does
     # not (open to the air around the box)
-    lo1, hi1 = box[1].start or 0, box[1].stop or n[1]
-    lo2, hi2 = box[2].start or 0, box[2].stop or n[2]
-    if lo1 == 0:
+    if box[1].start == 0:
         padded[:, 0, 1:-1] = fpart[:, 0]
-    if hi1 == n[1]:
+    if box[1].stop == n[1]:
         padded[:, -1, 1:-1] = fpart[:, -1]
-    if lo2 == 0:
+    if box[2].start == 0:
         padded[:, 1:-1, 0] = fpart[:, :, 0]
-    if hi2 == n[2]:
+    if box[2].stop == n[2]:
         padded[:, 1:-1, -1] = fpart[:, :, -1]
     out = np.zeros(moved.shape, dtype=bool)
     out[box] = fill_holes(padded, axes=(1, 2))[:, 1:-1, 1:-1] | part

@@ -309,6 +309,10 @@ def test_holes_filled_on_the_box_are_those_of_the_whole_image():
         np.testing.assert_array_equal(_fill_holes(mask, 2), expected(mask, 2,
                                                                      np.zeros_like(mask)))
     assert filled_more >= 4          # the frame and the slices fill what 3-D alone does not
+    empty = np.zeros((12, 10, 4), bool)                 # no body: no box
+    for frame in (np.zeros_like(empty), np.ones_like(empty)):
+        np.testing.assert_array_equal(_fill_holes(empty, 2, frame=frame),
+                                      expected(empty, 2, frame))
 
 
 @pytest.mark.parametrize("spacing, skin_mm", [((1.0, 1.0, 1.0), 2.0), ((1.25, 1.25, 7.7), 2.0),
