@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from .volume import LabelVolume, Volume
+from .volume import LabelVolume, Volume, mask_box
 
 __all__ = ["ForestParams", "ThicknessForest", "fat_forest", "reachable_fat", "thickness_forest",
            "thickness_summary"]
@@ -579,10 +579,20 @@ def _fascia_interface(fat_index, skin, fat, shape, affine, min_ml: float = 2.0):
     """
     from scipy import ndimage
 
-    inner = ~(skin | fat)
+    # on the box of the skin and the fat and a voxel around it: beyond it all is the tissue
+    # the box's margin belongs to, one region with it, larger than min_ml wherever the
+    # margin's smallest face is (otherwise on the whole grid)
+    voxel_ml = 1e-3 * abs(np.linalg.det(np.asarray(affine)[:3, :3]))
+    whole = tuple(slice(0, k) for k in shape)
+    box = mask_box(skin | fat, 1) or whole
+    extent = [b.stop - b.start for b in box]
+    for axis, (b, k) in enumerate(zip(box, shape)):
+        if (b.start > 0 or b.stop < k) and np.prod(np.delete(extent, axis)) * voxel_ml < min_ml:
+            box = whole
+    origin = np.array([b.start for b in box])
+    inner = ~(skin[box] | fat[box])
     labels, n = ndimage.label(inner)
     if n > 1:
-        voxel_ml = 1e-3 * abs(np.linalg.det(np.asarray(affine)[:3, :3]))
         sizes = np.bincount(labels.ravel()) * voxel_ml
         big = sizes >= min_ml
         big[0] = False
@@ -594,7 +604,7 @@ def _fascia_interface(fat_index, skin, fat, shape, affine, min_ml: float = 2.0):
             nb = list(ijk)
             nb[axis] = nb[axis] + step
             inside = np.flatnonzero((nb[axis] >= 0) & (nb[axis] < shape[axis]))
-            hit = inside[inner[tuple(c[inside] for c in nb)]]
+            hit = inside[inner[tuple(c[inside] - o for c, o in zip(nb, origin))]]
             mid = np.column_stack([c[hit] for c in ijk]).astype(float)
             mid[:, axis] += 0.5 * step
             face = np.zeros((len(hit), 3))
