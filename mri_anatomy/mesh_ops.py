@@ -348,7 +348,9 @@ def _sample_voxels(surface: Surface, affine: NDArray, step: float = 0.5) -> NDAr
         return np.zeros((0, 3), np.int64)
     to_ijk = np.linalg.inv(affine[:3, :3]).T
     points = (surface.points_ras_mm - affine[:3, 3]) @ to_ijk
-    corners = points[np.unique(faces)]
+    used = np.zeros(len(points), bool)
+    used[faces.ravel()] = True
+    corners = points[used]
     # every sample is a convex combination of corners: its voxel is in their box (one voxel
     # of margin for the rounding)
     lo = np.floor(corners.min(0)).astype(np.int64) - 1
@@ -359,7 +361,9 @@ def _sample_voxels(surface: Surface, affine: NDArray, step: float = 0.5) -> NDAr
     for n in np.unique(subdiv):
         sel = np.flatnonzero(subdiv == n)
         if n == 1:
-            p = points[np.unique(faces[sel].ravel())]
+            used[:] = False
+            used[faces[sel].ravel()] = True
+            p = points[used]
         else:
             i, j = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
             keep = i + j <= n
