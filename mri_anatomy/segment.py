@@ -37,7 +37,7 @@ from .itk import volume_to_sitk
 from .sanity import NO_BODY
 from .thickness import reachable_fat
 from .tissue_classes import INNER_BODY, MUSCLE, SKIN, SUBCUTANEOUS_FAT, TISSUE_LABELS
-from .volume import LabelVolume, Volume, mask_box
+from .volume import LabelVolume, Volume, inner_face, mask_box
 
 __all__ = ["SegmentParams", "body_mask", "recognise_contrast", "segment", "skin_shell"]
 
@@ -652,12 +652,8 @@ def _box_fill_exact(box, shape, hole_max: int) -> bool:
     face of the box inside the grid are smaller there. Each of them holds that face's whole
     layer of air (the box's margin), so where every such face is larger than ``hole_max``,
     none is taken for a hole."""
-    sizes = [s.stop - s.start for s in box]
-    for axis, (s, n) in enumerate(zip(box, shape)):
-        if s.start > 0 or s.stop < n:
-            if int(np.prod(np.delete(sizes, axis))) <= hole_max:
-                return False
-    return True
+    face = inner_face(box, shape)
+    return face is None or face > hole_max
 
 
 def _assemble_on(body, skin, fat, soft, affine, params, hole_max: int) -> np.ndarray:

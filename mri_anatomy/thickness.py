@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from .volume import LabelVolume, Volume, mask_box
+from .volume import LabelVolume, Volume, inner_face, mask_box
 
 __all__ = ["ForestParams", "ThicknessForest", "fat_forest", "reachable_fat", "thickness_forest",
            "thickness_summary"]
@@ -585,10 +585,9 @@ def _fascia_interface(fat_index, skin, fat, shape, affine, min_ml: float = 2.0):
     voxel_ml = 1e-3 * abs(np.linalg.det(np.asarray(affine)[:3, :3]))
     whole = tuple(slice(0, k) for k in shape)
     box = mask_box(skin | fat, 1) or whole
-    extent = [b.stop - b.start for b in box]
-    for axis, (b, k) in enumerate(zip(box, shape)):
-        if (b.start > 0 or b.stop < k) and np.prod(np.delete(extent, axis)) * voxel_ml < min_ml:
-            box = whole
+    face = inner_face(box, shape)
+    if face is not None and face * voxel_ml < min_ml:
+        box = whole
     origin = np.array([b.start for b in box])
     inner = ~(skin[box] | fat[box])
     labels, n = ndimage.label(inner)

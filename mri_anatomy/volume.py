@@ -180,6 +180,18 @@ def mask_box(mask: NDArray[np.bool_], pad: int = 0) -> tuple[slice, ...] | None:
     return tuple(box)
 
 
+def inner_face(box: tuple[slice, ...], shape) -> int | None:
+    """The fewest voxels on a face of ``box`` (from :func:`mask_box`) that lies inside the grid
+    of ``shape``, not on its border; None where every face lies on the border. A region of the
+    grid that the box cuts holds, within the box, at least the layer of such a face (where
+    that layer is all of one kind, as a margin of air is): work that counts a region's voxels
+    on the box counts at least that many."""
+    extent = [b.stop - b.start for b in box]
+    faces = [int(np.prod(np.delete(extent, axis)))
+             for axis, (b, n) in enumerate(zip(box, shape)) if b.start > 0 or b.stop < n]
+    return min(faces) if faces else None
+
+
 def _normalise_slices(index, shape) -> list[slice]:
     if not isinstance(index, tuple):
         index = (index,)

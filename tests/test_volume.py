@@ -74,6 +74,19 @@ def test_a_mask_box_holds_every_true_voxel_grown_and_clipped_to_the_array():
     assert mask[box].sum() == mask.sum()
 
 
+def test_a_box_s_smallest_face_inside_the_grid():
+    """inner_face: the fewest voxels on a face of the box that lies inside the grid (faces on
+    the grid's border do not count), None where the box is the whole grid."""
+    from mri_anatomy.volume import inner_face
+
+    shape = (10, 12, 14)
+    assert inner_face((slice(0, 10), slice(0, 12), slice(0, 14)), shape) is None
+    assert inner_face((slice(0, 10), slice(2, 12), slice(0, 14)), shape) == 10 * 14
+    # faces inside: across axis 0 (10 x 9), 1 (2 x 9), 2 (2 x 10)
+    assert inner_face((slice(3, 5), slice(2, 12), slice(0, 9)), shape) == 2 * 9
+    assert inner_face((slice(0, 10), slice(0, 12), slice(1, 14)), shape) == 10 * 12
+
+
 @pytest.mark.parametrize("target", ["RAS", "LPS", "SAL", "IRP"])
 def test_reorient_moves_indices_never_world_positions(target):
     rng = np.random.default_rng(0)
